@@ -14,7 +14,7 @@ use crate::{DataMut, DataRef, ParamError, ParamSet, Role};
 /// Elements per unit of parallel work.
 const PIECE: usize = 1 << 15;
 /// Elements per widened block (small enough that every operand's block stays in cache).
-const BLOCK: usize = 512;
+pub const BLOCK: usize = 512;
 /// Below this many elements in total, threads cost more than they save.
 const PARALLEL_MIN: usize = 1 << 17;
 

@@ -331,6 +331,21 @@ impl ParamSet {
         Err(ParamError::Layout { context: context.into(), details })
     }
 
+    /// The same tensors reordered to follow `spec` (the layout must match `spec` exactly).
+    pub fn into_order(self, spec: &ParamSpec, context: &str) -> Result<Self, ParamError> {
+        self.check_layout(spec, context)?;
+        if self.entries.iter().zip(&spec.tensors).all(|((n, _), s)| *n == s.name) {
+            return Ok(self);
+        }
+        let mut by_name: HashMap<String, Tensor> = self.entries.into_iter().collect();
+        let mut out = Self::new();
+        for s in &spec.tensors {
+            let t = by_name.remove(&s.name).ok_or_else(|| ParamError::Missing(s.name.clone()))?;
+            out.push(s.name.clone(), t)?;
+        }
+        Ok(out)
+    }
+
     /// Fails on the first NaN or infinity, naming the tensor and index.
     pub fn check_finite(&self) -> Result<(), ParamError> {
         for (name, t) in self.iter() {

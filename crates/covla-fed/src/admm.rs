@@ -1,0 +1,596 @@
+//! Co-VLA: over-relaxed consensus ADMM (paper Algorithm 1), for full models, LoRA factors and
+//! SoRA gates, with two partial-participation rules.
+//!
+//! Round k, client i (scaled duals, the paper's indexing):
+//!
+//! ```text
+//! u_i ← u_i + x̂_i − z                      dual update, once z^k is known
+//! x_i ≈ argmin w_i·f_i(x) + ρ/2‖x − (z − u_i)‖²   K local steps
+//! x̂_i = α·x_i + (1 − α)·z                  over-relaxation
+//! upload s_i = x̂_i + u_i
+//! ```
+//!
+//! Server: `z ← mean_i s_i` over **all N** clients, keeping each absent client's last `s_i`
+//! (FedDR-style; with full participation this is the plain mean), then SoRA gates are
+//! soft-thresholded with `λ/(Nρ)`. At a fixed point `x̂_i = x_i = z` and `Σ_i w_i∇f_i(z) = 0`:
+//! the minimiser of the sum of client losses (`w_i = 1`), or of the pooled loss with the
+//! sample-weighted option (`w_i = N·n_i/Σn`).
+//!
+//! The FedADMM-style rule (Gong, Li & Freris 2022) keeps unscaled duals on the clients and moves
+//! the server by the mean increment of the clients that took part; it needs no per-client memory
+//! on the server but lets absent clients' duals go stale.
+
+use std::collections::BTreeMap;
+
+use covla_params::{DType, ParamSet, ParamSpec, Role, ops::fused};
+use serde::{Deserialize, Serialize};
+
+use crate::{
+    AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer, Prox,
+    ServerStrategy, StrategyState, Upload, check_uploads,
+};
+
+/// What the consensus variables are.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AdmmMode {
+    /// Every trainable parameter (full-model training).
+    #[default]
+    Full,
+    /// LoRA factors A and B themselves (plus any full trainable tensors).
+    Lora,
+    /// LoRA factors and SoRA gates; the server soft-thresholds the gates.
+    Sora,
+}
+
+/// How clients that miss a round are handled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Participation {
+    /// FedDR-style: the server keeps every client's last `x̂_i + u_i` and averages over all N;
+    /// an absent client's dual is untouched. Exact at its fixed point.
+    #[default]
+    Stale,
+    /// FedADMM-style (Gong et al.): server step over the active clients' increments.
+    Fedadmm,
+}
+
+/// Where local steps start.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WarmStart {
+    /// From the client's own previous x_i (the ADMM x-step's natural iterate).
+    #[default]
+    Local,
+    /// From the broadcast z^k every round.
+    Consensus,
+}
+
+/// Co-VLA settings. Defaults are the paper's VLA settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoVlaConfig {
+    /// Penalty ρ.
+    pub rho: f64,
+    /// Over-relaxation α in (0, 2).
+    pub alpha: f64,
+    /// Consensus variables.
+    pub mode: AdmmMode,
+    /// SoRA's λ (gate L1 weight); the server threshold is λ/(Nρ).
+    pub gate_lambda: f64,
+    /// Scale each client's loss by N·n_i/Σn, so the fixed point minimises the pooled loss.
+    pub sample_weighted: bool,
+    /// Partial-participation rule.
+    pub participation: Participation,
+    /// Server step η of the FedADMM rule.
+    pub server_lr: f64,
+    /// Where local steps start.
+    pub warm_start: WarmStart,
+    /// Keep the local optimiser's moments across rounds.
+    pub persist_optimizer: bool,
+}
+
+impl Default for CoVlaConfig {
+    fn default() -> Self {
+        Self {
+            rho: 1e-4,
+            alpha: 1.8,
+            mode: AdmmMode::Full,
+            gate_lambda: 1e-5,
+            sample_weighted: false,
+            participation: Participation::Stale,
+            server_lr: 1.0,
+            warm_start: WarmStart::Local,
+            persist_optimizer: true,
+        }
+    }
+}
+
+impl CoVlaConfig {
+    /// Rejects settings ADMM cannot run with.
+    pub fn validate(&self) -> Result<(), FedError> {
+        let bad = |m: String| Err(FedError::Config(format!("co_vla: {m}")));
+        if !(self.rho > 0.0 && self.rho.is_finite()) {
+            return bad(format!("rho must be positive, got {}", self.rho));
+        }
+        if !(self.alpha > 0.0 && self.alpha < 2.0) {
+            return bad(format!("alpha must lie in (0, 2), got {}", self.alpha));
+        }
+        if !(self.gate_lambda >= 0.0 && self.gate_lambda.is_finite()) {
+            return bad(format!("gate_lambda must be >= 0, got {}", self.gate_lambda));
+        }
+        if !(self.server_lr > 0.0 && self.server_lr.is_finite()) {
+            return bad(format!("server_lr must be positive, got {}", self.server_lr));
+        }
+        Ok(())
+    }
+}
+
+/// Soft threshold `sign(v)·max(|v| − τ, 0)`.
+pub fn soft_threshold(v: f64, tau: f64) -> f64 {
+    if v > tau {
+        v - tau
+    } else if v < -tau {
+        v + tau
+    } else {
+        0.0
+    }
+}
+
+/// Dtype for duals and relaxed iterates: never below f32, so bf16 models keep exact duals.
+fn state_dtype(z: &ParamSet) -> DType {
+    if z.iter().any(|(_, t)| t.dtype() == DType::F64) { DType::F64 } else { DType::F32 }
+}
+
+fn check_mode(mode: AdmmMode, init: &ParamSet) -> Result<(), FedError> {
+    let has = |r: Role| init.iter().any(|(_, t)| t.role() == r);
+    match mode {
+        AdmmMode::Full => Ok(()),
+        AdmmMode::Lora if has(Role::LoraA) && has(Role::LoraB) => Ok(()),
+        AdmmMode::Sora if has(Role::LoraA) && has(Role::SoraGate) => Ok(()),
+        m => Err(FedError::Config(format!(
+            "co_vla mode {m:?} needs LoRA factors{} among the trainable parameters",
+            if m == AdmmMode::Sora { " and SoRA gates" } else { "" }
+        ))),
+    }
+}
+
+/// Co-VLA's server half.
+#[derive(Debug)]
+pub struct CoVlaServer {
+    cfg: CoVlaConfig,
+    clients: Vec<ClientInfo>,
+    z: ParamSet,
+    /// x^0: the contribution of a client that has never uploaded (x̂^0 + u^0 = x^0).
+    z0: ParamSet,
+    /// Each client's last `x̂_i + u_i` (stale rule only).
+    contrib: Vec<Option<ParamSet>>,
+    round: u64,
+}
+
+impl CoVlaServer {
+    /// Starts from `init` (x^0, shared by every client) for the given clients.
+    pub fn new(
+        cfg: CoVlaConfig,
+        init: ParamSet,
+        clients: Vec<ClientInfo>,
+    ) -> Result<Self, FedError> {
+        cfg.validate()?;
+        check_mode(cfg.mode, &init)?;
+        if clients.is_empty() {
+            return Err(FedError::Config("co_vla needs at least one client".into()));
+        }
+        if cfg.sample_weighted && clients.iter().all(|c| c.num_samples == 0) {
+            return Err(FedError::Config("sample_weighted needs client sample counts".into()));
+        }
+        let n = clients.len();
+        Ok(Self { cfg, clients, z0: init.clone(), z: init, contrib: vec![None; n], round: 0 })
+    }
+
+    fn threshold(&self) -> f64 {
+        if self.cfg.mode == AdmmMode::Sora {
+            self.cfg.gate_lambda / (self.clients.len() as f64 * self.cfg.rho)
+        } else {
+            0.0
+        }
+    }
+
+    fn loss_scale(&self, client: usize) -> f64 {
+        if !self.cfg.sample_weighted {
+            return 1.0;
+        }
+        let total: u64 = self.clients.iter().map(|c| c.num_samples).sum();
+        self.clients.len() as f64 * self.clients[client].num_samples as f64 / total as f64
+    }
+}
+
+impl ServerStrategy for CoVlaServer {
+    fn name(&self) -> &'static str {
+        "co_vla"
+    }
+
+    fn num_clients(&self) -> usize {
+        self.clients.len()
+    }
+
+    fn round(&self) -> u64 {
+        self.round
+    }
+
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
+        if client >= self.clients.len() {
+            return Err(FedError::Protocol(format!("no client {client}")));
+        }
+        Ok(Broadcast {
+            round: self.round,
+            params: self.z.clone(),
+            loss_scale: self.loss_scale(client),
+        })
+    }
+
+    fn upload_spec(&self, _client: usize) -> Result<ParamSpec, FedError> {
+        Ok(self.z.spec())
+    }
+
+    fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
+        check_uploads(self, &uploads)?;
+        let spec = self.z.spec();
+        let n = self.clients.len();
+        let tau = self.threshold();
+        let mut report = AggregateReport { round: self.round, ..Default::default() };
+        report.metrics = client_metrics(&uploads);
+        let mut z_new = self.z.zeros_like(None);
+        let change_sq = match self.cfg.participation {
+            Participation::Stale => {
+                for (i, up) in uploads {
+                    report.participants.push(i);
+                    self.contrib[i] = Some(up.params.into_order(&spec, "")?);
+                }
+                let fresh: Vec<&ParamSet> = self.contrib.iter().flatten().collect();
+                let missing = n - fresh.len();
+                // reads: z, the stored contributions, then x^0 standing in for never-seen clients.
+                let mut reads: Vec<&ParamSet> = vec![&self.z];
+                reads.extend(fresh.iter().copied());
+                if missing > 0 {
+                    reads.push(&self.z0);
+                }
+                let inv_n = 1.0 / n as f64;
+                let m = fresh.len();
+                fused("co_vla.server_mean", &reads, &mut [], &mut [&mut z_new], |b| {
+                    let out = &mut b.writes[0][..b.len];
+                    for s in &b.reads[1..=m] {
+                        for (o, &v) in out.iter_mut().zip(&s[..b.len]) {
+                            *o += v;
+                        }
+                    }
+                    let w0 = missing as f64;
+                    if missing > 0 {
+                        for (o, &v) in out.iter_mut().zip(&b.reads[m + 1][..b.len]) {
+                            *o += w0 * v;
+                        }
+                    }
+                    let gate = b.role == Role::SoraGate && tau > 0.0;
+                    let mut d2 = 0.0;
+                    for (o, &zo) in out.iter_mut().zip(&b.reads[0][..b.len]) {
+                        *o *= inv_n;
+                        if gate {
+                            *o = soft_threshold(*o, tau);
+                        }
+                        d2 += (*o - zo) * (*o - zo);
+                    }
+                    d2
+                })?
+            }
+            Participation::Fedadmm => {
+                let mut deltas = Vec::with_capacity(uploads.len());
+                for (i, up) in uploads {
+                    report.participants.push(i);
+                    deltas.push(up.params.into_order(&spec, "")?);
+                }
+                let mut reads: Vec<&ParamSet> = vec![&self.z];
+                reads.extend(deltas.iter());
+                let step = self.cfg.server_lr / deltas.len() as f64;
+                fused("co_vla.fedadmm_server", &reads, &mut [], &mut [&mut z_new], |b| {
+                    let out = &mut b.writes[0][..b.len];
+                    out.copy_from_slice(&b.reads[0][..b.len]);
+                    for d in &b.reads[1..] {
+                        for (o, &v) in out.iter_mut().zip(&d[..b.len]) {
+                            *o += step * v;
+                        }
+                    }
+                    let gate = b.role == Role::SoraGate && tau > 0.0;
+                    let mut d2 = 0.0;
+                    for (o, &zo) in out.iter_mut().zip(&b.reads[0][..b.len]) {
+                        if gate {
+                            *o = soft_threshold(*o, tau);
+                        }
+                        d2 += (*o - zo) * (*o - zo);
+                    }
+                    d2
+                })?
+            }
+        };
+        self.z = z_new;
+        self.round += 1;
+        report
+            .metrics
+            .insert("dual_residual".into(), self.cfg.rho * (n as f64).sqrt() * change_sq.sqrt());
+        if tau > 0.0 {
+            let (zero, total) = gate_counts(&self.z);
+            report.metrics.insert("gates_zero".into(), zero as f64);
+            report.metrics.insert("gates_total".into(), total as f64);
+        }
+        Ok(report)
+    }
+
+    fn global(&self) -> ParamSet {
+        self.z.clone()
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        let mut st = StrategyState::default();
+        st.sets.insert("z".into(), self.z.clone());
+        st.sets.insert("z0".into(), self.z0.clone());
+        for (i, c) in self.contrib.iter().enumerate() {
+            if let Some(c) = c {
+                st.sets.insert(format!("contrib{i:05}"), c.clone());
+            }
+        }
+        st.scalars.insert("round".into(), self.round as f64);
+        Ok(st)
+    }
+
+    fn restore(&mut self, st: &StrategyState) -> Result<(), FedError> {
+        let spec = self.z.spec();
+        let z = st.set("z")?.clone().into_order(&spec, " in restored z")?;
+        let z0 = st.set("z0")?.clone().into_order(&spec, " in restored z0")?;
+        let mut contrib = vec![None; self.clients.len()];
+        for (i, c) in contrib.iter_mut().enumerate() {
+            if let Some(s) = st.sets.get(&format!("contrib{i:05}")) {
+                *c = Some(s.clone().into_order(&spec, " in a restored contribution")?);
+            }
+        }
+        self.round = st.scalar("round")? as u64;
+        self.z = z;
+        self.z0 = z0;
+        self.contrib = contrib;
+        Ok(())
+    }
+}
+
+/// Zeroed and total SoRA gate entries.
+pub fn gate_counts(p: &ParamSet) -> (usize, usize) {
+    p.iter().filter(|(_, t)| t.role() == Role::SoraGate).fold((0, 0), |(z, n), (_, t)| {
+        let zeros = t.to_f64_vec().iter().filter(|v| **v == 0.0).count();
+        (z + zeros, n + t.numel())
+    })
+}
+
+/// Server-side summaries of what clients reported.
+pub(crate) fn client_metrics(uploads: &[(usize, Upload)]) -> BTreeMap<String, f64> {
+    let mut m = BTreeMap::new();
+    let mean = |key: &str, f: &dyn Fn(f64) -> f64| -> Option<f64> {
+        let v: Vec<f64> = uploads.iter().filter_map(|(_, u)| u.metrics.get(key).copied()).collect();
+        (!v.is_empty()).then(|| v.iter().map(|x| f(*x)).sum::<f64>() / v.len() as f64)
+    };
+    if let Some(l) = mean("train_loss", &|x| x) {
+        m.insert("mean_train_loss".into(), l);
+    }
+    if let Some(g) = mean("gap_sq", &f64::sqrt) {
+        m.insert("mean_consensus_gap".into(), g);
+    }
+    let primal: Vec<f64> =
+        uploads.iter().filter_map(|(_, u)| u.metrics.get("primal_sq").copied()).collect();
+    if !primal.is_empty() {
+        m.insert("primal_residual_prev".into(), primal.iter().sum::<f64>().sqrt());
+    }
+    m
+}
+
+/// Co-VLA's client half: the dual u_i and relaxed iterate x̂_i persist here.
+#[derive(Debug)]
+pub struct CoVlaClient {
+    cfg: CoVlaConfig,
+    /// Scaled dual u_i (stale rule) or unscaled dual α_i (FedADMM rule).
+    dual: Option<ParamSet>,
+    /// Relaxed iterate x̂_i (stale rule).
+    xhat: Option<ParamSet>,
+}
+
+impl CoVlaClient {
+    /// A client that has not taken part yet.
+    pub fn new(cfg: CoVlaConfig) -> Result<Self, FedError> {
+        cfg.validate()?;
+        Ok(Self { cfg, dual: None, xhat: None })
+    }
+
+    /// The current dual (None before the first round).
+    pub fn dual(&self) -> Option<&ParamSet> {
+        self.dual.as_ref()
+    }
+
+    fn local_params(trainer: &dyn LocalTrainer, spec: &ParamSpec) -> Result<ParamSet, FedError> {
+        trainer
+            .params()
+            .map_err(FedError::Train)?
+            .into_order(spec, " in the trainer's parameters")
+            .map_err(FedError::from)
+    }
+
+    fn train(
+        &self,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+        loss_scale: f64,
+        center: &ParamSet,
+    ) -> Result<f64, FedError> {
+        if !self.cfg.persist_optimizer {
+            trainer.reset_optimizer();
+        }
+        let job = LocalJob { steps, loss_scale, prox: Some(Prox { rho: self.cfg.rho, center }) };
+        let r = trainer.train(&job).map_err(FedError::Train)?;
+        Ok(r.mean_loss)
+    }
+
+    fn round_stale(
+        &mut self,
+        bc: &Broadcast,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+    ) -> Result<Upload, FedError> {
+        let z = &bc.params;
+        let spec = z.spec();
+        let sdt = state_dtype(z);
+        let first = self.dual.is_none();
+        let mut u = self.dual.take().unwrap_or_else(|| z.zeros_like(Some(sdt)));
+        let mut xhat = self.xhat.take().unwrap_or_else(|| z.cast(sdt));
+        // u ← u + x̂ − z; centre v = z − u; ‖x̂ − z‖² is the previous round's primal residual.
+        let mut center = z.zeros_like(Some(sdt));
+        let primal_sq = fused("co_vla.dual", &[&xhat, z], &mut [&mut u], &mut [&mut center], |b| {
+            let mut acc = 0.0;
+            for k in 0..b.len {
+                let d = b.reads[0][k] - b.reads[1][k];
+                acc += d * d;
+                b.updates[0][k] += d;
+                b.writes[0][k] = b.reads[1][k] - b.updates[0][k];
+            }
+            acc
+        });
+        let primal_sq = match primal_sq {
+            Ok(v) => v,
+            Err(e) => {
+                // Keep the state intact when the broadcast does not fit it.
+                self.dual = Some(u);
+                self.xhat = Some(xhat);
+                return Err(e.into());
+            }
+        };
+        if first || self.cfg.warm_start == WarmStart::Consensus {
+            trainer.load(z).map_err(FedError::Train)?;
+        }
+        let loss = self.train(trainer, steps, bc.loss_scale, &center)?;
+        let x = Self::local_params(trainer, &spec)?;
+        let alpha = self.cfg.alpha;
+        let mut s = z.zeros_like(None);
+        // x̂ = αx + (1 − α)z; s = x̂ + u; ‖x − z‖² is the consensus gap.
+        let gap_sq = fused("co_vla.relax", &[&x, z, &u], &mut [&mut xhat], &mut [&mut s], |b| {
+            let mut acc = 0.0;
+            for k in 0..b.len {
+                let (xv, zv) = (b.reads[0][k], b.reads[1][k]);
+                let xh = alpha * xv + (1.0 - alpha) * zv;
+                b.updates[0][k] = xh;
+                b.writes[0][k] = xh + b.reads[2][k];
+                acc += (xv - zv) * (xv - zv);
+            }
+            acc
+        })?;
+        self.dual = Some(u);
+        self.xhat = Some(xhat);
+        Ok(Upload {
+            round: bc.round,
+            params: s,
+            num_samples: trainer.num_samples(),
+            metrics: BTreeMap::from([
+                ("train_loss".into(), loss),
+                ("primal_sq".into(), primal_sq),
+                ("gap_sq".into(), gap_sq),
+            ]),
+        })
+    }
+
+    fn round_fedadmm(
+        &mut self,
+        bc: &Broadcast,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+    ) -> Result<Upload, FedError> {
+        let theta = &bc.params;
+        let spec = theta.spec();
+        let sdt = state_dtype(theta);
+        let rho = self.cfg.rho;
+        let mut dual = self.dual.take().unwrap_or_else(|| theta.zeros_like(Some(sdt)));
+        // ∇f + α + ρ(w − θ) is the gradient of f + ρ/2‖w − (θ − α/ρ)‖².
+        let mut center = theta.zeros_like(Some(sdt));
+        let centred =
+            fused("co_vla.fedadmm_center", &[theta, &dual], &mut [], &mut [&mut center], |b| {
+                for k in 0..b.len {
+                    b.writes[0][k] = b.reads[0][k] - b.reads[1][k] / rho;
+                }
+                0.0
+            });
+        if let Err(e) = centred {
+            self.dual = Some(dual);
+            return Err(e.into());
+        }
+        let loaded = trainer.load(theta);
+        let trained = loaded
+            .map_err(FedError::Train)
+            .and_then(|_| self.train(trainer, steps, bc.loss_scale, &center));
+        let loss = match trained {
+            Ok(l) => l,
+            Err(e) => {
+                self.dual = Some(dual);
+                return Err(e);
+            }
+        };
+        let w = Self::local_params(trainer, &spec)?;
+        let mut delta = theta.zeros_like(None);
+        // α_new = α + ρ(w − θ); Δ = (w − θ) + (α_new − α)/ρ, as the reference computes it.
+        let gap_sq =
+            fused("co_vla.fedadmm_dual", &[&w, theta], &mut [&mut dual], &mut [&mut delta], |b| {
+                let mut acc = 0.0;
+                for k in 0..b.len {
+                    let d = b.reads[0][k] - b.reads[1][k];
+                    let old = b.updates[0][k];
+                    let new = old + rho * d;
+                    b.updates[0][k] = new;
+                    b.writes[0][k] = d + (new - old) / rho;
+                    acc += d * d;
+                }
+                acc
+            })?;
+        self.dual = Some(dual);
+        Ok(Upload {
+            round: bc.round,
+            params: delta,
+            num_samples: trainer.num_samples(),
+            metrics: BTreeMap::from([("train_loss".into(), loss), ("gap_sq".into(), gap_sq)]),
+        })
+    }
+}
+
+impl ClientStrategy for CoVlaClient {
+    fn run_round(
+        &mut self,
+        bc: &Broadcast,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+    ) -> Result<Upload, FedError> {
+        match self.cfg.participation {
+            Participation::Stale => self.round_stale(bc, trainer, steps),
+            Participation::Fedadmm => self.round_fedadmm(bc, trainer, steps),
+        }
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        let mut st = StrategyState::default();
+        if let Some(u) = &self.dual {
+            st.sets.insert("dual".into(), u.clone());
+        }
+        if let Some(x) = &self.xhat {
+            st.sets.insert("xhat".into(), x.clone());
+        }
+        Ok(st)
+    }
+
+    fn restore(&mut self, st: &StrategyState) -> Result<(), FedError> {
+        self.dual = st.sets.get("dual").cloned();
+        self.xhat = st.sets.get("xhat").cloned();
+        if self.cfg.participation == Participation::Stale
+            && self.dual.is_some() != self.xhat.is_some()
+        {
+            return Err(FedError::Protocol("co_vla client state needs both dual and xhat".into()));
+        }
+        Ok(())
+    }
+}

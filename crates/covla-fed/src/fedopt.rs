@@ -1,0 +1,393 @@
+//! The FedAvg family: one aggregation rule (a weighted mean of client models) followed by a
+//! server optimiser, and a client that trains from the global model.
+//!
+//! | strategy | weights | server step | client |
+//! |---|---|---|---|
+//! | FedAvg | n_i/Σn over participants | z = x̄ | fresh optimiser |
+//! | FedProx | as FedAvg | z = x̄ | + μ/2‖x − z‖² |
+//! | FedAvgM | as FedAvg | v = μv + (z − x̄); z −= η v | |
+//! | FedAdam/FedYogi/FedAdagrad | as FedAvg | Δ = x̄ − z, adaptive (Flower's rules) | |
+//! | DiLoCo | uniform | Δ = z − x̄; b = μb + Δ; z −= γ(Δ + μb) (Nesterov) | optimiser persists |
+//! | centralized | one client | z = x | optimiser persists |
+
+use std::collections::BTreeMap;
+
+use covla_params::{DType, ParamSet, ParamSpec, ops::fused};
+use serde::{Deserialize, Serialize};
+
+use crate::admm::client_metrics;
+use crate::{
+    AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer, Prox,
+    ServerStrategy, StrategyState, Upload, check_uploads,
+};
+
+/// How client models are weighted in the mean.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Weighting {
+    /// By sample count, normalised over the clients that replied.
+    Samples,
+    /// Equal weights over the clients that replied.
+    Uniform,
+}
+
+/// The server's step after averaging.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "name", rename_all = "snake_case")]
+pub enum ServerOpt {
+    /// z = x̄.
+    Average,
+    /// FedAvgM heavy ball: v = μv + (z − x̄); z = z − η v.
+    Momentum {
+        /// Server learning rate η.
+        lr: f64,
+        /// Momentum μ.
+        momentum: f64,
+    },
+    /// DiLoCo's outer Nesterov: Δ = z − x̄; b = μb + Δ; z = z − γ(Δ + μb).
+    Nesterov {
+        /// Outer learning rate γ.
+        lr: f64,
+        /// Outer momentum μ.
+        momentum: f64,
+    },
+    /// FedAdam (Flower: bias-corrected step).
+    Adam {
+        /// η.
+        lr: f64,
+        /// β1.
+        beta1: f64,
+        /// β2.
+        beta2: f64,
+        /// τ.
+        tau: f64,
+    },
+    /// FedYogi.
+    Yogi {
+        /// η.
+        lr: f64,
+        /// β1.
+        beta1: f64,
+        /// β2.
+        beta2: f64,
+        /// τ.
+        tau: f64,
+    },
+    /// FedAdagrad.
+    Adagrad {
+        /// η.
+        lr: f64,
+        /// β1 (Flower keeps a first moment here too).
+        beta1: f64,
+        /// τ.
+        tau: f64,
+    },
+}
+
+/// A FedAvg-family strategy, fully specified.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FedOptSpec {
+    /// Name reported in logs.
+    pub name: &'static str,
+    /// Mean weights.
+    pub weighting: Weighting,
+    /// Server step.
+    pub server: ServerOpt,
+    /// FedProx μ (0: none).
+    pub prox_mu: f64,
+    /// Keep the client optimiser's moments across rounds (DiLoCo, centralized).
+    pub persist_optimizer: bool,
+    /// Refuse more than one client (centralized training).
+    pub single_client: bool,
+}
+
+impl FedOptSpec {
+    fn validate(&self, clients: usize) -> Result<(), FedError> {
+        let bad = |m: String| Err(FedError::Config(format!("{}: {m}", self.name)));
+        if clients == 0 {
+            return bad("needs at least one client".into());
+        }
+        if self.single_client && clients != 1 {
+            return bad(format!("trains one client on pooled data, got {clients} clients"));
+        }
+        if !(self.prox_mu >= 0.0 && self.prox_mu.is_finite()) {
+            return bad(format!("mu must be >= 0, got {}", self.prox_mu));
+        }
+        let positive = |x: f64| x > 0.0 && x.is_finite();
+        let unit = |x: f64| (0.0..1.0).contains(&x);
+        let ok = match self.server {
+            ServerOpt::Average => true,
+            ServerOpt::Momentum { lr, momentum } | ServerOpt::Nesterov { lr, momentum } => {
+                positive(lr) && unit(momentum)
+            }
+            ServerOpt::Adam { lr, beta1, beta2, tau }
+            | ServerOpt::Yogi { lr, beta1, beta2, tau } => {
+                positive(lr) && unit(beta1) && unit(beta2) && positive(tau)
+            }
+            ServerOpt::Adagrad { lr, beta1, tau } => positive(lr) && unit(beta1) && positive(tau),
+        };
+        if !ok {
+            return bad(format!("server optimiser settings out of range: {:?}", self.server));
+        }
+        Ok(())
+    }
+}
+
+/// Server half of the FedAvg family.
+#[derive(Debug)]
+pub struct FedOptServer {
+    spec: FedOptSpec,
+    clients: Vec<ClientInfo>,
+    z: ParamSet,
+    m: Option<ParamSet>,
+    v: Option<ParamSet>,
+    round: u64,
+}
+
+impl FedOptServer {
+    /// Starts from `init`.
+    pub fn new(
+        spec: FedOptSpec,
+        init: ParamSet,
+        clients: Vec<ClientInfo>,
+    ) -> Result<Self, FedError> {
+        spec.validate(clients.len())?;
+        let sdt =
+            if init.iter().any(|(_, t)| t.dtype() == DType::F64) { DType::F64 } else { DType::F32 };
+        let (m, v) = match spec.server {
+            ServerOpt::Average => (None, None),
+            ServerOpt::Momentum { .. } | ServerOpt::Nesterov { .. } => {
+                (Some(init.zeros_like(Some(sdt))), None)
+            }
+            _ => (Some(init.zeros_like(Some(sdt))), Some(init.zeros_like(Some(sdt)))),
+        };
+        Ok(Self { spec, clients, z: init, m, v, round: 0 })
+    }
+}
+
+impl ServerStrategy for FedOptServer {
+    fn name(&self) -> &'static str {
+        self.spec.name
+    }
+
+    fn num_clients(&self) -> usize {
+        self.clients.len()
+    }
+
+    fn round(&self) -> u64 {
+        self.round
+    }
+
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
+        if client >= self.clients.len() {
+            return Err(FedError::Protocol(format!("no client {client}")));
+        }
+        Ok(Broadcast { round: self.round, params: self.z.clone(), loss_scale: 1.0 })
+    }
+
+    fn upload_spec(&self, _client: usize) -> Result<ParamSpec, FedError> {
+        Ok(self.z.spec())
+    }
+
+    fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
+        check_uploads(self, &uploads)?;
+        let spec = self.z.spec();
+        let mut report = AggregateReport { round: self.round, ..Default::default() };
+        report.metrics = client_metrics(&uploads);
+        let weights: Vec<f64> = match self.spec.weighting {
+            Weighting::Uniform => vec![1.0 / uploads.len() as f64; uploads.len()],
+            Weighting::Samples => {
+                let total: u64 = uploads.iter().map(|(_, u)| u.num_samples).sum();
+                if total == 0 {
+                    return Err(FedError::Protocol(format!(
+                        "{}: sample-weighted mean but every upload reports 0 samples",
+                        self.spec.name
+                    )));
+                }
+                uploads.iter().map(|(_, u)| u.num_samples as f64 / total as f64).collect()
+            }
+        };
+        let mut models = Vec::with_capacity(uploads.len());
+        for (i, up) in uploads {
+            report.participants.push(i);
+            models.push(up.params.into_order(&spec, "")?);
+        }
+        let reads: Vec<&ParamSet> = models.iter().collect();
+        let t = self.round as i32;
+        let server = self.spec.server;
+        let mut updates: Vec<&mut ParamSet> = vec![&mut self.z];
+        if let Some(m) = self.m.as_mut() {
+            updates.push(m);
+        }
+        if let Some(v) = self.v.as_mut() {
+            updates.push(v);
+        }
+        // One pass: the weighted mean x̄ and the server step, element by element.
+        let change_sq = fused("fedopt.aggregate", &reads, &mut updates, &mut [], |b| {
+            let mut xbar = [0.0f64; covla_params::ops::BLOCK];
+            let xbar = &mut xbar[..b.len];
+            for (x, &w) in b.reads.iter().zip(&weights) {
+                for (a, &v) in xbar.iter_mut().zip(&x[..b.len]) {
+                    *a += w * v;
+                }
+            }
+            let mut d2 = 0.0;
+            for k in 0..b.len {
+                let z = b.updates[0][k];
+                let new = match server {
+                    ServerOpt::Average => xbar[k],
+                    ServerOpt::Momentum { lr, momentum } => {
+                        let m = momentum * b.updates[1][k] + (z - xbar[k]);
+                        b.updates[1][k] = m;
+                        z - lr * m
+                    }
+                    ServerOpt::Nesterov { lr, momentum } => {
+                        let g = z - xbar[k];
+                        let m = momentum * b.updates[1][k] + g;
+                        b.updates[1][k] = m;
+                        z - lr * (g + momentum * m)
+                    }
+                    ServerOpt::Adam { lr, beta1, beta2, tau } => {
+                        let d = xbar[k] - z;
+                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
+                        let v = beta2 * b.updates[2][k] + (1.0 - beta2) * d * d;
+                        b.updates[1][k] = m;
+                        b.updates[2][k] = v;
+                        let eta = lr * (1.0 - beta2.powi(t + 1)).sqrt() / (1.0 - beta1.powi(t + 1));
+                        z + eta * m / (v.sqrt() + tau)
+                    }
+                    ServerOpt::Yogi { lr, beta1, beta2, tau } => {
+                        let d = xbar[k] - z;
+                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
+                        let v0 = b.updates[2][k];
+                        let v = v0 - (1.0 - beta2) * d * d * (v0 - d * d).signum_or_zero();
+                        b.updates[1][k] = m;
+                        b.updates[2][k] = v;
+                        z + lr * m / (v.sqrt() + tau)
+                    }
+                    ServerOpt::Adagrad { lr, beta1, tau } => {
+                        let d = xbar[k] - z;
+                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
+                        let v = b.updates[2][k] + d * d;
+                        b.updates[1][k] = m;
+                        b.updates[2][k] = v;
+                        z + lr * m / (v.sqrt() + tau)
+                    }
+                };
+                d2 += (new - z) * (new - z);
+                b.updates[0][k] = new;
+            }
+            d2
+        })?;
+        self.round += 1;
+        report.metrics.insert("global_change".into(), change_sq.sqrt());
+        Ok(report)
+    }
+
+    fn global(&self) -> ParamSet {
+        self.z.clone()
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        let mut st = StrategyState::default();
+        st.sets.insert("z".into(), self.z.clone());
+        if let Some(m) = &self.m {
+            st.sets.insert("m".into(), m.clone());
+        }
+        if let Some(v) = &self.v {
+            st.sets.insert("v".into(), v.clone());
+        }
+        st.scalars.insert("round".into(), self.round as f64);
+        Ok(st)
+    }
+
+    fn restore(&mut self, st: &StrategyState) -> Result<(), FedError> {
+        let spec = self.z.spec();
+        let z = st.set("z")?.clone().into_order(&spec, " in restored z")?;
+        let take = |name: &str, cur: &Option<ParamSet>| -> Result<Option<ParamSet>, FedError> {
+            match cur {
+                None => Ok(None),
+                Some(c) => {
+                    Ok(Some(st.set(name)?.clone().into_order(&c.spec(), " in restored state")?))
+                }
+            }
+        };
+        let m = take("m", &self.m)?;
+        let v = take("v", &self.v)?;
+        self.round = st.scalar("round")? as u64;
+        self.z = z;
+        self.m = m;
+        self.v = v;
+        Ok(())
+    }
+}
+
+trait SignumOrZero {
+    fn signum_or_zero(self) -> Self;
+}
+
+impl SignumOrZero for f64 {
+    /// `torch.sign`/`np.sign`: 0 at 0 (Rust's `signum` gives ±1 there).
+    fn signum_or_zero(self) -> f64 {
+        if self > 0.0 {
+            1.0
+        } else if self < 0.0 {
+            -1.0
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Client half of the FedAvg family.
+#[derive(Debug)]
+pub struct FedOptClient {
+    spec: FedOptSpec,
+}
+
+impl FedOptClient {
+    /// A client for `spec`.
+    pub fn new(spec: FedOptSpec) -> Self {
+        Self { spec }
+    }
+}
+
+impl ClientStrategy for FedOptClient {
+    fn run_round(
+        &mut self,
+        bc: &Broadcast,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+    ) -> Result<Upload, FedError> {
+        let z = &bc.params;
+        trainer.load(z).map_err(FedError::Train)?;
+        if !self.spec.persist_optimizer {
+            trainer.reset_optimizer();
+        }
+        let prox = (self.spec.prox_mu > 0.0).then_some(Prox { rho: self.spec.prox_mu, center: z });
+        let job = LocalJob { steps, loss_scale: bc.loss_scale, prox };
+        let report = trainer.train(&job).map_err(FedError::Train)?;
+        let x = trainer
+            .params()
+            .map_err(FedError::Train)?
+            .into_order(&z.spec(), " in the trainer's parameters")?;
+        let gap_sq = covla_params::ops::squared_distance(&x, z)?;
+        Ok(Upload {
+            round: bc.round,
+            params: x,
+            num_samples: trainer.num_samples(),
+            metrics: BTreeMap::from([
+                ("train_loss".into(), report.mean_loss),
+                ("gap_sq".into(), gap_sq),
+            ]),
+        })
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        Ok(StrategyState::default())
+    }
+
+    fn restore(&mut self, _state: &StrategyState) -> Result<(), FedError> {
+        Ok(())
+    }
+}

@@ -1,0 +1,78 @@
+use covla_params::ParamSpec;
+
+use crate::{AggregateReport, Broadcast, FedError, LocalTrainer, StrategyState, Upload};
+
+/// The server half of a strategy: holds the global state, answers broadcasts, aggregates.
+pub trait ServerStrategy: Send {
+    /// Short name (`co_vla`, `fedavg`, ...).
+    fn name(&self) -> &'static str;
+    /// Number of clients the federation was built for.
+    fn num_clients(&self) -> usize;
+    /// Rounds aggregated so far (the round the next broadcast belongs to).
+    fn round(&self) -> u64;
+    /// The message for `client` this round.
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError>;
+    /// The layout `client`'s upload must have this round.
+    fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError>;
+    /// Aggregates the uploads of the clients that took part. All uploads are validated first;
+    /// on any error nothing changes.
+    fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError>;
+    /// The model to evaluate now (Co-VLA's z, FedAvg's global, FLoRA's merged base).
+    fn global(&self) -> covla_params::ParamSet;
+    /// Everything that persists between rounds.
+    fn state(&self) -> Result<StrategyState, FedError>;
+    /// Restores [`ServerStrategy::state`] output.
+    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError>;
+}
+
+/// The client half of a strategy: holds per-client state (duals, relaxed iterates, ranks).
+pub trait ClientStrategy: Send {
+    /// Runs one round: reads the broadcast, drives local training, returns the upload.
+    fn run_round(
+        &mut self,
+        broadcast: &Broadcast,
+        trainer: &mut dyn LocalTrainer,
+        steps: usize,
+    ) -> Result<Upload, FedError>;
+    /// Everything that persists between rounds on this client (not the trainer's own state).
+    fn state(&self) -> Result<StrategyState, FedError>;
+    /// Restores [`ClientStrategy::state`] output.
+    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError>;
+}
+
+/// Validates a round's uploads before any state changes: known and distinct clients, the
+/// round number, the layout the server expects from each, finite values.
+pub fn check_uploads(
+    server: &dyn ServerStrategy,
+    uploads: &[(usize, Upload)],
+) -> Result<(), FedError> {
+    let n = server.num_clients();
+    let mut seen = vec![false; n];
+    for (client, up) in uploads {
+        let client = *client;
+        let reject = |reason: String| FedError::Rejected { client, reason };
+        if client >= n {
+            return Err(reject(format!("unknown client (federation has {n})")));
+        }
+        if std::mem::replace(&mut seen[client], true) {
+            return Err(reject("second upload in the same round".into()));
+        }
+        if up.round != server.round() {
+            return Err(reject(format!(
+                "upload is for round {}, the server is at round {}",
+                up.round,
+                server.round()
+            )));
+        }
+        let spec = server.upload_spec(client)?;
+        up.params.check_layout(&spec, "").map_err(|e| reject(e.to_string()))?;
+        up.params.check_finite().map_err(|e| reject(e.to_string()))?;
+        if let Some((k, v)) = up.metrics.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(reject(format!("metric `{k}` is not finite ({v})")));
+        }
+    }
+    if uploads.is_empty() {
+        return Err(FedError::Protocol("a round needs at least one upload".into()));
+    }
+    Ok(())
+}
