@@ -372,3 +372,71 @@ pub fn run(
     }
     Ok(out)
 }
+
+/// Settings of the side-by-side comparison behind `covla convex`.
+#[derive(Debug, Clone, Copy)]
+pub struct Comparison {
+    /// Clients N.
+    pub clients: usize,
+    /// Dimension d.
+    pub dim: usize,
+    /// Rounds.
+    pub rounds: usize,
+    /// Local GD steps K per round.
+    pub local_steps: usize,
+    /// Co-VLA's ρ (and FedProx's μ).
+    pub rho: f64,
+    /// Co-VLA's α.
+    pub alpha: f64,
+    /// Fraction of clients per round.
+    pub participation: f64,
+    /// Problem and participation seed.
+    pub seed: u64,
+}
+
+/// One algorithm's relative distance to the centralized optimum, by round.
+#[derive(Debug, Clone)]
+pub struct Curve {
+    /// Algorithm label.
+    pub label: String,
+    /// ‖z_r − x*‖/‖x*‖ after round r (r from 1).
+    pub distance: Vec<f64>,
+}
+
+/// Runs Co-VLA, FedAvg, FedProx, DiLoCo and centralized training on one random problem with
+/// equal client sizes (so the centralized optimum is the minimiser of the sum of client losses),
+/// every method taking K gradient steps of the same size per round.
+pub fn compare(c: &Comparison) -> Result<Vec<Curve>, FedError> {
+    if c.clients == 0 || c.dim == 0 || c.rounds == 0 || c.local_steps == 0 {
+        return Err(FedError::Config("clients, dim, rounds and local steps must be positive".into()));
+    }
+    let p = QuadraticProblem::random(c.clients, c.dim, c.seed, true);
+    let x_star = p.minimizer(&p.uniform_weights())?;
+    let eta = 1.0 / (p.curvature_bound() + c.rho);
+    let gd = LocalSolver::Steps(OptimizerConfig::gd(eta));
+    let admm = |alpha: f64| {
+        StrategyConfig::CoVla(crate::admm::CoVlaConfig { rho: c.rho, alpha, ..Default::default() })
+    };
+    let mut runs = vec![(format!("Co-VLA (rho={}, alpha={})", c.rho, c.alpha), admm(c.alpha))];
+    if c.alpha != 1.0 {
+        runs.push((format!("Co-VLA (rho={}, alpha=1)", c.rho), admm(1.0)));
+    }
+    runs.extend([
+        ("FedAvg".to_string(), StrategyConfig::FedAvg { persist_optimizer: false }),
+        (format!("FedProx (mu={})", c.rho), StrategyConfig::FedProx { mu: c.rho, persist_optimizer: false }),
+        ("DiLoCo (0.7, 0.9)".to_string(), StrategyConfig::DiLoCo { outer_lr: 0.7, outer_momentum: 0.9 }),
+        ("centralized".to_string(), StrategyConfig::Centralized),
+    ]);
+    runs.into_iter()
+        .map(|(label, cfg)| {
+            let frac = if matches!(cfg, StrategyConfig::Centralized) { 1.0 } else { c.participation };
+            let zs = run(&p, &cfg, gd, c.rounds, c.local_steps, frac, c.seed)?;
+            let den = x_star.iter().map(|v| v * v).sum::<f64>().sqrt().max(f64::MIN_POSITIVE);
+            let distance = zs
+                .iter()
+                .map(|z| z.iter().zip(&x_star).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / den)
+                .collect();
+            Ok(Curve { label, distance })
+        })
+        .collect()
+}

@@ -14,6 +14,7 @@
 //! | FLoRA, FlexLoRA, SoRA pruning, LoRA layout | [`lora`] |
 
 pub mod admm;
+pub mod bench;
 pub mod config;
 pub mod convex;
 mod error;

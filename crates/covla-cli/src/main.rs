@@ -1,0 +1,31 @@
+//! `covla`: the command line. Each subcommand parses its flags and calls into the libraries.
+
+mod bench;
+mod convex;
+mod util;
+
+use clap::{Parser, Subcommand};
+
+/// Federated training of vision-language-action policies (Co-VLA and baselines).
+#[derive(Parser)]
+#[command(name = "covla", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Co-VLA against FedAvg, FedProx, DiLoCo and centralized training on convex quadratics.
+    Convex(convex::Args),
+    /// Benchmarks that print their ratio against a baseline measured in the same run.
+    #[command(subcommand)]
+    Bench(bench::Bench),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Convex(a) => convex::run(&a),
+        Command::Bench(b) => bench::run(b),
+    }
+}
