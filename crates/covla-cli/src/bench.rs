@@ -18,9 +18,9 @@ pub enum Bench {
     },
 }
 
-pub fn run(b: Bench) -> anyhow::Result<()> {
+pub fn run(b: &Bench) -> anyhow::Result<()> {
     match b {
-        Bench::Aggregate { params, clients, threads, repeats } => {
+        &Bench::Aggregate { params, clients, threads, repeats } => {
             let r = covla_fed::bench::aggregate(params, clients, threads, repeats)?;
             println!(
                 "{} clients x {} f32 parameters, {} threads, best of {repeats}",

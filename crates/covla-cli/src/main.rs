@@ -26,6 +26,6 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Convex(a) => convex::run(&a),
-        Command::Bench(b) => bench::run(b),
+        Command::Bench(b) => bench::run(&b),
     }
 }

@@ -22,7 +22,8 @@
 
 use std::collections::BTreeMap;
 
-use covla_params::{DType, ParamSet, ParamSpec, Role, ops::fused};
+use covla_params::ops::{Block, Float, Kernel, fused};
+use covla_params::{DType, ParamSet, ParamSpec, Role};
 use serde::{Deserialize, Serialize};
 
 use crate::{
@@ -127,13 +128,154 @@ impl CoVlaConfig {
 }
 
 /// Soft threshold `sign(v)·max(|v| − τ, 0)`.
-pub fn soft_threshold(v: f64, tau: f64) -> f64 {
+pub fn soft_threshold<T: Float>(v: T, tau: T) -> T {
     if v > tau {
         v - tau
     } else if v < -tau {
         v + tau
     } else {
+        T::ZERO
+    }
+}
+
+/// Server mean over all N contributions: reads `[z, s_1..s_m, (x^0)]`, writes `[z_new]`;
+/// returns ‖z_new − z‖².
+struct ServerMean {
+    fresh: usize,
+    missing: usize,
+    inv_n: f64,
+    tau: f64,
+}
+
+impl Kernel for ServerMean {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let out = &mut *b.writes[0];
+        out.fill(T::ZERO);
+        for s in &b.reads[1..=self.fresh] {
+            for (o, &v) in out.iter_mut().zip(s.iter()) {
+                *o += v;
+            }
+        }
+        if self.missing > 0 {
+            let w0 = T::of(self.missing as f64);
+            for (o, &v) in out.iter_mut().zip(b.reads[self.fresh + 1].iter()) {
+                *o += w0 * v;
+            }
+        }
+        let gate = b.role == Role::SoraGate && self.tau > 0.0;
+        let (inv_n, tau) = (T::of(self.inv_n), T::of(self.tau));
+        let mut d2 = 0.0;
+        for (o, &zo) in out.iter_mut().zip(b.reads[0].iter()) {
+            *o *= inv_n;
+            if gate {
+                *o = soft_threshold(*o, tau);
+            }
+            d2 += ((*o - zo) * (*o - zo)).f64();
+        }
+        d2
+    }
+}
+
+/// FedADMM server step: reads `[θ, Δ_1..Δ_m]`, writes `[θ_new]`; returns ‖θ_new − θ‖².
+struct FedAdmmServer {
+    step: f64,
+    tau: f64,
+}
+
+impl Kernel for FedAdmmServer {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let out = &mut *b.writes[0];
+        out.copy_from_slice(b.reads[0]);
+        let step = T::of(self.step);
+        for d in &b.reads[1..] {
+            for (o, &v) in out.iter_mut().zip(d.iter()) {
+                *o += step * v;
+            }
+        }
+        let gate = b.role == Role::SoraGate && self.tau > 0.0;
+        let tau = T::of(self.tau);
+        let mut d2 = 0.0;
+        for (o, &zo) in out.iter_mut().zip(b.reads[0].iter()) {
+            if gate {
+                *o = soft_threshold(*o, tau);
+            }
+            d2 += ((*o - zo) * (*o - zo)).f64();
+        }
+        d2
+    }
+}
+
+/// Client dual update: reads `[x̂, z]`, updates `[u]`, writes `[z − u]`; returns ‖x̂ − z‖².
+struct Dual;
+
+impl Kernel for Dual {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let mut acc = 0.0;
+        for k in 0..b.len {
+            let d = b.reads[0][k] - b.reads[1][k];
+            acc += (d * d).f64();
+            b.updates[0][k] += d;
+            b.writes[0][k] = b.reads[1][k] - b.updates[0][k];
+        }
+        acc
+    }
+}
+
+/// Relaxation and upload: reads `[x, z, u]`, updates `[x̂ = αx + (1 − α)z]`, writes
+/// `[s = x̂ + u]`; returns ‖x − z‖².
+pub(crate) struct Relax {
+    pub(crate) alpha: f64,
+}
+
+impl Kernel for Relax {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let (a, c) = (T::of(self.alpha), T::of(1.0 - self.alpha));
+        let mut acc = 0.0;
+        for k in 0..b.len {
+            let (xv, zv) = (b.reads[0][k], b.reads[1][k]);
+            let xh = a * xv + c * zv;
+            b.updates[0][k] = xh;
+            b.writes[0][k] = xh + b.reads[2][k];
+            acc += ((xv - zv) * (xv - zv)).f64();
+        }
+        acc
+    }
+}
+
+/// FedADMM prox centre: reads `[θ, α]`, writes `[θ − α/ρ]`.
+struct FedAdmmCenter {
+    rho: f64,
+}
+
+impl Kernel for FedAdmmCenter {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let inv = T::of(1.0 / self.rho);
+        for k in 0..b.len {
+            b.writes[0][k] = b.reads[0][k] - b.reads[1][k] * inv;
+        }
         0.0
+    }
+}
+
+/// FedADMM dual and increment: reads `[w, θ]`, updates `[α ← α + ρ(w − θ)]`, writes
+/// `[Δ = (w − θ) + (α_new − α_old)/ρ]` as the reference computes it; returns ‖w − θ‖².
+struct FedAdmmDual {
+    rho: f64,
+}
+
+impl Kernel for FedAdmmDual {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let rho = T::of(self.rho);
+        let mut acc = 0.0;
+        for k in 0..b.len {
+            let d = b.reads[0][k] - b.reads[1][k];
+            let old = b.updates[0][k];
+            let new = old + rho * d;
+            b.updates[0][k] = new;
+            b.writes[0][k] = d + (new - old) / rho;
+            acc += (d * d).f64();
+        }
+        acc
     }
 }
 
@@ -256,30 +398,13 @@ impl ServerStrategy for CoVlaServer {
                 }
                 let inv_n = 1.0 / n as f64;
                 let m = fresh.len();
-                fused("co_vla.server_mean", &reads, &mut [], &mut [&mut z_new], |b| {
-                    let out = &mut b.writes[0][..b.len];
-                    for s in &b.reads[1..=m] {
-                        for (o, &v) in out.iter_mut().zip(&s[..b.len]) {
-                            *o += v;
-                        }
-                    }
-                    let w0 = missing as f64;
-                    if missing > 0 {
-                        for (o, &v) in out.iter_mut().zip(&b.reads[m + 1][..b.len]) {
-                            *o += w0 * v;
-                        }
-                    }
-                    let gate = b.role == Role::SoraGate && tau > 0.0;
-                    let mut d2 = 0.0;
-                    for (o, &zo) in out.iter_mut().zip(&b.reads[0][..b.len]) {
-                        *o *= inv_n;
-                        if gate {
-                            *o = soft_threshold(*o, tau);
-                        }
-                        d2 += (*o - zo) * (*o - zo);
-                    }
-                    d2
-                })?
+                fused(
+                    "co_vla.server_mean",
+                    &reads,
+                    &mut [],
+                    &mut [&mut z_new],
+                    &ServerMean { fresh: m, missing, inv_n, tau },
+                )?
             }
             Participation::Fedadmm => {
                 let mut deltas = Vec::with_capacity(uploads.len());
@@ -290,24 +415,13 @@ impl ServerStrategy for CoVlaServer {
                 let mut reads: Vec<&ParamSet> = vec![&self.z];
                 reads.extend(deltas.iter());
                 let step = self.cfg.server_lr / deltas.len() as f64;
-                fused("co_vla.fedadmm_server", &reads, &mut [], &mut [&mut z_new], |b| {
-                    let out = &mut b.writes[0][..b.len];
-                    out.copy_from_slice(&b.reads[0][..b.len]);
-                    for d in &b.reads[1..] {
-                        for (o, &v) in out.iter_mut().zip(&d[..b.len]) {
-                            *o += step * v;
-                        }
-                    }
-                    let gate = b.role == Role::SoraGate && tau > 0.0;
-                    let mut d2 = 0.0;
-                    for (o, &zo) in out.iter_mut().zip(&b.reads[0][..b.len]) {
-                        if gate {
-                            *o = soft_threshold(*o, tau);
-                        }
-                        d2 += (*o - zo) * (*o - zo);
-                    }
-                    d2
-                })?
+                fused(
+                    "co_vla.fedadmm_server",
+                    &reads,
+                    &mut [],
+                    &mut [&mut z_new],
+                    &FedAdmmServer { step, tau },
+                )?
             }
         };
         self.z = z_new;
@@ -446,16 +560,7 @@ impl CoVlaClient {
         let mut xhat = self.xhat.take().unwrap_or_else(|| z.cast(sdt));
         // u ← u + x̂ − z; centre v = z − u; ‖x̂ − z‖² is the previous round's primal residual.
         let mut center = z.zeros_like(Some(sdt));
-        let primal_sq = fused("co_vla.dual", &[&xhat, z], &mut [&mut u], &mut [&mut center], |b| {
-            let mut acc = 0.0;
-            for k in 0..b.len {
-                let d = b.reads[0][k] - b.reads[1][k];
-                acc += d * d;
-                b.updates[0][k] += d;
-                b.writes[0][k] = b.reads[1][k] - b.updates[0][k];
-            }
-            acc
-        });
+        let primal_sq = fused("co_vla.dual", &[&xhat, z], &mut [&mut u], &mut [&mut center], &Dual);
         let primal_sq = match primal_sq {
             Ok(v) => v,
             Err(e) => {
@@ -473,17 +578,8 @@ impl CoVlaClient {
         let alpha = self.cfg.alpha;
         let mut s = z.zeros_like(None);
         // x̂ = αx + (1 − α)z; s = x̂ + u; ‖x − z‖² is the consensus gap.
-        let gap_sq = fused("co_vla.relax", &[&x, z, &u], &mut [&mut xhat], &mut [&mut s], |b| {
-            let mut acc = 0.0;
-            for k in 0..b.len {
-                let (xv, zv) = (b.reads[0][k], b.reads[1][k]);
-                let xh = alpha * xv + (1.0 - alpha) * zv;
-                b.updates[0][k] = xh;
-                b.writes[0][k] = xh + b.reads[2][k];
-                acc += (xv - zv) * (xv - zv);
-            }
-            acc
-        })?;
+        let gap_sq =
+            fused("co_vla.relax", &[&x, z, &u], &mut [&mut xhat], &mut [&mut s], &Relax { alpha })?;
         self.dual = Some(u);
         self.xhat = Some(xhat);
         Ok(Upload {
@@ -511,13 +607,13 @@ impl CoVlaClient {
         let mut dual = self.dual.take().unwrap_or_else(|| theta.zeros_like(Some(sdt)));
         // ∇f + α + ρ(w − θ) is the gradient of f + ρ/2‖w − (θ − α/ρ)‖².
         let mut center = theta.zeros_like(Some(sdt));
-        let centred =
-            fused("co_vla.fedadmm_center", &[theta, &dual], &mut [], &mut [&mut center], |b| {
-                for k in 0..b.len {
-                    b.writes[0][k] = b.reads[0][k] - b.reads[1][k] / rho;
-                }
-                0.0
-            });
+        let centred = fused(
+            "co_vla.fedadmm_center",
+            &[theta, &dual],
+            &mut [],
+            &mut [&mut center],
+            &FedAdmmCenter { rho },
+        );
         if let Err(e) = centred {
             self.dual = Some(dual);
             return Err(e.into());
@@ -536,19 +632,13 @@ impl CoVlaClient {
         let w = Self::local_params(trainer, &spec)?;
         let mut delta = theta.zeros_like(None);
         // α_new = α + ρ(w − θ); Δ = (w − θ) + (α_new − α)/ρ, as the reference computes it.
-        let gap_sq =
-            fused("co_vla.fedadmm_dual", &[&w, theta], &mut [&mut dual], &mut [&mut delta], |b| {
-                let mut acc = 0.0;
-                for k in 0..b.len {
-                    let d = b.reads[0][k] - b.reads[1][k];
-                    let old = b.updates[0][k];
-                    let new = old + rho * d;
-                    b.updates[0][k] = new;
-                    b.writes[0][k] = d + (new - old) / rho;
-                    acc += d * d;
-                }
-                acc
-            })?;
+        let gap_sq = fused(
+            "co_vla.fedadmm_dual",
+            &[&w, theta],
+            &mut [&mut dual],
+            &mut [&mut delta],
+            &FedAdmmDual { rho },
+        )?;
         self.dual = Some(dual);
         Ok(Upload {
             round: bc.round,

@@ -76,7 +76,12 @@ fn parallel_copy(dst: &mut [f32], src: &[f32], threads: usize) {
 
 /// Aggregates `clients` sets of `params` f32 parameters (split into 64 tensors), compared with a
 /// parallel copy of one set. `threads` 0 means one per core.
-pub fn aggregate(params: usize, clients: usize, threads: usize, repeats: usize) -> Result<Report, FedError> {
+pub fn aggregate(
+    params: usize,
+    clients: usize,
+    threads: usize,
+    repeats: usize,
+) -> Result<Report, FedError> {
     ops::set_threads(threads);
     let threads = ops::threads();
     let bytes = 4 * params as u64;
@@ -111,17 +116,20 @@ pub fn aggregate(params: usize, clients: usize, threads: usize, repeats: usize) 
         let mut s = inputs[0].zeros_like(Some(DType::F32));
         let alpha = 1.8;
         let t = best(repeats, || {
-            ops::fused("co_vla.relax", &[x, z, u], &mut [&mut xhat], &mut [&mut s], |b| {
-                for k in 0..b.len {
-                    let xh = alpha * b.reads[0][k] + (1.0 - alpha) * b.reads[1][k];
-                    b.updates[0][k] = xh;
-                    b.writes[0][k] = xh + b.reads[2][k];
-                }
-                0.0
-            })?;
+            ops::fused(
+                "co_vla.relax",
+                &[x, z, u],
+                &mut [&mut xhat],
+                &mut [&mut s],
+                &crate::admm::Relax { alpha },
+            )?;
             Ok(())
         })?;
-        rows.push(Measurement { name: "co_vla client relax + upload (fused)".into(), bytes: 6 * bytes, seconds: t });
+        rows.push(Measurement {
+            name: "co_vla client relax + upload (fused)".into(),
+            bytes: 6 * bytes,
+            seconds: t,
+        });
     }
 
     // The whole server round: validation (layout, finiteness) plus the stale-rule mean.
@@ -136,7 +144,17 @@ pub fn aggregate(params: usize, clients: usize, threads: usize, repeats: usize) 
             let ups: Vec<(usize, Upload)> = inputs
                 .iter()
                 .enumerate()
-                .map(|(i, p)| (i, Upload { round, params: p.clone(), num_samples: 1, metrics: Default::default() }))
+                .map(|(i, p)| {
+                    (
+                        i,
+                        Upload {
+                            round,
+                            params: p.clone(),
+                            num_samples: 1,
+                            metrics: Default::default(),
+                        },
+                    )
+                })
                 .collect();
             let start = Instant::now();
             server.aggregate(ups)?;

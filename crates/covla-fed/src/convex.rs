@@ -408,7 +408,9 @@ pub struct Curve {
 /// every method taking K gradient steps of the same size per round.
 pub fn compare(c: &Comparison) -> Result<Vec<Curve>, FedError> {
     if c.clients == 0 || c.dim == 0 || c.rounds == 0 || c.local_steps == 0 {
-        return Err(FedError::Config("clients, dim, rounds and local steps must be positive".into()));
+        return Err(FedError::Config(
+            "clients, dim, rounds and local steps must be positive".into(),
+        ));
     }
     let p = QuadraticProblem::random(c.clients, c.dim, c.seed, true);
     let x_star = p.minimizer(&p.uniform_weights())?;
@@ -423,18 +425,27 @@ pub fn compare(c: &Comparison) -> Result<Vec<Curve>, FedError> {
     }
     runs.extend([
         ("FedAvg".to_string(), StrategyConfig::FedAvg { persist_optimizer: false }),
-        (format!("FedProx (mu={})", c.rho), StrategyConfig::FedProx { mu: c.rho, persist_optimizer: false }),
-        ("DiLoCo (0.7, 0.9)".to_string(), StrategyConfig::DiLoCo { outer_lr: 0.7, outer_momentum: 0.9 }),
+        (
+            format!("FedProx (mu={})", c.rho),
+            StrategyConfig::FedProx { mu: c.rho, persist_optimizer: false },
+        ),
+        (
+            "DiLoCo (0.7, 0.9)".to_string(),
+            StrategyConfig::DiLoCo { outer_lr: 0.7, outer_momentum: 0.9 },
+        ),
         ("centralized".to_string(), StrategyConfig::Centralized),
     ]);
     runs.into_iter()
         .map(|(label, cfg)| {
-            let frac = if matches!(cfg, StrategyConfig::Centralized) { 1.0 } else { c.participation };
+            let frac =
+                if matches!(cfg, StrategyConfig::Centralized) { 1.0 } else { c.participation };
             let zs = run(&p, &cfg, gd, c.rounds, c.local_steps, frac, c.seed)?;
             let den = x_star.iter().map(|v| v * v).sum::<f64>().sqrt().max(f64::MIN_POSITIVE);
             let distance = zs
                 .iter()
-                .map(|z| z.iter().zip(&x_star).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / den)
+                .map(|z| {
+                    z.iter().zip(&x_star).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt() / den
+                })
                 .collect();
             Ok(Curve { label, distance })
         })

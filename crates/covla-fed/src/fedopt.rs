@@ -12,7 +12,8 @@
 
 use std::collections::BTreeMap;
 
-use covla_params::{DType, ParamSet, ParamSpec, ops::fused};
+use covla_params::ops::{Block, Float, Kernel, fused};
+use covla_params::{DType, ParamSet, ParamSpec};
 use serde::{Deserialize, Serialize};
 
 use crate::admm::client_metrics;
@@ -223,62 +224,13 @@ impl ServerStrategy for FedOptServer {
             updates.push(v);
         }
         // One pass: the weighted mean x̄ and the server step, element by element.
-        let change_sq = fused("fedopt.aggregate", &reads, &mut updates, &mut [], |b| {
-            let mut xbar = [0.0f64; covla_params::ops::BLOCK];
-            let xbar = &mut xbar[..b.len];
-            for (x, &w) in b.reads.iter().zip(&weights) {
-                for (a, &v) in xbar.iter_mut().zip(&x[..b.len]) {
-                    *a += w * v;
-                }
-            }
-            let mut d2 = 0.0;
-            for k in 0..b.len {
-                let z = b.updates[0][k];
-                let new = match server {
-                    ServerOpt::Average => xbar[k],
-                    ServerOpt::Momentum { lr, momentum } => {
-                        let m = momentum * b.updates[1][k] + (z - xbar[k]);
-                        b.updates[1][k] = m;
-                        z - lr * m
-                    }
-                    ServerOpt::Nesterov { lr, momentum } => {
-                        let g = z - xbar[k];
-                        let m = momentum * b.updates[1][k] + g;
-                        b.updates[1][k] = m;
-                        z - lr * (g + momentum * m)
-                    }
-                    ServerOpt::Adam { lr, beta1, beta2, tau } => {
-                        let d = xbar[k] - z;
-                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
-                        let v = beta2 * b.updates[2][k] + (1.0 - beta2) * d * d;
-                        b.updates[1][k] = m;
-                        b.updates[2][k] = v;
-                        let eta = lr * (1.0 - beta2.powi(t + 1)).sqrt() / (1.0 - beta1.powi(t + 1));
-                        z + eta * m / (v.sqrt() + tau)
-                    }
-                    ServerOpt::Yogi { lr, beta1, beta2, tau } => {
-                        let d = xbar[k] - z;
-                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
-                        let v0 = b.updates[2][k];
-                        let v = v0 - (1.0 - beta2) * d * d * (v0 - d * d).signum_or_zero();
-                        b.updates[1][k] = m;
-                        b.updates[2][k] = v;
-                        z + lr * m / (v.sqrt() + tau)
-                    }
-                    ServerOpt::Adagrad { lr, beta1, tau } => {
-                        let d = xbar[k] - z;
-                        let m = beta1 * b.updates[1][k] + (1.0 - beta1) * d;
-                        let v = b.updates[2][k] + d * d;
-                        b.updates[1][k] = m;
-                        b.updates[2][k] = v;
-                        z + lr * m / (v.sqrt() + tau)
-                    }
-                };
-                d2 += (new - z) * (new - z);
-                b.updates[0][k] = new;
-            }
-            d2
-        })?;
+        let change_sq = fused(
+            "fedopt.aggregate",
+            &reads,
+            &mut updates,
+            &mut [],
+            &Aggregate { weights: &weights, server, t },
+        )?;
         self.round += 1;
         report.metrics.insert("global_change".into(), change_sq.sqrt());
         Ok(report)
@@ -322,20 +274,83 @@ impl ServerStrategy for FedOptServer {
     }
 }
 
-trait SignumOrZero {
-    fn signum_or_zero(self) -> Self;
+/// `np.sign`: 0 at 0 (Rust's `signum` gives ±1 there).
+fn sign<T: Float>(v: T) -> T {
+    if v > T::ZERO {
+        T::ONE
+    } else if v < T::ZERO {
+        -T::ONE
+    } else {
+        T::ZERO
+    }
 }
 
-impl SignumOrZero for f64 {
-    /// `torch.sign`/`np.sign`: 0 at 0 (Rust's `signum` gives ±1 there).
-    fn signum_or_zero(self) -> f64 {
-        if self > 0.0 {
-            1.0
-        } else if self < 0.0 {
-            -1.0
-        } else {
-            0.0
+/// Weighted mean of the client models and the server step: reads `[x_1..x_m]`, updates
+/// `[z, (m), (v)]`; returns ‖z_new − z‖².
+struct Aggregate<'a> {
+    weights: &'a [f64],
+    server: ServerOpt,
+    t: i32,
+}
+
+impl Kernel for Aggregate<'_> {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let mut xbar = vec![T::ZERO; b.len];
+        for (x, &w) in b.reads.iter().zip(self.weights) {
+            let w = T::of(w);
+            for (a, &v) in xbar.iter_mut().zip(x.iter()) {
+                *a += w * v;
+            }
         }
+        let t = self.t;
+        let mut d2 = 0.0;
+        for (k, &xb) in xbar.iter().enumerate() {
+            let z = b.updates[0][k];
+            let new = match self.server {
+                ServerOpt::Average => xb,
+                ServerOpt::Momentum { lr, momentum } => {
+                    let m = T::of(momentum) * b.updates[1][k] + (z - xb);
+                    b.updates[1][k] = m;
+                    z - T::of(lr) * m
+                }
+                ServerOpt::Nesterov { lr, momentum } => {
+                    let g = z - xb;
+                    let mu = T::of(momentum);
+                    let m = mu * b.updates[1][k] + g;
+                    b.updates[1][k] = m;
+                    z - T::of(lr) * (g + mu * m)
+                }
+                ServerOpt::Adam { lr, beta1, beta2, tau } => {
+                    let d = xb - z;
+                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
+                    let v = T::of(beta2) * b.updates[2][k] + T::of(1.0 - beta2) * d * d;
+                    b.updates[1][k] = m;
+                    b.updates[2][k] = v;
+                    let eta = lr * (1.0 - beta2.powi(t + 1)).sqrt() / (1.0 - beta1.powi(t + 1));
+                    z + T::of(eta) * m / (v.sqrt() + T::of(tau))
+                }
+                ServerOpt::Yogi { lr, beta1, beta2, tau } => {
+                    let d = xb - z;
+                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
+                    let v0 = b.updates[2][k];
+                    let v = v0 - T::of(1.0 - beta2) * d * d * sign(v0 - d * d);
+                    b.updates[1][k] = m;
+                    b.updates[2][k] = v;
+                    z + T::of(lr) * m / (v.sqrt() + T::of(tau))
+                }
+                ServerOpt::Adagrad { lr, beta1, tau } => {
+                    let d = xb - z;
+                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
+                    let v = b.updates[2][k] + d * d;
+                    b.updates[1][k] = m;
+                    b.updates[2][k] = v;
+                    z + T::of(lr) * m / (v.sqrt() + T::of(tau))
+                }
+            };
+            d2 += ((new - z) * (new - z)).f64();
+            b.updates[0][k] = new;
+        }
+        d2
     }
 }
 

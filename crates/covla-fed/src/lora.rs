@@ -87,13 +87,8 @@ pub fn modules(params: &ParamSet) -> Result<Vec<LoraModule>, FedError> {
             return Err(bad(format!("`{name}` has rank {rank} but `{b_name}` has {rb}")));
         }
         let gate = params.get(&format!("{key}{GATE_SUFFIX}"));
-        if let Some(g) = gate {
-            if g.shape() != [*rank] {
-                return Err(bad(format!(
-                    "gate of `{key}` has shape {:?}, rank is {rank}",
-                    g.shape()
-                )));
-            }
+        if let Some(g) = gate.filter(|g| g.shape() != [*rank]) {
+            return Err(bad(format!("gate of `{key}` has shape {:?}, rank is {rank}", g.shape())));
         }
         out.push(LoraModule {
             key: key.into(),
@@ -104,10 +99,10 @@ pub fn modules(params: &ParamSet) -> Result<Vec<LoraModule>, FedError> {
         });
     }
     for (name, _) in params.iter() {
-        if let Some(key) = name.strip_suffix(B_SUFFIX) {
-            if !out.iter().any(|m| m.key == key) {
-                return Err(bad(format!("`{name}` has no matching A")));
-            }
+        if let Some(key) = name.strip_suffix(B_SUFFIX)
+            && !out.iter().any(|m| m.key == key)
+        {
+            return Err(bad(format!("`{name}` has no matching A")));
         }
     }
     Ok(out)

@@ -1,7 +1,8 @@
 //! Optimisers on parameter sets, with PyTorch's update rules, for trainers that have no engine of
 //! their own (the convex objectives). Policies use libtorch's optimisers instead.
 
-use covla_params::{DType, ParamSet, ops::fused};
+use covla_params::ops::{Block, Float, Kernel, fused};
+use covla_params::{DType, ParamSet};
 use serde::{Deserialize, Serialize};
 
 use crate::FedError;
@@ -103,26 +104,16 @@ impl Optimizer {
         match self.config {
             OptimizerConfig::Sgd { lr, momentum, nesterov, weight_decay } => {
                 if momentum == 0.0 {
-                    fused("sgd", &[grad], &mut [params], &mut [], |b| {
-                        for k in 0..b.len {
-                            let x = b.updates[0][k];
-                            let g = b.reads[0][k] + weight_decay * x;
-                            b.updates[0][k] = x - lr * g;
-                        }
-                        0.0
-                    })?;
+                    fused("sgd", &[grad], &mut [params], &mut [], &Sgd { lr, weight_decay })?;
                 } else {
                     let m = self.m.get_or_insert_with(|| Self::moment(params));
-                    fused("sgd_momentum", &[grad], &mut [params, m], &mut [], |b| {
-                        let (x, buf) = b.updates.split_at_mut(1);
-                        for k in 0..b.len {
-                            let g = b.reads[0][k] + weight_decay * x[0][k];
-                            buf[0][k] = momentum * buf[0][k] + g;
-                            let d = if nesterov { g + momentum * buf[0][k] } else { buf[0][k] };
-                            x[0][k] -= lr * d;
-                        }
-                        0.0
-                    })?;
+                    fused(
+                        "sgd_momentum",
+                        &[grad],
+                        &mut [params, m],
+                        &mut [],
+                        &SgdMomentum { lr, momentum, nesterov, weight_decay },
+                    )?;
                 }
             }
             OptimizerConfig::AdamW { lr, beta1, beta2, eps, weight_decay } => {
@@ -131,22 +122,83 @@ impl Optimizer {
                 let t = self.t as i32;
                 let bc1 = 1.0 - beta1.powi(t);
                 let bc2_sqrt = (1.0 - beta2.powi(t)).sqrt();
-                fused("adamw", &[grad], &mut [params, m, v], &mut [], |b| {
-                    let (x, rest) = b.updates.split_at_mut(1);
-                    let (m, v) = rest.split_at_mut(1);
-                    for k in 0..b.len {
-                        let g = b.reads[0][k];
-                        x[0][k] *= 1.0 - lr * weight_decay;
-                        m[0][k] = beta1 * m[0][k] + (1.0 - beta1) * g;
-                        v[0][k] = beta2 * v[0][k] + (1.0 - beta2) * g * g;
-                        let denom = v[0][k].sqrt() / bc2_sqrt + eps;
-                        x[0][k] -= lr / bc1 * m[0][k] / denom;
-                    }
-                    0.0
-                })?;
+                fused(
+                    "adamw",
+                    &[grad],
+                    &mut [params, m, v],
+                    &mut [],
+                    &AdamW { lr, beta1, beta2, eps, weight_decay, bc1, bc2_sqrt },
+                )?;
             }
         }
         Ok(())
+    }
+}
+
+struct Sgd {
+    lr: f64,
+    weight_decay: f64,
+}
+
+impl Kernel for Sgd {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let (lr, wd) = (T::of(self.lr), T::of(self.weight_decay));
+        for k in 0..b.len {
+            let x = b.updates[0][k];
+            b.updates[0][k] = x - lr * (b.reads[0][k] + wd * x);
+        }
+        0.0
+    }
+}
+
+struct SgdMomentum {
+    lr: f64,
+    momentum: f64,
+    nesterov: bool,
+    weight_decay: f64,
+}
+
+impl Kernel for SgdMomentum {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let (lr, mu, wd) = (T::of(self.lr), T::of(self.momentum), T::of(self.weight_decay));
+        let (x, buf) = b.updates.split_at_mut(1);
+        for k in 0..b.len {
+            let g = b.reads[0][k] + wd * x[0][k];
+            buf[0][k] = mu * buf[0][k] + g;
+            let d = if self.nesterov { g + mu * buf[0][k] } else { buf[0][k] };
+            x[0][k] -= lr * d;
+        }
+        0.0
+    }
+}
+
+struct AdamW {
+    lr: f64,
+    beta1: f64,
+    beta2: f64,
+    eps: f64,
+    weight_decay: f64,
+    bc1: f64,
+    bc2_sqrt: f64,
+}
+
+impl Kernel for AdamW {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let decay = T::of(1.0 - self.lr * self.weight_decay);
+        let (b1, b2) = (T::of(self.beta1), T::of(self.beta2));
+        let (c1, c2) = (T::of(1.0 - self.beta1), T::of(1.0 - self.beta2));
+        let (step, bc2, eps) = (T::of(self.lr / self.bc1), T::of(self.bc2_sqrt), T::of(self.eps));
+        let (x, rest) = b.updates.split_at_mut(1);
+        let (m, v) = rest.split_at_mut(1);
+        for k in 0..b.len {
+            let g = b.reads[0][k];
+            x[0][k] *= decay;
+            m[0][k] = b1 * m[0][k] + c1 * g;
+            v[0][k] = b2 * v[0][k] + c2 * g * g;
+            let denom = v[0][k].sqrt() / bc2 + eps;
+            x[0][k] -= step * m[0][k] / denom;
+        }
+        0.0
     }
 }
 

@@ -1,6 +1,8 @@
 //! Co-VLA and the baselines on heterogeneous quadratics (N = 10, d = 20): ADMM reaches the
 //! minimiser of the sum of client losses; the FedAvg family reaches its own biased fixed points.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop)] // test helpers outside #[test] fns; index loops mirror the formulas
+
 use covla_fed::admm::{CoVlaConfig, Participation, WarmStart};
 use covla_fed::convex::{LocalSolver, QuadraticProblem, relative_distance, run};
 use covla_fed::optim::OptimizerConfig;

@@ -1,5 +1,7 @@
 //! FLoRA's stacking, FlexLoRA's SVD redistribution and SoRA's gate threshold and pruning.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop)] // test helpers outside #[test] fns; index loops mirror the formulas
+
 use std::collections::BTreeMap;
 
 use covla_fed::admm::{AdmmMode, CoVlaConfig, CoVlaServer, soft_threshold};

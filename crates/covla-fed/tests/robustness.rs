@@ -1,6 +1,8 @@
 //! Hostile or broken uploads never change server state; state saved and restored continues the
 //! run bit-exactly; random problems converge (property tests).
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop)] // test helpers outside #[test] fns; index loops mirror the formulas
+
 use std::collections::BTreeMap;
 
 use covla_fed::admm::{CoVlaConfig, WarmStart};

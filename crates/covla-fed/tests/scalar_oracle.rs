@@ -1,6 +1,8 @@
 //! The reference's scalar case (N = 2, a = (1, 10), c = (0, 1), K = 100, η = 0.05), reproduced
 //! through the real strategy halves to 5 digits.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop)] // test helpers outside #[test] fns; index loops mirror the formulas
+
 use covla_fed::StrategyConfig;
 use covla_fed::admm::{CoVlaConfig, WarmStart};
 use covla_fed::convex::{LocalSolver, QuadraticProblem, run};

@@ -141,7 +141,7 @@ impl Data {
 
     /// Decodes little-endian bytes; the byte count must be a multiple of the element size.
     pub fn from_le_bytes(dtype: DType, bytes: &[u8]) -> Option<Self> {
-        if bytes.len() % dtype.size() != 0 {
+        if !bytes.len().is_multiple_of(dtype.size()) {
             return None;
         }
         Some(match dtype {

@@ -2,18 +2,20 @@
 //!
 //! Federated arithmetic (averaging, dual updates, relaxation, server optimisers) is memory-bound:
 //! what costs is moving bytes, not the few flops per element. [`fused`] therefore walks every
-//! operand exactly once, in pieces spread over threads, widening each small block to f64 in a
-//! cache-resident buffer, running the caller's arithmetic, and narrowing the results back. Mixed
-//! dtypes (bf16 weights with f32 duals, say) cost nothing extra, and results do not depend on the
-//! thread count.
+//! operand exactly once, in pieces spread over threads, and hands a [`Kernel`] slices of every
+//! operand at once. The kernel is generic over the compute type: f32 when no operand is f64, so
+//! f32 data is used in place (no copies) and loops vectorise at full width; bf16 operands are
+//! widened block by block in cache-sized buffers. Results do not depend on the thread count.
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use crate::{DataMut, DataRef, ParamError, ParamSet, Role};
+use half::bf16;
+
+use crate::{DType, DataMut, DataRef, ParamError, ParamSet, Role};
 
 /// Elements per unit of parallel work.
 const PIECE: usize = 1 << 15;
-/// Elements per widened block (small enough that every operand's block stays in cache).
+/// Elements per converted block when some operand is not in the compute type.
 pub const BLOCK: usize = 512;
 /// Below this many elements in total, threads cost more than they save.
 const PARALLEL_MIN: usize = 1 << 17;
@@ -33,23 +35,164 @@ pub fn threads() -> usize {
     }
 }
 
-/// One block of every operand, widened to f64, handed to a fused pass's arithmetic.
+/// The compute type of a fused pass: f32 or f64.
+pub trait Float:
+    Copy
+    + Send
+    + Sync
+    + PartialOrd
+    + std::fmt::Debug
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + std::ops::Div<Output = Self>
+    + std::ops::Neg<Output = Self>
+    + std::ops::AddAssign
+    + std::ops::SubAssign
+    + std::ops::MulAssign
+    + 'static
+{
+    /// Zero.
+    const ZERO: Self;
+    /// One.
+    const ONE: Self;
+    /// From f64 (rounding).
+    fn of(v: f64) -> Self;
+    /// To f64.
+    fn f64(self) -> f64;
+    /// Square root.
+    fn sqrt(self) -> Self;
+    /// Absolute value.
+    fn abs(self) -> Self;
+    #[doc(hidden)]
+    fn native(d: DataRef<'_>) -> Option<&[Self]>;
+    #[doc(hidden)]
+    fn native_mut<'a>(d: &'a mut DataMut<'_>) -> Option<&'a mut [Self]>;
+    #[doc(hidden)]
+    fn load(d: DataRef<'_>, start: usize, out: &mut [Self]);
+    #[doc(hidden)]
+    fn store(d: &mut DataMut<'_>, start: usize, src: &[Self]);
+}
+
+impl Float for f32 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn of(v: f64) -> Self {
+        v as f32
+    }
+    fn f64(self) -> f64 {
+        f64::from(self)
+    }
+    fn sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn abs(self) -> Self {
+        f32::abs(self)
+    }
+    fn native(d: DataRef<'_>) -> Option<&[Self]> {
+        match d {
+            DataRef::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn native_mut<'a>(d: &'a mut DataMut<'_>) -> Option<&'a mut [Self]> {
+        match d {
+            DataMut::F32(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn load(d: DataRef<'_>, start: usize, out: &mut [Self]) {
+        let n = out.len();
+        match d {
+            DataRef::F32(v) => out.copy_from_slice(&v[start..start + n]),
+            DataRef::BF16(v) => {
+                out.iter_mut().zip(&v[start..start + n]).for_each(|(o, x)| *o = x.to_f32())
+            }
+            DataRef::F64(v) => {
+                out.iter_mut().zip(&v[start..start + n]).for_each(|(o, x)| *o = *x as f32)
+            }
+        }
+    }
+    fn store(d: &mut DataMut<'_>, start: usize, src: &[Self]) {
+        let n = src.len();
+        match d {
+            DataMut::F32(v) => v[start..start + n].copy_from_slice(src),
+            DataMut::BF16(v) => {
+                v[start..start + n].iter_mut().zip(src).for_each(|(o, x)| *o = bf16::from_f32(*x))
+            }
+            DataMut::F64(v) => {
+                v[start..start + n].iter_mut().zip(src).for_each(|(o, x)| *o = f64::from(*x))
+            }
+        }
+    }
+}
+
+impl Float for f64 {
+    const ZERO: Self = 0.0;
+    const ONE: Self = 1.0;
+    fn of(v: f64) -> Self {
+        v
+    }
+    fn f64(self) -> f64 {
+        self
+    }
+    fn sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn abs(self) -> Self {
+        f64::abs(self)
+    }
+    fn native(d: DataRef<'_>) -> Option<&[Self]> {
+        match d {
+            DataRef::F64(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn native_mut<'a>(d: &'a mut DataMut<'_>) -> Option<&'a mut [Self]> {
+        match d {
+            DataMut::F64(v) => Some(v),
+            _ => None,
+        }
+    }
+    fn load(d: DataRef<'_>, start: usize, out: &mut [Self]) {
+        d.load(start, out);
+    }
+    fn store(d: &mut DataMut<'_>, start: usize, src: &[Self]) {
+        d.store(start, src);
+    }
+}
+
+/// One block of every operand, in the compute type `T`, handed to a [`Kernel`].
 ///
-/// `reads[o][..len]` holds read-only operand `o`; `updates[o][..len]` holds the current values of
-/// read-write operand `o` and is stored back; `writes[o][..len]` starts at zero and is stored back.
-pub struct Block<'b> {
+/// `reads[o]`, `updates[o]` (read-write) and `writes[o]` all have `len` elements. A write
+/// operand's initial contents are unspecified: the kernel must assign every element.
+pub struct Block<'b, T> {
     /// Name of the tensor this block belongs to.
     pub name: &'b str,
     /// Role of that tensor.
     pub role: Role,
-    /// Valid elements in every buffer.
+    /// Elements in every slice.
     pub len: usize,
     /// Read-only operands.
-    pub reads: &'b [Vec<f64>],
+    pub reads: Vec<&'b [T]>,
     /// Read-write operands.
-    pub updates: &'b mut [Vec<f64>],
+    pub updates: Vec<&'b mut [T]>,
     /// Write-only operands.
-    pub writes: &'b mut [Vec<f64>],
+    pub writes: Vec<&'b mut [T]>,
+}
+
+/// The arithmetic of a fused pass, generic over the compute type.
+pub trait Kernel: Sync {
+    /// Processes one block; the returned values are summed over the pass (for norms).
+    fn apply<T: Float>(&self, block: &mut Block<'_, T>) -> f64;
+}
+
+struct Job<'a> {
+    tensor: usize,
+    len: usize,
+    reads: Vec<DataRef<'a>>,
+    updates: Vec<DataMut<'a>>,
+    writes: Vec<DataMut<'a>>,
 }
 
 fn mut_pieces<'a>(sets: &'a mut [&mut ParamSet]) -> Vec<std::vec::IntoIter<DataMut<'a>>> {
@@ -64,29 +207,19 @@ fn mut_pieces<'a>(sets: &'a mut [&mut ParamSet]) -> Vec<std::vec::IntoIter<DataM
         .collect()
 }
 
-struct Job<'a> {
-    tensor: usize,
-    len: usize,
-    reads: Vec<DataRef<'a>>,
-    updates: Vec<DataMut<'a>>,
-    writes: Vec<DataMut<'a>>,
-}
-
-/// Runs `f` over every block of the operands, in parallel, and returns the sum of what `f`
-/// returns (for norms and residuals; summed in a fixed order, so deterministic).
+/// Runs `kernel` over every block of the operands, in parallel, and returns the sum of what it
+/// returns (summed in a fixed order, so deterministic).
 ///
 /// All operands must list the same tensor names in the same order with the same element counts;
-/// dtypes may differ. `op` names the pass in errors.
-pub fn fused<F>(
+/// dtypes may differ. The compute type is f64 if any operand is f64, else f32. `op` names the
+/// pass in errors.
+pub fn fused<K: Kernel>(
     op: &'static str,
     reads: &[&ParamSet],
     updates: &mut [&mut ParamSet],
     writes: &mut [&mut ParamSet],
-    f: F,
-) -> Result<f64, ParamError>
-where
-    F: Fn(&mut Block<'_>) -> f64 + Sync,
-{
+    kernel: &K,
+) -> Result<f64, ParamError> {
     let reference: &ParamSet = match (reads.first(), updates.first(), writes.first()) {
         (Some(r), _, _) => r,
         (None, Some(u), _) => u,
@@ -99,13 +232,14 @@ where
         p.len() == layout.len()
             && p.iter().zip(&layout).all(|((n, t), (ln, _, le))| n == ln && t.numel() == *le)
     };
-    for (kind, ok) in reads
+    let mut wide = false;
+    for (kind, p) in reads
         .iter()
-        .map(|p| ("read", same(p)))
-        .chain(updates.iter().map(|p| ("update", same(p))))
-        .chain(writes.iter().map(|p| ("write", same(p))))
+        .map(|p| ("read", &**p))
+        .chain(updates.iter().map(|p| ("update", &**p)))
+        .chain(writes.iter().map(|p| ("write", &**p)))
     {
-        if !ok {
+        if !same(p) {
             return Err(ParamError::Operands {
                 op,
                 details: format!(
@@ -115,8 +249,10 @@ where
                 ),
             });
         }
+        wide |= p.iter().any(|(_, t)| t.dtype() == DType::F64);
     }
 
+    let (nr, nu, nw) = (reads.len(), updates.len(), writes.len());
     let mut read_pieces: Vec<std::vec::IntoIter<DataRef<'_>>> = reads
         .iter()
         .map(|p| {
@@ -127,7 +263,6 @@ where
         })
         .map(Vec::into_iter)
         .collect();
-    let (nr, nu, nw) = (reads.len(), updates.len(), writes.len());
     let mut update_pieces = mut_pieces(updates);
     let mut write_pieces = mut_pieces(writes);
 
@@ -138,83 +273,182 @@ where
             let len = PIECE.min(numel - start);
             // Every operand was split with the same piece size over the same sizes, so each
             // iterator yields exactly this piece next.
-            let job = Job {
+            jobs.push(Job {
                 tensor,
                 len,
                 reads: read_pieces.iter_mut().filter_map(Iterator::next).collect(),
                 updates: update_pieces.iter_mut().filter_map(Iterator::next).collect(),
                 writes: write_pieces.iter_mut().filter_map(Iterator::next).collect(),
-            };
-            jobs.push(job);
+            });
             start += len;
         }
     }
-
     let total: usize = layout.iter().map(|l| l.2).sum();
     let n_threads = if total < PARALLEL_MIN { 1 } else { threads().min(jobs.len()).max(1) };
-    let run = |jobs: &mut [Job<'_>]| -> Vec<f64> {
-        let mut rb = vec![vec![0.0; BLOCK]; nr];
-        let mut ub = vec![vec![0.0; BLOCK]; nu];
-        let mut wb = vec![vec![0.0; BLOCK]; nw];
-        let mut sums = Vec::with_capacity(jobs.len());
-        for job in jobs.iter_mut() {
-            let (name, role, _) = &layout[job.tensor];
-            let mut acc = 0.0;
-            let mut off = 0;
-            while off < job.len {
-                let len = BLOCK.min(job.len - off);
-                for (b, src) in rb.iter_mut().zip(&job.reads) {
-                    src.load(off, &mut b[..len]);
-                }
-                for (b, src) in ub.iter_mut().zip(&job.updates) {
-                    src.load(off, &mut b[..len]);
-                }
-                for b in wb.iter_mut() {
-                    b[..len].fill(0.0);
-                }
-                let mut block =
-                    Block { name, role: *role, len, reads: &rb, updates: &mut ub, writes: &mut wb };
-                acc += f(&mut block);
-                for (b, dst) in ub.iter().zip(job.updates.iter_mut()) {
-                    dst.store(off, &b[..len]);
-                }
-                for (b, dst) in wb.iter().zip(job.writes.iter_mut()) {
-                    dst.store(off, &b[..len]);
-                }
-                off += len;
-            }
-            sums.push(acc);
-        }
-        sums
-    };
-
-    let sums: Vec<f64> = if n_threads <= 1 {
-        run(&mut jobs)
+    let counts = (nr, nu, nw);
+    let sums = if wide {
+        run_all::<f64, K>(&mut jobs, &layout, counts, kernel, n_threads, total)
     } else {
-        let per = total.div_ceil(n_threads);
-        let mut groups: Vec<&mut [Job<'_>]> = Vec::with_capacity(n_threads);
-        let mut rest: &mut [Job<'_>] = &mut jobs;
-        while !rest.is_empty() {
-            let mut count = 0;
-            let mut take = 0;
-            while take < rest.len() && (count < per || take == 0) {
-                count += rest[take].len;
-                take += 1;
-            }
-            let (head, tail) = rest.split_at_mut(take);
-            groups.push(head);
-            rest = tail;
-        }
-        std::thread::scope(|s| {
-            let handles: Vec<_> = groups.into_iter().map(|g| s.spawn(|| run(g))).collect();
-            // A panicking arithmetic closure is a bug in the caller; re-raise it here.
-            handles
-                .into_iter()
-                .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-                .collect()
-        })
+        run_all::<f32, K>(&mut jobs, &layout, counts, kernel, n_threads, total)
     };
     Ok(sums.iter().sum())
+}
+
+fn run_all<T: Float, K: Kernel>(
+    jobs: &mut [Job<'_>],
+    layout: &[(String, Role, usize)],
+    counts: (usize, usize, usize),
+    kernel: &K,
+    n_threads: usize,
+    total: usize,
+) -> Vec<f64> {
+    if n_threads <= 1 {
+        return run_jobs::<T, K>(jobs, layout, counts, kernel);
+    }
+    let per = total.div_ceil(n_threads);
+    let mut groups: Vec<&mut [Job<'_>]> = Vec::with_capacity(n_threads);
+    let mut rest: &mut [Job<'_>] = jobs;
+    while !rest.is_empty() {
+        let mut count = 0;
+        let mut take = 0;
+        while take < rest.len() && (count < per || take == 0) {
+            count += rest[take].len;
+            take += 1;
+        }
+        let (head, tail) = rest.split_at_mut(take);
+        groups.push(head);
+        rest = tail;
+    }
+    std::thread::scope(|s| {
+        let handles: Vec<_> = groups
+            .into_iter()
+            .map(|g| s.spawn(move || run_jobs::<T, K>(g, layout, counts, kernel)))
+            .collect();
+        // A panicking kernel is a bug in the caller; re-raise it here.
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
+}
+
+fn run_jobs<T: Float, K: Kernel>(
+    jobs: &mut [Job<'_>],
+    layout: &[(String, Role, usize)],
+    (nr, nu, nw): (usize, usize, usize),
+    kernel: &K,
+) -> Vec<f64> {
+    let mut rb: Vec<Vec<T>> = vec![Vec::new(); nr];
+    let mut ub: Vec<Vec<T>> = vec![Vec::new(); nu];
+    let mut wb: Vec<Vec<T>> = vec![Vec::new(); nw];
+    let mut sums = Vec::with_capacity(jobs.len());
+    for job in jobs.iter_mut() {
+        let (name, role, _) = &layout[job.tensor];
+        let all_native = job.reads.iter().all(|d| T::native(*d).is_some())
+            && job.updates.iter_mut().all(|d| T::native_mut(d).is_some())
+            && job.writes.iter_mut().all(|d| T::native_mut(d).is_some());
+        // In place when every operand is already in the compute type; else small buffers.
+        let step = if all_native { job.len } else { BLOCK };
+        let mut acc = 0.0;
+        let mut off = 0;
+        while off < job.len {
+            let len = step.min(job.len - off);
+            let mut block = Block {
+                name,
+                role: *role,
+                len,
+                reads: Vec::with_capacity(nr),
+                updates: Vec::with_capacity(nu),
+                writes: Vec::with_capacity(nw),
+            };
+            for (buf, d) in rb.iter_mut().zip(&job.reads) {
+                match T::native(*d) {
+                    Some(s) => block.reads.push(&s[off..off + len]),
+                    None => {
+                        buf.resize(len, T::ZERO);
+                        T::load(*d, off, &mut buf[..len]);
+                        block.reads.push(&buf[..len]);
+                    }
+                }
+            }
+            let mut converted_u = vec![false; nu];
+            for ((buf, d), conv) in
+                ub.iter_mut().zip(job.updates.iter_mut()).zip(converted_u.iter_mut())
+            {
+                if T::native_mut(d).is_some() {
+                    if let Some(s) = T::native_mut(d) {
+                        block.updates.push(&mut s[off..off + len]);
+                    }
+                } else {
+                    buf.resize(len, T::ZERO);
+                    let view = match d {
+                        DataMut::F32(v) => DataRef::F32(v),
+                        DataMut::BF16(v) => DataRef::BF16(v),
+                        DataMut::F64(v) => DataRef::F64(v),
+                    };
+                    T::load(view, off, &mut buf[..len]);
+                    block.updates.push(&mut buf[..len]);
+                    *conv = true;
+                }
+            }
+            let mut converted_w = vec![false; nw];
+            for ((buf, d), conv) in
+                wb.iter_mut().zip(job.writes.iter_mut()).zip(converted_w.iter_mut())
+            {
+                if T::native_mut(d).is_some() {
+                    if let Some(s) = T::native_mut(d) {
+                        block.writes.push(&mut s[off..off + len]);
+                    }
+                } else {
+                    buf.resize(len, T::ZERO);
+                    block.writes.push(&mut buf[..len]);
+                    *conv = true;
+                }
+            }
+            acc += kernel.apply(&mut block);
+            drop(block);
+            for ((buf, d), conv) in ub.iter().zip(job.updates.iter_mut()).zip(&converted_u) {
+                if *conv {
+                    T::store(d, off, &buf[..len]);
+                }
+            }
+            for ((buf, d), conv) in wb.iter().zip(job.writes.iter_mut()).zip(&converted_w) {
+                if *conv {
+                    T::store(d, off, &buf[..len]);
+                }
+            }
+            off += len;
+        }
+        sums.push(acc);
+    }
+    sums
+}
+
+struct WeightedSum<'a>(&'a [f64]);
+
+impl Kernel for WeightedSum<'_> {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        // Sub-blocks small enough that the accumulator stays in L1 while every input streams
+        // through once: one trip through memory for the output, none for partial sums.
+        const SUB: usize = 256;
+        let out = &mut *b.writes[0];
+        let mut acc = [T::ZERO; SUB];
+        let mut off = 0;
+        while off < b.len {
+            let n = SUB.min(b.len - off);
+            let acc = &mut acc[..n];
+            acc.fill(T::ZERO);
+            for (x, &w) in b.reads.iter().zip(self.0) {
+                let w = T::of(w);
+                for (a, &v) in acc.iter_mut().zip(&x[off..off + n]) {
+                    *a += w * v;
+                }
+            }
+            out[off..off + n].copy_from_slice(acc);
+            off += n;
+        }
+        0.0
+    }
 }
 
 /// `out = Σ_i w_i · inputs[i]`, one pass over all inputs.
@@ -229,85 +463,103 @@ pub fn weighted_sum(
             details: format!("{} inputs but {} weights", inputs.len(), weights.len()),
         });
     }
-    fused("weighted_sum", inputs, &mut [], &mut [out], |b| {
-        let acc = &mut b.writes[0][..b.len];
-        for (x, &w) in b.reads.iter().zip(weights) {
-            for (a, &v) in acc.iter_mut().zip(&x[..b.len]) {
-                *a += w * v;
-            }
-        }
-        0.0
-    })?;
+    fused("weighted_sum", inputs, &mut [], &mut [out], &WeightedSum(weights))?;
     Ok(())
+}
+
+struct SquaredDistance;
+
+impl Kernel for SquaredDistance {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        b.reads[0].iter().zip(b.reads[1].iter()).map(|(&x, &y)| ((x - y) * (x - y)).f64()).sum()
+    }
 }
 
 /// `Σ (a − b)²` over all elements.
 pub fn squared_distance(a: &ParamSet, b: &ParamSet) -> Result<f64, ParamError> {
-    fused("squared_distance", &[a, b], &mut [], &mut [], |blk| {
-        blk.reads[0][..blk.len]
-            .iter()
-            .zip(&blk.reads[1][..blk.len])
-            .map(|(x, y)| (x - y).powi(2))
-            .sum()
-    })
+    fused("squared_distance", &[a, b], &mut [], &mut [], &SquaredDistance)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::{DType, Data};
+    use crate::Data;
 
     fn filled(n: usize, dtype: DType, f: impl Fn(usize) -> f64) -> ParamSet {
         let mut p = ParamSet::new();
-        let half = n / 3;
-        let a: Vec<f64> = (0..half).map(&f).collect();
-        let b: Vec<f64> = (half..n).map(&f).collect();
+        let third = n / 3;
+        let a: Vec<f64> = (0..third).map(&f).collect();
+        let b: Vec<f64> = (third..n).map(&f).collect();
         p.insert("a", vec![a.len()], Role::Full, Data::from_f64(dtype, &a)).unwrap();
         p.insert("b.lora_gate", vec![b.len()], Role::SoraGate, Data::from_f64(dtype, &b)).unwrap();
         p
     }
 
     #[test]
-    fn weighted_sum_matches_scalar_loop_and_is_thread_independent() {
+    fn weighted_sum_matches_scalar_loop_in_every_dtype_mix_and_thread_count() {
         let n = 300_001; // crosses pieces, blocks and the parallel threshold
-        let xs: Vec<ParamSet> =
-            (0..4).map(|i| filled(n, DType::F32, |k| ((k * (i + 3)) % 97) as f64 * 0.5)).collect();
         let w = [0.1, 0.2, 0.3, 0.4];
-        let refs: Vec<&ParamSet> = xs.iter().collect();
-        let mut outs = Vec::new();
-        for t in [1, 2, 3] {
-            set_threads(t);
-            let mut out = xs[0].zeros_like(Some(DType::F64));
-            weighted_sum(&mut out, &refs, &w).unwrap();
-            outs.push(out);
-        }
-        set_threads(0);
-        assert_eq!(outs[0], outs[1]);
-        assert_eq!(outs[0], outs[2]);
-        for (name, t) in outs[0].iter() {
-            let got = t.to_f64_vec();
-            let ins: Vec<Vec<f64>> = xs.iter().map(|x| x.get(name).unwrap().to_f64_vec()).collect();
-            for k in (0..got.len()).step_by(997) {
-                let want: f64 = (0..4).map(|i| w[i] * ins[i][k]).sum();
-                assert!((got[k] - want).abs() < 1e-12, "{name}[{k}]: {} vs {want}", got[k]);
+        for (in_dt, out_dt, tol) in [
+            (DType::F32, DType::F32, 1e-5),
+            (DType::F32, DType::F64, 1e-5),
+            (DType::BF16, DType::F32, 1e-5),
+            (DType::F64, DType::F64, 1e-12),
+            (DType::F32, DType::BF16, 1e-2),
+        ] {
+            let xs: Vec<ParamSet> =
+                (0..4).map(|i| filled(n, in_dt, |k| ((k * (i + 3)) % 97) as f64 * 0.5)).collect();
+            let refs: Vec<&ParamSet> = xs.iter().collect();
+            let mut outs = Vec::new();
+            for t in [1, 2, 3] {
+                set_threads(t);
+                let mut out = xs[0].zeros_like(Some(out_dt));
+                weighted_sum(&mut out, &refs, &w).unwrap();
+                outs.push(out);
+            }
+            set_threads(0);
+            assert_eq!(outs[0], outs[1]);
+            assert_eq!(outs[0], outs[2]);
+            for (name, t) in outs[0].iter() {
+                let got = t.to_f64_vec();
+                let ins: Vec<Vec<f64>> =
+                    xs.iter().map(|x| x.get(name).unwrap().to_f64_vec()).collect();
+                for k in (0..got.len()).step_by(997) {
+                    let want: f64 = (0..4).map(|i| w[i] * ins[i][k]).sum();
+                    assert!(
+                        (got[k] - want).abs() <= tol * want.abs().max(1.0),
+                        "{in_dt}->{out_dt} {name}[{k}]: {} vs {want}",
+                        got[k]
+                    );
+                }
             }
         }
     }
 
-    #[test]
-    fn block_sees_role_and_updates_are_stored() {
-        let mut u = filled(1000, DType::BF16, |k| (k % 7) as f64);
-        let z = filled(1000, DType::F32, |_| 1.0);
-        fused("t", &[&z], &mut [&mut u], &mut [], |b| {
-            let s = if b.role == Role::SoraGate { -1.0 } else { 1.0 };
+    struct Flip;
+    impl Kernel for Flip {
+        fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+            let s = if b.role == Role::SoraGate { -T::ONE } else { T::ONE };
             for k in 0..b.len {
                 b.updates[0][k] = s * (b.updates[0][k] + b.reads[0][k]);
             }
-            0.0
-        })
-        .unwrap();
-        assert_eq!(u.get("a").unwrap().data().get(5), Some(6.0));
-        assert_eq!(u.get("b.lora_gate").unwrap().data().get(0), Some(-((333 % 7) as f64 + 1.0)));
+            b.len as f64
+        }
+    }
+
+    #[test]
+    fn block_sees_role_updates_are_stored_and_sums_add_up() {
+        for dt in [DType::BF16, DType::F32, DType::F64] {
+            let mut u = filled(1000, dt, |k| (k % 7) as f64);
+            let z = filled(1000, DType::F32, |_| 1.0);
+            let n = fused("t", &[&z], &mut [&mut u], &mut [], &Flip).unwrap();
+            assert_eq!(n, 1000.0);
+            assert_eq!(u.get("a").unwrap().data().get(5), Some(6.0));
+            assert_eq!(
+                u.get("b.lora_gate").unwrap().data().get(0),
+                Some(-(f64::from(333 % 7) + 1.0))
+            );
+            assert_eq!(u.get("a").unwrap().dtype(), dt);
+        }
     }
 
     #[test]

@@ -54,7 +54,7 @@ pub fn header(set: &ParamSet, metadata: &Metadata) -> Vec<u8> {
         offset = end;
     }
     let mut json = Value::Object(obj).to_string().into_bytes();
-    while json.len() % 8 != 0 {
+    while !json.len().is_multiple_of(8) {
         json.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + json.len());

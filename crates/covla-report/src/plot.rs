@@ -84,7 +84,10 @@ impl LineChart {
             .collect()
     }
 
-    fn draw<DB: DrawingBackend>(&self, root: DrawingArea<DB, plotters::coord::Shift>) -> Result<(), String>
+    fn draw<DB: DrawingBackend>(
+        &self,
+        root: &DrawingArea<DB, plotters::coord::Shift>,
+    ) -> Result<(), String>
     where
         DB::ErrorType: 'static,
     {
@@ -94,7 +97,7 @@ impl LineChart {
         let (y0, y1) = bounds(all.iter().map(|p| p.1));
         root.fill(&WHITE).map_err(|e| e.to_string())?;
         let font = |size: u32| (FAMILY, size).into_font();
-        let mut builder = ChartBuilder::on(&root);
+        let mut builder = ChartBuilder::on(root);
         builder
             .caption(&self.title, font(22))
             .margin(14)
@@ -135,7 +138,11 @@ impl LineChart {
         }
         if self.log_y {
             let (lo, hi) = (y0.max(f64::MIN_POSITIVE), y1.max(y0 * 10.0));
-            body!(builder.build_cartesian_2d(x0..x1, (lo..hi).log_scale()).map_err(|e| e.to_string())?);
+            body!(
+                builder
+                    .build_cartesian_2d(x0..x1, (lo..hi).log_scale())
+                    .map_err(|e| e.to_string())?
+            );
         } else {
             body!(builder.build_cartesian_2d(x0..x1, y0..y1).map_err(|e| e.to_string())?);
         }
@@ -159,7 +166,7 @@ impl LineChart {
         let tmp = temp_path(path, "png");
         let result = {
             let root = BitMapBackend::new(&tmp, (width, height)).into_drawing_area();
-            self.draw(root)
+            self.draw(&root)
         };
         finish(result, &tmp, path)
     }
@@ -170,7 +177,7 @@ impl LineChart {
         let tmp = temp_path(path, "svg");
         let result = {
             let root = SVGBackend::new(&tmp, (width, height)).into_drawing_area();
-            self.draw(root)
+            self.draw(&root)
         };
         finish(result, &tmp, path)
     }
@@ -228,8 +235,14 @@ mod tests {
             y_label: "relative distance".into(),
             log_y: true,
             series: vec![
-                Series { label: "co_vla".into(), points: (1..50).map(|i| (i as f64, 0.8f64.powi(i))).collect() },
-                Series { label: "fedavg".into(), points: (1..50).map(|i| (i as f64, 0.3 + 0.5f64.powi(i))).collect() },
+                Series {
+                    label: "co_vla".into(),
+                    points: (1..50).map(|i| (f64::from(i), 0.8f64.powi(i))).collect(),
+                },
+                Series {
+                    label: "fedavg".into(),
+                    points: (1..50).map(|i| (f64::from(i), 0.3 + 0.5f64.powi(i))).collect(),
+                },
             ],
         };
         let png = dir.join("c.png");
