@@ -16,6 +16,15 @@ pub enum Bench {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
+    /// Tabletop environment steps per second with both cameras rendered, on one core.
+    Tabletop {
+        /// Camera resolutions to measure.
+        #[arg(long, value_delimiter = ',', default_values_t = vec![32, 64, 128, 256])]
+        resolution: Vec<usize>,
+        /// Seconds per resolution.
+        #[arg(long, default_value_t = 1.0)]
+        seconds: f64,
+    },
 }
 
 pub fn run(b: &Bench) -> anyhow::Result<()> {
@@ -35,6 +44,19 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
                     m.bytes as f64 / 1e9,
                     m.gbps(),
                     m.gbps() / base
+                );
+            }
+            Ok(())
+        }
+        Bench::Tabletop { resolution, seconds } => {
+            println!("{:<12} {:>12} {:>16}", "resolution", "steps/s", "ms per step");
+            for &r in resolution {
+                let rep = covla_tabletop::bench::run(r, *seconds)?;
+                println!(
+                    "{:<12} {:>12.0} {:>16.4}",
+                    format!("{r}x{r}"),
+                    rep.steps_per_second,
+                    1e3 / rep.steps_per_second
                 );
             }
             Ok(())

@@ -2,6 +2,8 @@
 
 mod bench;
 mod convex;
+mod dataset;
+mod eval;
 mod util;
 
 use clap::{Parser, Subcommand};
@@ -18,6 +20,12 @@ struct Cli {
 enum Command {
     /// Co-VLA against FedAvg, FedProx, DiLoCo and centralized training on convex quadratics.
     Convex(convex::Args),
+    /// LeRobot datasets: inspect and export frames.
+    #[command(subcommand)]
+    Dataset(dataset::Dataset),
+    /// Evaluate a policy.
+    #[command(subcommand)]
+    Eval(eval::Eval),
     /// Benchmarks that print their ratio against a baseline measured in the same run.
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -26,6 +34,8 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Convex(a) => convex::run(&a),
+        Command::Dataset(d) => dataset::run(&d),
+        Command::Eval(e) => eval::run(&e),
         Command::Bench(b) => bench::run(&b),
     }
 }
