@@ -4,6 +4,7 @@ mod bench;
 mod convex;
 mod dataset;
 mod eval;
+mod sim;
 mod util;
 
 use clap::{Parser, Subcommand};
@@ -23,6 +24,9 @@ enum Command {
     /// LeRobot datasets: inspect and export frames.
     #[command(subcommand)]
     Dataset(dataset::Dataset),
+    /// The built-in tabletop benchmark: record demonstrations.
+    #[command(subcommand)]
+    Sim(sim::Sim),
     /// Evaluate a policy.
     #[command(subcommand)]
     Eval(eval::Eval),
@@ -36,6 +40,7 @@ fn main() -> anyhow::Result<()> {
         Command::Convex(a) => convex::run(&a),
         Command::Dataset(d) => dataset::run(&d),
         Command::Eval(e) => eval::run(&e),
+        Command::Sim(s) => sim::run(&s),
         Command::Bench(b) => bench::run(&b),
     }
 }

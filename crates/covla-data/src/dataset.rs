@@ -13,7 +13,6 @@ use crate::png_io::decode_png;
 use crate::table::{Column, ColumnData, Table};
 use crate::tensor::{Tensor, TensorData};
 use crate::video::{DEFAULT_CACHE_BYTES, VideoReader};
-use crate::yuv::YuvToRgb;
 
 /// LeRobot's default `tolerance_s`.
 pub const DEFAULT_TOLERANCE_S: f64 = 1e-4;
@@ -27,8 +26,6 @@ pub struct DatasetOptions {
     pub tolerance_s: f64,
     /// Budget of the decoded-frame cache, bytes.
     pub video_cache_bytes: usize,
-    /// YUV to RGB arithmetic.
-    pub yuv: YuvToRgb,
 }
 
 impl Default for DatasetOptions {
@@ -37,7 +34,6 @@ impl Default for DatasetOptions {
             delta_timestamps: None,
             tolerance_s: DEFAULT_TOLERANCE_S,
             video_cache_bytes: DEFAULT_CACHE_BYTES,
-            yuv: YuvToRgb::FfmpegSimd,
         }
     }
 }
@@ -137,7 +133,7 @@ impl LeRobotDataset {
             }
             None => None,
         };
-        let video = VideoReader::new(opts.video_cache_bytes, opts.yuv);
+        let video = VideoReader::new(opts.video_cache_bytes);
         Ok(Self { meta, tables, rows, episode_of, delta, opts, video, columns })
     }
 

@@ -77,6 +77,18 @@ pub enum DataError {
         /// How to get support (e.g. the cargo feature to enable).
         hint: String,
     },
+    /// An external program (e.g. `ffmpeg`) needed for this file is not installed.
+    #[error("{path}: {purpose} needs the `{program}` program, which was not found on PATH; {hint}")]
+    MissingProgram {
+        /// The file being read or written.
+        path: PathBuf,
+        /// The program searched for.
+        program: String,
+        /// What it was needed for.
+        purpose: String,
+        /// How to get it.
+        hint: String,
+    },
     /// No video frame lies within the tolerance of a query timestamp.
     #[error(
         "{path}: no frame within {tolerance_s} s of timestamp {query_s} s (closest frame at {closest_s} s; the video has {num_frames} frames)"

@@ -2,10 +2,14 @@
 //! `dataset[i]` with delta timestamps and `action_is_pad`, normalisation, image transforms,
 //! federated client splits, a prefetching batch sampler, and v3.0 writing.
 
+#[cfg(feature = "av1-encode")]
+pub mod av1_write;
 pub mod chunks;
 pub mod dataset;
 pub mod error;
+pub mod ffmpeg;
 pub mod meta;
+pub mod mp4_write;
 pub mod png_io;
 pub mod table;
 pub mod tensor;

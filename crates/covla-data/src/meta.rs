@@ -417,7 +417,8 @@ pub struct DatasetMeta {
     pub tasks: BTreeMap<i64, String>,
     /// Episodes, sorted by `episode_index`.
     pub episodes: Vec<Episode>,
-    /// `meta/stats.json`, if present.
+    /// `meta/stats.json`, if present; for v2.1 without it, the aggregate of
+    /// `meta/episodes_stats.jsonl`.
     pub stats: Option<Stats>,
 }
 
@@ -435,6 +436,18 @@ impl DatasetMeta {
         let (tasks, episodes) = match version {
             DatasetVersion::V30 => (read_tasks_v30(root)?, read_episodes_v30(root, &info)?),
             DatasetVersion::V21 => crate::v21::read_tasks_and_episodes(root, &info)?,
+        };
+        // v2.1 keeps only per-episode stats; lerobot aggregates them on load.
+        let stats = match stats {
+            None if version == DatasetVersion::V21
+                && !episodes.is_empty()
+                && episodes.iter().all(|e| e.stats.is_some()) =>
+            {
+                let per_episode: Vec<Stats> =
+                    episodes.iter().filter_map(|e| e.stats.clone()).collect();
+                Some(crate::stats::aggregate(&per_episode))
+            }
+            s => s,
         };
         let meta = Self { root: root.to_path_buf(), version, info, tasks, episodes, stats };
         meta.check()?;

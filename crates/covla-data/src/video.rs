@@ -1,5 +1,6 @@
-//! MP4 video frames: demux with `re_mp4`, AV1 decode with `re_rav1d`, YUV to RGB as FFmpeg does,
-//! frame lookup by timestamp with LeRobot's tolerance rule, keyframe seek and a bounded frame cache.
+//! MP4 video frames: demux with `re_mp4`, AV1 decode with `re_rav1d`, YUV to RGB by the BT.601 /
+//! BT.709 formula ([`crate::yuv`]), frame lookup by timestamp with LeRobot's tolerance rule,
+//! keyframe seek and a bounded frame cache.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -9,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::error::{DataError, Result};
-use crate::yuv::{YuvToRgb, yuv_to_rgb};
+use crate::yuv::yuv_to_rgb;
 
 /// One decoded frame, RGB u8 in HWC order.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -243,12 +244,7 @@ impl Av1Stream {
     }
 
     /// Decodes until display frame `t` comes out; every picture on the way goes to `sink`.
-    fn decode_to(
-        &mut self,
-        t: usize,
-        conv: YuvToRgb,
-        sink: &mut dyn FnMut(usize, RgbFrame),
-    ) -> Result<RgbFrame> {
+    fn decode_to(&mut self, t: usize, sink: &mut dyn FnMut(usize, RgbFrame)) -> Result<RgbFrame> {
         let path = self.index.path.clone();
         let d = self.index.display[t];
         let key = self.index.keyframe_of[d];
@@ -273,7 +269,7 @@ impl Av1Stream {
             match self.decoder.send_data(data, None, Some(cts), None) {
                 Ok(()) => {}
                 Err(e) if e.is_again() => loop {
-                    self.drain(conv, t, &mut found, sink)?;
+                    self.drain(t, &mut found, sink)?;
                     match self.decoder.send_pending_data() {
                         Ok(()) => break,
                         Err(e) if e.is_again() => continue,
@@ -282,7 +278,7 @@ impl Av1Stream {
                 },
                 Err(e) => return Err(verr(e, i)),
             }
-            self.drain(conv, t, &mut found, sink)?;
+            self.drain(t, &mut found, sink)?;
             i += 1;
             self.next = Some(i);
         }
@@ -293,7 +289,6 @@ impl Av1Stream {
 
     fn drain(
         &mut self,
-        conv: YuvToRgb,
         target: usize,
         found: &mut Option<RgbFrame>,
         sink: &mut dyn FnMut(usize, RgbFrame),
@@ -310,7 +305,7 @@ impl Av1Stream {
                                 "decoded picture has an unknown timestamp",
                             )
                         })?;
-                    let frame = picture_to_rgb(&self.index, &pic, conv)?;
+                    let frame = picture_to_rgb(&self.index, &pic)?;
                     if t == target {
                         *found = Some(frame.clone());
                     }
@@ -328,7 +323,7 @@ impl Av1Stream {
     }
 }
 
-fn picture_to_rgb(index: &VideoIndex, pic: &re_rav1d::Picture, conv: YuvToRgb) -> Result<RgbFrame> {
+fn picture_to_rgb(index: &VideoIndex, pic: &re_rav1d::Picture) -> Result<RgbFrame> {
     use re_rav1d::{PixelLayout, PlanarImageComponent as C};
     if pic.bit_depth() != 8 {
         return Err(DataError::video(
@@ -350,12 +345,12 @@ fn picture_to_rgb(index: &VideoIndex, pic: &re_rav1d::Picture, conv: YuvToRgb) -
     let mut out = vec![0u8; w * h * 3];
     if sx == usize::MAX {
         let grey: Vec<u8> = vec![128; 1];
-        yuv_to_rgb(conv, full, bt709, w, h, &y, ys, &grey, 0, &grey, 0, (31, 31), &mut out);
+        yuv_to_rgb(full, bt709, w, h, &y, ys, &grey, 0, &grey, 0, (31, 31), &mut out);
     } else {
         let u = pic.plane(C::U);
         let v = pic.plane(C::V);
         let cs = pic.stride(C::U) as usize;
-        yuv_to_rgb(conv, full, bt709, w, h, &y, ys, &u, cs, &v, cs, (sx, sy), &mut out);
+        yuv_to_rgb(full, bt709, w, h, &y, ys, &u, cs, &v, cs, (sx, sy), &mut out);
     }
     Ok(RgbFrame { width: w, height: h, data: out })
 }
@@ -404,7 +399,6 @@ impl FrameCache {
 /// Decodes frames of many MP4 files, sharing sample tables, idle decoders and a frame cache.
 /// Safe to share between threads.
 pub struct VideoReader {
-    conversion: YuvToRgb,
     indexes: Mutex<HashMap<PathBuf, Arc<VideoIndex>>>,
     idle: Mutex<HashMap<u64, Vec<Av1Stream>>>,
     cache: Mutex<FrameCache>,
@@ -413,7 +407,7 @@ pub struct VideoReader {
 
 impl std::fmt::Debug for VideoReader {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("VideoReader").field("conversion", &self.conversion).finish_non_exhaustive()
+        f.debug_struct("VideoReader").finish_non_exhaustive()
     }
 }
 
@@ -422,20 +416,26 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 
+/// Most frames one `ffmpeg` run decodes ahead (feature `h264`).
+#[cfg(feature = "h264")]
+const FFMPEG_WINDOW_FRAMES: usize = 64;
+/// Most bytes of RGB frames one `ffmpeg` run decodes ahead (feature `h264`).
+#[cfg(feature = "h264")]
+const FFMPEG_WINDOW_BYTES: usize = 64 << 20;
+
 /// Default frame-cache budget: 256 MiB of RGB frames.
 pub const DEFAULT_CACHE_BYTES: usize = 256 << 20;
 
 impl Default for VideoReader {
     fn default() -> Self {
-        Self::new(DEFAULT_CACHE_BYTES, YuvToRgb::FfmpegSimd)
+        Self::new(DEFAULT_CACHE_BYTES)
     }
 }
 
 impl VideoReader {
     /// A reader whose frame cache holds at most `cache_bytes` of RGB data.
-    pub fn new(cache_bytes: usize, conversion: YuvToRgb) -> Self {
+    pub fn new(cache_bytes: usize) -> Self {
         Self {
-            conversion,
             indexes: Mutex::new(HashMap::new()),
             idle: Mutex::new(HashMap::new()),
             cache: Mutex::new(FrameCache {
@@ -494,13 +494,8 @@ impl VideoReader {
         }
         match ix.codec {
             Codec::Av1 => self.decode_av1(ix, t),
-            Codec::H264 | Codec::H265 => self.decode_with_ffmpeg(ix, t),
-            Codec::Other => Err(DataError::UnsupportedCodec {
-                path: ix.path.clone(),
-                codec: ix.codec_string.clone(),
-                hint: "only AV1 (and H.264/H.265 with the `h264` cargo feature) can be decoded"
-                    .into(),
-            }),
+            // Any codec FFmpeg knows goes through the `ffmpeg` program (feature `h264`).
+            Codec::H264 | Codec::H265 | Codec::Other => self.decode_with_ffmpeg(ix, t),
         }
     }
 
@@ -521,14 +516,13 @@ impl VideoReader {
             Some(s) => s,
             None => Av1Stream::new(ix.clone())?,
         };
-        let conv = self.conversion;
         let result = guard(&ix.path, "AV1 decoder", || {
             let mut sink = |tt: usize, f: RgbFrame| {
                 if tt != t {
                     lock(&self.cache).put((ix.id, tt), Arc::new(f));
                 }
             };
-            stream.decode_to(t, conv, &mut sink)
+            stream.decode_to(t, &mut sink)
         });
         match result {
             Ok(frame) => {
@@ -548,19 +542,42 @@ impl VideoReader {
 
     #[cfg(feature = "h264")]
     fn decode_with_ffmpeg(&self, ix: &Arc<VideoIndex>, t: usize) -> Result<Arc<RgbFrame>> {
-        let frames = crate::ffmpeg::decode_all(&ix.path, ix.width, ix.height)?;
+        // One process per window of frames from `t` on: readers move forward through an episode,
+        // and a window bounded in bytes keeps a long file from being decoded into memory at once.
+        let frame_bytes = (ix.width * ix.height * 3).max(1);
+        let window = (FFMPEG_WINDOW_BYTES / frame_bytes).clamp(1, FFMPEG_WINDOW_FRAMES);
+        let count = window.min(ix.num_frames() - t);
+        let frame_s = if ix.average_fps > 0.0 { 1.0 / ix.average_fps } else { 0.0 };
+        let first = ix.pts_seconds(t) - ix.pts_seconds(0);
+        let frames = crate::ffmpeg::decode_range(
+            &ix.path,
+            ix.width,
+            ix.height,
+            if t == 0 { 0.0 } else { first },
+            frame_s,
+            Some(count),
+        )?;
+        if frames.len() != count {
+            return Err(DataError::video(
+                &ix.path,
+                format!(
+                    "ffmpeg returned {} frames of `{}` from frame {t} on, expected {count} (the sample table has {})",
+                    frames.len(),
+                    ix.codec_string,
+                    ix.num_frames()
+                ),
+            ));
+        }
         let mut found = None;
         let mut cache = lock(&self.cache);
         for (i, f) in frames.into_iter().enumerate() {
             let f = Arc::new(f);
-            if i == t {
+            if i == 0 {
                 found = Some(f.clone());
             }
-            cache.put((ix.id, i), f);
+            cache.put((ix.id, t + i), f);
         }
-        found.ok_or_else(|| {
-            DataError::video(&ix.path, format!("ffmpeg returned fewer than {} frames", t + 1))
-        })
+        found.ok_or_else(|| DataError::video(&ix.path, format!("ffmpeg returned no frame {t}")))
     }
 
     #[cfg(not(feature = "h264"))]
@@ -568,8 +585,9 @@ impl VideoReader {
         Err(DataError::UnsupportedCodec {
             path: ix.path.clone(),
             codec: ix.codec_string.clone(),
-            hint: "rebuild covla-data with the cargo feature `h264` (decodes through the `ffmpeg` \
-                   program at run time), or re-encode the dataset to AV1"
+            hint: "only AV1 is decoded natively; rebuild covla-data with the cargo feature `h264` \
+                   (decodes H.264, HEVC and other codecs through the `ffmpeg` program at run \
+                   time), or re-encode the dataset to AV1"
                 .into(),
         })
     }

@@ -1,5 +1,8 @@
-//! Writing v3.0 datasets with images as PNG in the data parquet, and stats as lerobot computes
-//! them. All episodes go to `data/chunk-000/file-000.parquet`, one row group per episode.
+//! Writing v3.0 datasets with images as PNG in the data parquet or as AV1 video (feature
+//! `av1-encode`), and stats as lerobot computes them. All episodes go to
+//! `data/chunk-000/file-000.parquet`, one row group per episode; each video camera goes to one
+//! mp4, `videos/{key}/chunk-000/file-000.mp4`, episodes concatenated, each starting on a
+//! keyframe.
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -20,7 +23,9 @@ use serde_json::{Value, json};
 use crate::error::{DataError, Result};
 use crate::meta::{Feature, FeatureKind, Stats, stat_to_json};
 use crate::png_io::{HwcImage, encode_png};
-use crate::stats::{aggregate, feature_stats, image_sample_indices, image_stride};
+use crate::stats::{
+    Reduction, aggregate, feature_stats, feature_stats_with, image_sample_indices, image_stride,
+};
 
 /// One value of a frame.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,6 +58,40 @@ struct EpisodeRecord {
     stats: Stats,
 }
 
+/// The AV1 writer of one video camera.
+#[cfg(feature = "av1-encode")]
+type VideoSink = crate::av1_write::Av1VideoWriter;
+
+/// Relative path of the single mp4 of camera `key`.
+#[cfg(feature = "av1-encode")]
+fn video_rel_path(key: &str) -> String {
+    format!("videos/{key}/chunk-000/file-000.mp4")
+}
+
+/// The `info` block lerobot writes for a video feature (settings of this writer).
+fn video_info(shape: &[usize], fps: u32) -> Value {
+    #[cfg(feature = "av1-encode")]
+    let s = crate::av1_write::Av1Settings::default();
+    #[cfg(feature = "av1-encode")]
+    let (g, crf, speed) = (s.g, s.crf, s.speed);
+    #[cfg(not(feature = "av1-encode"))]
+    let (g, crf, speed) = (2, 30, 10);
+    json!({
+        "video.height": shape[0],
+        "video.width": shape[1],
+        "video.codec": "av1",
+        "video.pix_fmt": "yuv420p",
+        "video.is_depth_map": false,
+        "video.fps": fps,
+        "video.channels": shape[2],
+        "video.g": g,
+        "video.crf": crf,
+        "video.preset": speed,
+        "video.encoder": "rav1e",
+        "has_audio": false,
+    })
+}
+
 /// Records episodes into a new v3.0 dataset (`create`, `add_frame`, `save_episode`, `finalize`).
 pub struct DatasetWriter {
     root: PathBuf,
@@ -65,6 +104,9 @@ pub struct DatasetWriter {
     writer: Option<ArrowWriter<File>>,
     schema: Arc<Schema>,
     total_frames: usize,
+    /// Open video writers by camera key (created at the camera's first frame).
+    #[cfg(feature = "av1-encode")]
+    videos: BTreeMap<String, VideoSink>,
 }
 
 impl std::fmt::Debug for DatasetWriter {
@@ -142,9 +184,20 @@ impl DatasetWriter {
         for (k, f) in &all {
             let dt = match f.kind() {
                 FeatureKind::Video => {
-                    return Err(DataError::InvalidArgument(format!(
-                        "`{k}`: video writing is not supported; use dtype image"
-                    )));
+                    if !cfg!(feature = "av1-encode") {
+                        return Err(DataError::InvalidArgument(format!(
+                            "`{k}`: video writing needs covla-data's cargo feature `av1-encode` \
+                             (on by default); rebuild with it, or use dtype image"
+                        )));
+                    }
+                    if f.shape.len() != 3 || f.shape[2] != 3 {
+                        return Err(DataError::InvalidArgument(format!(
+                            "`{k}`: video features must be RGB with shape [H, W, 3], not {:?}",
+                            f.shape
+                        )));
+                    }
+                    // Video frames live in the mp4, not in the data parquet.
+                    continue;
                 }
                 FeatureKind::Image => DataType::Struct(Fields::from(vec![
                     Field::new("bytes", DataType::Binary, true),
@@ -181,6 +234,8 @@ impl DatasetWriter {
             writer: Some(writer),
             schema,
             total_frames: 0,
+            #[cfg(feature = "av1-encode")]
+            videos: BTreeMap::new(),
         })
     }
 
@@ -196,7 +251,7 @@ impl DatasetWriter {
                 .ok_or_else(|| DataError::InvalidArgument(format!("frame has no `{k}`")))?;
             let n: usize = f.shape.iter().product();
             let ok = match (v, f.kind()) {
-                (FrameValue::Image(img), FeatureKind::Image) => {
+                (FrameValue::Image(img), FeatureKind::Image | FeatureKind::Video) => {
                     [img.height, img.width, img.channels] == f.shape[..]
                 }
                 (FrameValue::F32(x), FeatureKind::Value) => f.dtype == "float32" && x.len() == n,
@@ -241,7 +296,20 @@ impl DatasetWriter {
         let data_path = self.root.join("data/chunk-000/file-000.parquet");
         let mut columns: Vec<ArrayRef> = Vec::new();
         let mut stats = Stats::new();
+        let video_keys: Vec<String> = self
+            .features
+            .iter()
+            .filter(|(_, f)| f.kind() == FeatureKind::Video)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in &video_keys {
+            self.encode_video(k, &frames)?;
+        }
         for (k, f) in &self.features {
+            if f.kind() == FeatureKind::Video {
+                stats.insert(k.clone(), image_stats(&frames, k));
+                continue;
+            }
             let n: usize = f.shape.iter().product();
             let default: Option<Vec<f64>> = match k.as_str() {
                 // Stats use frame_index / fps in f64 (as lerobot's stats show); the column is float32.
@@ -301,7 +369,9 @@ impl DatasetWriter {
                         _ => {}
                     }
                 }
-                stats.insert(k.clone(), feature_stats(&as_f64, n, len, &[n]));
+                // float32 features reduce in float32 as lerobot's numpy arrays of them do.
+                let reduction = if f.dtype == "float32" { Reduction::F32 } else { Reduction::F64 };
+                stats.insert(k.clone(), feature_stats_with(&as_f64, n, len, &[n], 1.0, reduction));
                 let values: ArrayRef = if f.dtype == "float32" {
                     Arc::new(Float32Array::from(flat))
                 } else {
@@ -332,10 +402,47 @@ impl DatasetWriter {
         Ok(())
     }
 
+    /// Appends one episode's frames of video camera `key` to its mp4 (keyframe first).
+    #[cfg(feature = "av1-encode")]
+    fn encode_video(&mut self, key: &str, frames: &[Frame]) -> Result<()> {
+        let f = &self.features[key];
+        if !self.videos.contains_key(key) {
+            let path = self.root.join(video_rel_path(key));
+            let w = crate::av1_write::Av1VideoWriter::create(
+                &path,
+                f.shape[1],
+                f.shape[0],
+                self.fps,
+                crate::av1_write::Av1Settings::default(),
+            )?;
+            self.videos.insert(key.to_string(), w);
+        }
+        let Some(w) = self.videos.get_mut(key) else { return Ok(()) };
+        for (i, fr) in frames.iter().enumerate() {
+            let Some(FrameValue::Image(img)) = fr.values.get(key) else {
+                return Err(DataError::InvalidArgument(format!("frame {i} has no image `{key}`")));
+            };
+            // Every episode starts on a keyframe, as lerobot's per-episode encoding gives.
+            w.push(&img.data, i == 0)?;
+        }
+        Ok(())
+    }
+
+    #[cfg(not(feature = "av1-encode"))]
+    fn encode_video(&mut self, key: &str, _frames: &[Frame]) -> Result<()> {
+        Err(DataError::InvalidArgument(format!(
+            "`{key}`: video writing needs covla-data's cargo feature `av1-encode`"
+        )))
+    }
+
     /// Closes the data file and writes `meta/` (info, tasks, episodes, stats). Returns the root.
     pub fn finalize(mut self) -> Result<PathBuf> {
         if !self.buffer.is_empty() {
             self.save_episode()?;
+        }
+        #[cfg(feature = "av1-encode")]
+        for (_, w) in std::mem::take(&mut self.videos) {
+            w.finish()?;
         }
         let data_path = self.root.join("data/chunk-000/file-000.parquet");
         if let Some(w) = self.writer.take() {
@@ -362,12 +469,22 @@ impl DatasetWriter {
             .iter()
             .map(|(k, f)| {
                 let mut o = json!({"dtype": f.dtype, "shape": f.shape, "names": f.names});
-                if let (Some(info), Some(obj)) = (&f.info, o.as_object_mut()) {
-                    obj.insert("info".into(), info.clone());
+                let info = match f.kind() {
+                    FeatureKind::Video => Some(video_info(&f.shape, self.fps)),
+                    _ => f.info.clone(),
+                };
+                if let (Some(info), Some(obj)) = (info, o.as_object_mut()) {
+                    obj.insert("info".into(), info);
                 }
                 (k.clone(), o)
             })
             .collect();
+        let has_video = self.features.values().any(|f| f.kind() == FeatureKind::Video);
+        let video_path = if has_video {
+            json!("videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4")
+        } else {
+            Value::Null
+        };
         let info = json!({
             "codebase_version": "v3.0",
             "robot_type": self.robot_type,
@@ -380,7 +497,7 @@ impl DatasetWriter {
             "fps": self.fps,
             "splits": {"train": format!("0:{}", self.episodes.len())},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": Value::Null,
+            "video_path": video_path,
             "features": features,
         });
         write_json(&meta.join("info.json"), &info)?;
@@ -388,10 +505,28 @@ impl DatasetWriter {
     }
 
     fn write_tasks(&self, path: &Path) -> Result<()> {
-        let schema = Arc::new(Schema::new(vec![
-            Field::new("task_index", DataType::Int64, true),
-            Field::new("task", DataType::Utf8, true),
-        ]));
+        // LeRobot reads this file with pandas and looks tasks up by the index, so the `task`
+        // column must be declared as the pandas index, as `DataFrame.to_parquet` does.
+        let pandas = json!({
+            "index_columns": ["task"],
+            "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
+                                "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+            "columns": [
+                {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+                 "numpy_type": "int64", "metadata": null},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode",
+                 "numpy_type": "object", "metadata": null}
+            ],
+            "attributes": {},
+            "creator": {"library": "covla", "version": env!("CARGO_PKG_VERSION")},
+        });
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                Field::new("task_index", DataType::Int64, true),
+                Field::new("task", DataType::Utf8, true),
+            ],
+            std::collections::HashMap::from([("pandas".to_string(), pandas.to_string())]),
+        ));
         let cols: Vec<ArrayRef> = vec![
             Arc::new(Int64Array::from((0..self.tasks.len() as i64).collect::<Vec<_>>())),
             Arc::new(StringArray::from(self.tasks.clone())),
@@ -427,6 +562,27 @@ impl DatasetWriter {
         for (name, f) in &plain {
             fields.push(Field::new(*name, DataType::Int64, true));
             cols.push(int(*f));
+        }
+        // All episodes of a camera share one mp4; an episode's frames start at its first row.
+        let fps = f64::from(self.fps);
+        for (key, _) in self.features.iter().filter(|(_, f)| f.kind() == FeatureKind::Video) {
+            for col in ["chunk_index", "file_index"] {
+                fields.push(Field::new(format!("videos/{key}/{col}"), DataType::Int64, true));
+                cols.push(int(&|_| 0));
+            }
+            let ts = |f: &dyn Fn(&EpisodeRecord) -> usize| -> ArrayRef {
+                Arc::new(arrow_array::Float64Array::from(
+                    self.episodes.iter().map(|e| f(e) as f64 / fps).collect::<Vec<_>>(),
+                ))
+            };
+            fields.push(Field::new(
+                format!("videos/{key}/from_timestamp"),
+                DataType::Float64,
+                true,
+            ));
+            cols.push(ts(&|e| e.from));
+            fields.push(Field::new(format!("videos/{key}/to_timestamp"), DataType::Float64, true));
+            cols.push(ts(&|e| e.from + e.length));
         }
         if let Some(first) = self.episodes.first() {
             for (feat, m) in &first.stats {
@@ -499,7 +655,7 @@ fn image_stats(frames: &[Frame], key: &str) -> BTreeMap<String, crate::meta::Sta
         for y in (0..img.height).step_by(s) {
             for x in (0..img.width).step_by(s) {
                 let p = (y * img.width + x) * img.channels;
-                data.extend(img.data[p..p + img.channels].iter().map(|&v| f64::from(v) / 255.0));
+                data.extend(img.data[p..p + img.channels].iter().map(|&v| f64::from(v)));
             }
         }
     }
@@ -508,7 +664,9 @@ fn image_stats(frames: &[Frame], key: &str) -> BTreeMap<String, crate::meta::Sta
         _ => None,
     });
     let c = c.unwrap_or(3);
-    feature_stats(&data, c, idx.len(), &[c, 1, 1])
+    // On the 0..=255 scale, then divided by 255, as lerobot does (this only shows in the
+    // histogram margin of the quantiles).
+    feature_stats_with(&data, c, idx.len(), &[c, 1, 1], 1.0 / 255.0, Reduction::F32)
 }
 
 fn write_batch(path: &Path, schema: Arc<Schema>, cols: Vec<ArrayRef>) -> Result<()> {

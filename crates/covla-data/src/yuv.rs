@@ -1,71 +1,63 @@
-//! YUV to RGB conversion matching FFmpeg's swscale `yuv420p -> rgb24`, which is what LeRobot's
-//! decoders (torchcodec, PyAV) return.
+//! YUV (Y'CbCr) to RGB conversion, written from the ITU-R BT.601 / BT.709 definitions.
+//!
+//! # Formula
+//!
+//! A matrix is defined by its luma weights `Kr` and `Kb` (`Kg = 1 - Kr - Kb`):
+//!
+//! | matrix | `Kr` | `Kb` |
+//! |---|---|---|
+//! | ITU-R BT.601 (default, also when the stream names no matrix) | 0.299 | 0.114 |
+//! | ITU-R BT.709 (when the stream says so) | 0.2126 | 0.0722 |
+//!
+//! The 8-bit code values are first normalised to `E'Y` in `[0, 1]` and `E'Cb`, `E'Cr` in
+//! `[-0.5, 0.5]`:
+//!
+//! * limited ("tv", studio) range, the default: `E'Y = (Y - 16) / 219` (luma 16..=235),
+//!   `E'Cb = (Cb - 128) / 224`, `E'Cr = (Cr - 128) / 224` (chroma 16..=240);
+//! * full ("pc") range, when the stream's colour info says so: `E'Y = Y / 255`,
+//!   `E'Cb = (Cb - 128) / 255`, `E'Cr = (Cr - 128) / 255`.
+//!
+//! Then, inverting `E'Y = Kr E'R + Kg E'G + Kb E'B`, `E'Cb = (E'B - E'Y) / (2 (1 - Kb))` and
+//! `E'Cr = (E'R - E'Y) / (2 (1 - Kr))`:
+//!
+//! ```text
+//! E'R = E'Y + 2 (1 - Kr) E'Cr
+//! E'G = E'Y - (2 Kb (1 - Kb) / Kg) E'Cb - (2 Kr (1 - Kr) / Kg) E'Cr
+//! E'B = E'Y + 2 (1 - Kb) E'Cb
+//! ```
+//!
+//! and each output value is `round(255 E')` clamped to `0..=255`. The arithmetic is `f32`.
+//!
+//! Chroma is upsampled by nearest neighbour: pixel `(x, y)` takes the chroma sample at
+//! `(x >> sub.0, y >> sub.1)` (4:2:0 is `sub = (1, 1)`).
+//!
+//! LeRobot's decoders return FFmpeg's rgb24 output, whose fixed-point arithmetic rounds
+//! differently; on the AV1 fixture this conversion stays within 3/255 of it per value.
 
-/// Which arithmetic turns YUV into RGB.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum YuvToRgb {
-    /// FFmpeg swscale's unscaled x86 SIMD path (`yuv2rgb`, 13-bit coefficients, truncating
-    /// multiplies, nearest-neighbour chroma). PyAV and torchcodec wheels take this path for
-    /// yuv420p with an even height, so it reproduces LeRobot's pixels.
-    FfmpegSimd,
-    /// The textbook formula in floating point, rounded, nearest-neighbour chroma.
-    Plain,
+/// The luma weights `(Kr, Kb)` of BT.601 or BT.709.
+fn weights(bt709: bool) -> (f32, f32) {
+    if bt709 { (0.2126, 0.0722) } else { (0.299, 0.114) }
 }
 
-/// swscale's `ff_yuv2rgb_coeffs`: (crv, cbu, cgu, cgv) in 1/65536 units, chroma scaled for
-/// limited range. Unspecified matrices get BT.601 (swscale's `SWS_CS_DEFAULT`).
-const BT601: [i64; 4] = [104597, 132201, 25675, 53279];
-const BT709: [i64; 4] = [117489, 138438, 13975, 34925];
-
-fn round_to_i16(f: i64) -> i32 {
-    ((f + (1 << 15)) >> 16).clamp(i64::from(i16::MIN), i64::from(i16::MAX)) as i32
+/// Multipliers applied to the normalised `E'Cb` / `E'Cr`: (r_cr, g_cb, g_cr, b_cb), with
+/// `E'G = E'Y - g_cb E'Cb - g_cr E'Cr`.
+fn matrix(bt709: bool) -> [f32; 4] {
+    let (kr, kb) = weights(bt709);
+    let kg = 1.0 - kr - kb;
+    [2.0 * (1.0 - kr), 2.0 * kb * (1.0 - kb) / kg, 2.0 * kr * (1.0 - kr) / kg, 2.0 * (1.0 - kb)]
 }
 
-/// Fixed-point coefficients as `ff_yuv2rgb_c_init_tables` sets them for the SIMD path.
-#[derive(Debug, Clone, Copy)]
-struct SimdCoeffs {
-    y_coeff: i32,
-    y_offset: i32,
-    vr: i32,
-    ub: i32,
-    ug: i32,
-    vg: i32,
+fn to_u8(v: f32) -> u8 {
+    (v * 255.0).round().clamp(0.0, 255.0) as u8
 }
 
-fn simd_coeffs(full_range: bool, bt709: bool) -> SimdCoeffs {
-    let t = if bt709 { BT709 } else { BT601 };
-    let (mut crv, mut cbu, mut cgu, mut cgv) = (t[0], t[1], -t[2], -t[3]);
-    let mut cy: i64 = 1 << 16;
-    let mut oy: i64 = 0;
-    if full_range {
-        crv = crv * 224 / 255;
-        cbu = cbu * 224 / 255;
-        cgu = cgu * 224 / 255;
-        cgv = cgv * 224 / 255;
-    } else {
-        cy = cy * 255 / 219;
-        oy = 16 << 16;
-    }
-    SimdCoeffs {
-        y_coeff: round_to_i16(cy * (1 << 13)),
-        y_offset: round_to_i16(oy * (1 << 3)),
-        vr: round_to_i16(crv * (1 << 13)),
-        ub: round_to_i16(cbu * (1 << 13)),
-        ug: round_to_i16(cgu * (1 << 13)),
-        vg: round_to_i16(cgv * (1 << 13)),
-    }
-}
-
-/// `pmulhw`: the high 16 bits of a signed 16x16 product.
-#[inline]
-fn mulhi(a: i32, b: i32) -> i32 {
-    (a * b) >> 16
-}
-
-/// Converts one picture. Chroma sample of pixel (x, y) is at (x >> sub.0, y >> sub.1).
+/// Converts one 8-bit picture to RGB (HWC, `width * height * 3` bytes in `out`).
+///
+/// `full_range` selects full ("pc") range, otherwise limited ("tv") range; `bt709` selects the
+/// BT.709 matrix, otherwise BT.601. The chroma sample of pixel (x, y) is at
+/// (x >> sub.0, y >> sub.1). See the module documentation for the formula.
 #[allow(clippy::too_many_arguments)]
 pub fn yuv_to_rgb(
-    conv: YuvToRgb,
     full_range: bool,
     bt709: bool,
     width: usize,
@@ -79,49 +71,21 @@ pub fn yuv_to_rgb(
     sub: (usize, usize),
     out: &mut [u8],
 ) {
-    match conv {
-        YuvToRgb::FfmpegSimd => {
-            let c = simd_coeffs(full_range, bt709);
-            for y in 0..height {
-                let yrow = &y_plane[y * y_stride..];
-                let urow = &u_plane[(y >> sub.1) * u_stride..];
-                let vrow = &v_plane[(y >> sub.1) * v_stride..];
-                let orow = &mut out[y * width * 3..(y + 1) * width * 3];
-                for x in 0..width {
-                    let u = (i32::from(urow[x >> sub.0]) << 3) - 0x400;
-                    let v = (i32::from(vrow[x >> sub.0]) << 3) - 0x400;
-                    let yy = mulhi((i32::from(yrow[x]) << 3) - c.y_offset, c.y_coeff);
-                    let r = yy + mulhi(v, c.vr);
-                    let g = yy + (mulhi(u, c.ug) + mulhi(v, c.vg));
-                    let b = yy + mulhi(u, c.ub);
-                    let o = &mut orow[x * 3..x * 3 + 3];
-                    o[0] = r.clamp(0, 255) as u8;
-                    o[1] = g.clamp(0, 255) as u8;
-                    o[2] = b.clamp(0, 255) as u8;
-                }
-            }
-        }
-        YuvToRgb::Plain => {
-            let t = if bt709 { BT709 } else { BT601 };
-            let k = |i: usize| t[i] as f32 / 65536.0;
-            let (ys, yo, cs) = if full_range {
-                (1.0f32, 0.0f32, 224.0 / 255.0)
-            } else {
-                (255.0 / 219.0, 16.0, 1.0)
-            };
-            for y in 0..height {
-                for x in 0..width {
-                    let yy = (f32::from(y_plane[y * y_stride + x]) - yo) * ys;
-                    let ci = (y >> sub.1) * u_stride + (x >> sub.0);
-                    let u = (f32::from(u_plane[ci]) - 128.0) * cs;
-                    let v =
-                        (f32::from(v_plane[(y >> sub.1) * v_stride + (x >> sub.0)]) - 128.0) * cs;
-                    let o = &mut out[(y * width + x) * 3..(y * width + x) * 3 + 3];
-                    o[0] = (yy + k(0) * v).round().clamp(0.0, 255.0) as u8;
-                    o[1] = (yy - k(2) * u - k(3) * v).round().clamp(0.0, 255.0) as u8;
-                    o[2] = (yy + k(1) * u).round().clamp(0.0, 255.0) as u8;
-                }
-            }
+    let [r_cr, g_cb, g_cr, b_cb] = matrix(bt709);
+    let (y_off, y_div, c_div) = if full_range { (0.0, 255.0, 255.0) } else { (16.0, 219.0, 224.0) };
+    for y in 0..height {
+        let yrow = &y_plane[y * y_stride..];
+        let urow = &u_plane[(y >> sub.1) * u_stride..];
+        let vrow = &v_plane[(y >> sub.1) * v_stride..];
+        let orow = &mut out[y * width * 3..(y + 1) * width * 3];
+        for x in 0..width {
+            let ey = (f32::from(yrow[x]) - y_off) / y_div;
+            let cb = (f32::from(urow[x >> sub.0]) - 128.0) / c_div;
+            let cr = (f32::from(vrow[x >> sub.0]) - 128.0) / c_div;
+            let o = &mut orow[x * 3..x * 3 + 3];
+            o[0] = to_u8(ey + r_cr * cr);
+            o[1] = to_u8(ey - g_cb * cb - g_cr * cr);
+            o[2] = to_u8(ey + b_cb * cb);
         }
     }
 }
@@ -130,36 +94,92 @@ pub fn yuv_to_rgb(
 mod tests {
     use super::*;
 
-    #[test]
-    fn simd_coefficients_match_swscale_bt601_limited() {
-        let c = simd_coeffs(false, false);
-        assert_eq!(
-            (c.y_coeff, c.y_offset, c.vr, c.ub, c.ug, c.vg),
-            (9539, 128, 13075, 16525, -3209, -6660)
-        );
+    fn one(full: bool, bt709: bool, y: u8, cb: u8, cr: u8) -> [u8; 3] {
+        let mut out = [0u8; 3];
+        yuv_to_rgb(full, bt709, 1, 1, &[y], 1, &[cb], 1, &[cr], 1, (0, 0), &mut out);
+        out
+    }
+
+    /// RGB -> Y'CbCr by the standard's forward equations, for round trips.
+    fn forward(full: bool, bt709: bool, rgb: [u8; 3]) -> [u8; 3] {
+        let (kr, kb) = weights(bt709);
+        let [r, g, b] = rgb.map(|v| f64::from(v) / 255.0);
+        let (kr, kb) = (f64::from(kr), f64::from(kb));
+        let ey = kr * r + (1.0 - kr - kb) * g + kb * b;
+        let cb = (b - ey) / (2.0 * (1.0 - kb));
+        let cr = (r - ey) / (2.0 * (1.0 - kr));
+        let (yo, ys, cs) = if full { (0.0, 255.0, 255.0) } else { (16.0, 219.0, 224.0) };
+        [yo + ys * ey, 128.0 + cs * cb, 128.0 + cs * cr].map(|v| v.round().clamp(0.0, 255.0) as u8)
     }
 
     #[test]
-    fn black_and_white_limited_range() {
-        for conv in [YuvToRgb::FfmpegSimd, YuvToRgb::Plain] {
-            let mut out = [0u8; 6];
-            yuv_to_rgb(
-                conv,
-                false,
-                false,
-                2,
-                1,
-                &[16, 235],
-                2,
-                &[128],
-                1,
-                &[128],
-                1,
-                (1, 1),
-                &mut out,
-            );
-            assert_eq!(out[..3], [0, 0, 0], "{conv:?}");
-            assert!(out[3..].iter().all(|&v| v >= 254), "{conv:?} {out:?}");
+    fn black_white_and_grey_in_both_ranges() {
+        for bt709 in [false, true] {
+            assert_eq!(one(false, bt709, 16, 128, 128), [0, 0, 0]);
+            assert_eq!(one(false, bt709, 235, 128, 128), [255, 255, 255]);
+            assert_eq!(one(false, bt709, 126, 128, 128), [128, 128, 128]); // 16 + 219 * 128/255
+            assert_eq!(one(true, bt709, 0, 128, 128), [0, 0, 0]);
+            assert_eq!(one(true, bt709, 255, 128, 128), [255, 255, 255]);
+            assert_eq!(one(true, bt709, 77, 128, 128), [77, 77, 77]);
+            // Below-black and above-white codes clamp.
+            assert_eq!(one(false, bt709, 4, 128, 128), [0, 0, 0]);
+            assert_eq!(one(false, bt709, 250, 128, 128), [255, 255, 255]);
+        }
+    }
+
+    #[test]
+    fn primaries_by_hand() {
+        // BT.601 limited: red is Y = 16 + 219 * 0.299 = 81.5, Cr = 128 + 224 * 0.5 = 240,
+        // Cb = 128 - 224 * 0.299 / (2 * 0.886) = 90.2.
+        let red = one(false, false, 81, 90, 240);
+        assert!(red[0] >= 253 && red[1] <= 2 && red[2] <= 2, "{red:?}");
+        // BT.709 limited: red is Y = 16 + 219 * 0.2126 = 62.6, Cb = 128 - 224 * 0.2126 / 1.8556
+        // = 102.3, Cr = 240. Read as BT.601 the same code is a visibly darker red.
+        let red709 = one(false, true, 63, 102, 240);
+        assert!(red709[0] >= 253 && red709[1] <= 2 && red709[2] <= 2, "{red709:?}");
+        let as601 = one(false, false, 63, 102, 240);
+        assert!(as601[0] <= 240, "{as601:?}");
+    }
+
+    #[test]
+    fn round_trips_through_the_forward_equations() {
+        // 8-bit Y'CbCr quantisation loses up to about 1.5 codes per channel on the way back.
+        for full in [false, true] {
+            for bt709 in [false, true] {
+                let mut worst = 0u8;
+                for r in (0..=255u8).step_by(15) {
+                    for g in (0..=255u8).step_by(17) {
+                        for b in (0..=255u8).step_by(51) {
+                            let [y, cb, cr] = forward(full, bt709, [r, g, b]);
+                            let back = one(full, bt709, y, cb, cr);
+                            for c in 0..3 {
+                                worst = worst.max(back[c].abs_diff([r, g, b][c]));
+                            }
+                        }
+                    }
+                }
+                assert!(worst <= 2, "full={full} bt709={bt709}: round trip off by {worst}");
+            }
+        }
+    }
+
+    #[test]
+    fn chroma_is_nearest_neighbour_with_strides() {
+        // 4x2 picture, 4:2:0: two chroma samples per row pair; padded strides.
+        let ys = [126u8, 126, 126, 126, 0, 0, 126, 126, 126, 126, 0, 0];
+        let u = [128u8, 128, 0];
+        let v = [128u8, 240, 0];
+        let mut out = [0u8; 4 * 2 * 3];
+        yuv_to_rgb(false, false, 4, 2, &ys, 6, &u, 3, &v, 3, (1, 1), &mut out);
+        for row in 0..2 {
+            for x in 0..4 {
+                let p = &out[(row * 4 + x) * 3..(row * 4 + x) * 3 + 3];
+                if x < 2 {
+                    assert_eq!(p, [128, 128, 128], "{row},{x}");
+                } else {
+                    assert!(p[0] == 255 && p[1] < 128 && p[2] == 128, "{row},{x}: {p:?}");
+                }
+            }
         }
     }
 }

@@ -77,44 +77,54 @@ fn image_fixture_values_and_exact_pixels() {
     }
 }
 
+/// Largest per-channel |frame mean - LeRobot's frame mean| allowed. covla converts YUV by the
+/// BT.601 formula in floating point and rounds; LeRobot takes FFmpeg's fixed-point rgb24, which
+/// comes out slightly darker on average. Measured on the 16 README rows: max 0.00595 (1.5/255),
+/// mean 0.00434; the README rounds to 4 decimals. The margin is 0.0005; a neighbouring frame is
+/// at least 0.05 away.
+const MEAN_TOL: f64 = 0.0065;
+
 #[test]
 fn video_fixture_values_and_lerobot_decoded_means() {
     let ds = LeRobotDataset::open(fixture("lerobot_v30_video")).unwrap();
     check_values(&ds);
     let rows = expected_means("lerobot_v30_video");
-    let mut worst: f64 = 0.0;
+    let means =
+        |i: usize, cam: &str| channel_means(ds.get(i).unwrap().tensors[cam].as_f32().unwrap(), 3);
+    let worst_of = |m: &[f64], row: &ExpectedMeans| {
+        (0..3).map(|c| (m[c] - row.decoded[c]).abs()).fold(0.0, f64::max)
+    };
+    let (mut worst, mut sum) = (0f64, 0f64);
     for row in &rows {
-        let item = ds.get(row.index).unwrap();
-        let m = channel_means(item.tensors[&row.camera].as_f32().unwrap(), 3);
+        let m = means(row.index, &row.camera);
+        worst = worst.max(worst_of(&m, row));
         for c in 0..3 {
-            worst = worst.max((m[c] - row.decoded[c]).abs());
+            sum += (m[c] - row.decoded[c]).abs();
         }
+        // The neighbouring frame must not pass: an off-by-one-frame lookup fails this test.
+        let other = if row.index + 1 < 48 { row.index + 1 } else { row.index - 1 };
+        let off = worst_of(&means(other, &row.camera), row);
+        assert!(off > MEAN_TOL, "frame {other} passes as frame {} ({off})", row.index);
     }
-    eprintln!("worst |mean - LeRobot mean| = {worst:.6}");
-    // The README rounds to 4 decimals; an exact reproduction stays within half a unit of that.
-    assert!(worst <= 5.1e-5, "decoded means differ from LeRobot's by {worst}");
+    let mean = sum / (3 * rows.len()) as f64;
+    eprintln!("|frame mean - LeRobot frame mean|: max {worst:.6}, mean {mean:.6}");
+    assert!(
+        worst <= MEAN_TOL,
+        "decoded per-channel means differ from LeRobot's by up to {worst:.6} (mean {mean:.6}), \
+         allowed {MEAN_TOL}"
+    );
 }
 
 #[test]
-fn video_frames_close_to_plain_bt601_and_formula() {
-    use covla_data::yuv::YuvToRgb;
-    let simd = LeRobotDataset::open(fixture("lerobot_v30_video")).unwrap();
-    let plain = LeRobotDataset::open_with(
-        fixture("lerobot_v30_video"),
-        DatasetOptions { yuv: YuvToRgb::Plain, ..Default::default() },
-    )
-    .unwrap();
-    let mut max_diff = 0f32;
+fn video_frames_within_3_of_ffmpeg_rgb24_and_close_to_formula() {
+    let ds = LeRobotDataset::open(fixture("lerobot_v30_video")).unwrap();
+    let cams = [("observation.images.front", 48, 64), ("observation.images.wrist", 32, 32)];
     let mut max_formula = 0f32;
     for i in 0..48 {
         let (e, f) = episode_of(i);
-        let a = simd.get(i).unwrap();
-        let b = plain.get(i).unwrap();
-        for cam in ["observation.images.front", "observation.images.wrist"] {
-            let (x, y) = (a.tensors[cam].as_f32().unwrap(), b.tensors[cam].as_f32().unwrap());
-            for (p, q) in x.iter().zip(y) {
-                max_diff = max_diff.max((p - q).abs());
-            }
+        let item = ds.get(i).unwrap();
+        for (cam, _, _) in cams {
+            let x = item.tensors[cam].as_f32().unwrap();
             let (h, w, img) = formula_image(cam, e, f);
             for c in 0..3 {
                 for p in 0..h * w {
@@ -124,10 +134,38 @@ fn video_frames_close_to_plain_bt601_and_formula() {
             }
         }
     }
-    // The fixture README: plain BT.601 differs from FFmpeg's rgb24 by at most 3/255; AV1 at
-    // crf 30 differs from the formula by at most 0.4275.
-    assert!(max_diff <= 3.0 / 255.0 + 1e-6, "max diff to plain BT.601 {max_diff}");
-    assert!(max_formula <= 0.4275 + 2.0 / 255.0, "max diff to formula {max_formula}");
+    eprintln!("max |covla - formula| = {max_formula:.4}");
+    // The fixture README: AV1 at crf 30 puts LeRobot's frames up to 0.4275 from the formula, and
+    // the BT.601 formula is within 3/255 of LeRobot's (FFmpeg's) conversion.
+    assert!(max_formula <= 0.4275 + 3.0 / 255.0, "max diff to formula {max_formula}");
+
+    // Per pixel against FFmpeg's rgb24 output, what LeRobot's decoders return.
+    if covla_data::ffmpeg::find().is_none() {
+        println!("skipping the per-pixel FFmpeg check: the `ffmpeg` program is not on PATH");
+        return;
+    }
+    for (cam, h, w) in cams {
+        let path =
+            fixture("lerobot_v30_video").join(format!("videos/{cam}/chunk-000/file-000.mp4"));
+        let frames = covla_data::ffmpeg::decode_all(&path, w, h).unwrap();
+        assert_eq!(frames.len(), 48, "{cam}");
+        let (mut worst, mut sum, mut n) = (0u8, 0u64, 0u64);
+        for (i, fr) in frames.iter().enumerate() {
+            let mine = ds.get(i).unwrap().tensors[cam].as_f32().unwrap().to_vec();
+            for c in 0..3 {
+                for p in 0..h * w {
+                    let d =
+                        ((mine[c * h * w + p] * 255.0).round() as u8).abs_diff(fr.data[p * 3 + c]);
+                    worst = worst.max(d);
+                    sum += u64::from(d);
+                    n += 1;
+                }
+            }
+        }
+        let mean = sum as f64 / n as f64;
+        eprintln!("{cam}: |covla - ffmpeg rgb24| max {worst}/255, mean {mean:.3}/255");
+        assert!(worst <= 3, "{cam}: {worst}/255 from FFmpeg's rgb24 (mean {mean:.3}/255)");
+    }
 }
 
 #[test]

@@ -52,6 +52,26 @@ fn write_then_read_back_matches_lerobot_fixture() {
     assert!(w.add_frame(bad).is_err());
     w.finalize().unwrap();
 
+    // LeRobot looks tasks up through the pandas index: the schema must declare it, as the
+    // fixture (written by pandas) does.
+    let pandas = |p: std::path::PathBuf| -> Value {
+        let f = std::fs::File::open(p).unwrap();
+        let r = parquet::file::reader::SerializedFileReader::new(f).unwrap();
+        use parquet::file::reader::FileReader;
+        let kv = r.metadata().file_metadata().key_value_metadata().cloned().unwrap_or_default();
+        let arrow = kv.iter().find(|k| k.key == "ARROW:schema");
+        assert!(arrow.is_some(), "no arrow schema in tasks.parquet");
+        let schema = parquet::arrow::parquet_to_arrow_schema(
+            r.metadata().file_metadata().schema_descr(),
+            Some(&kv),
+        )
+        .unwrap();
+        serde_json::from_str(schema.metadata().get("pandas").expect("pandas metadata")).unwrap()
+    };
+    let ours_idx = pandas(dir.join("meta/tasks.parquet"))["index_columns"].clone();
+    let theirs_idx = pandas(fixture("lerobot_v30_image").join("meta/tasks.parquet"))["index_columns"].clone();
+    assert_eq!(ours_idx, theirs_idx);
+
     let ours = LeRobotDataset::open(&dir).unwrap();
     let theirs = LeRobotDataset::open(fixture("lerobot_v30_image")).unwrap();
     assert_eq!(ours.len(), 48);
@@ -62,29 +82,39 @@ fn write_then_read_back_matches_lerobot_fixture() {
         assert_eq!(a.task, b.task);
     }
     let (s, t) = (ours.meta().stats.as_ref().unwrap(), theirs.meta().stats.as_ref().unwrap());
+    let mut worst = (0f64, String::new());
     for (feat, m) in t {
-        for stat in ["min", "max", "mean", "std", "count"] {
+        for stat in ["min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"] {
             let (x, y) = (&s[feat][stat], &m[stat]);
             assert_eq!(x.shape, y.shape, "{feat}/{stat}");
+            assert_eq!(x.values.len(), y.values.len(), "{feat}/{stat}");
             for (p, q) in x.values.iter().zip(&y.values) {
-                // lerobot reduces in float32 numpy; ours in f64.
-                // Known gap: image std differs from lerobot's by ~2e-4 (per-episode image std rule
-                // not reproduced exactly yet); vector stats agree to 1e-6.
-                let tol = match stat {
-                    "std" if feat.contains("images") => 1e-3,
-                    "std" | "mean" => 1e-6,
-                    _ if feat.contains("images") => 1e-6, // float32 image values
-                    _ => 1e-9,
-                };
-                assert!((p - q).abs() <= tol * q.abs().max(1.0), "{feat}/{stat}: {p} vs {q}");
+                // Per-episode mean and std follow lerobot's float32 arithmetic and quantiles its
+                // 5,000-bin histogram estimate (numpy's linear rule would be off by up to half a
+                // frame step here, e.g. timestamp q50 0.7833 instead of 0.7335); what remains
+                // is float32 storage of the per-episode stats.
+                let tol = 1e-7 * q.abs().max(1.0);
+                let rel = (p - q).abs() / q.abs().max(1.0);
+                if rel > worst.0 {
+                    worst = (rel, format!("{feat}/{stat}"));
+                }
+                assert!((p - q).abs() <= tol, "{feat}/{stat}: {p} vs {q}");
             }
         }
-        for stat in ["q01", "q50", "q99"] {
-            assert_eq!(s[feat][stat].values.len(), m[stat].values.len(), "{feat}/{stat}");
-        }
     }
+    println!("worst stats difference to lerobot: {:.2e} ({})", worst.0, worst.1);
     // Per-episode stats round-trip through the episodes parquet, images as (3, 1, 1).
     let ep = ours.meta().episodes[1].stats.as_ref().unwrap();
     assert_eq!(ep["observation.images.front"]["mean"].shape, vec![3, 1, 1]);
     assert_eq!(ep["observation.state"]["min"].values[0], 1000.0);
+}
+
+#[cfg(not(feature = "av1-encode"))]
+#[test]
+fn video_features_without_the_encoder_are_a_clear_error() {
+    let dir = scratch("write-no-av1").join("ds");
+    let features =
+        BTreeMap::from([("observation.images.cam".to_string(), feature("video", vec![32, 32, 3]))]);
+    let err = DatasetWriter::create(&dir, 10, "x", features).unwrap_err();
+    assert!(err.to_string().contains("`av1-encode`"), "{err}");
 }

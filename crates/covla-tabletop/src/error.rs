@@ -75,6 +75,21 @@ pub enum TabletopError {
     /// Image encoding parameters are invalid (empty frame list, size mismatch, too large).
     #[error("cannot encode image: {0}")]
     Encode(String),
+    /// Reading or writing a LeRobot dataset failed.
+    #[error("dataset: {0}")]
+    Dataset(#[from] covla_data::DataError),
+    /// The expert kept failing a task while recording demonstrations.
+    #[error(
+        "the expert failed task {task_id} too often: {kept} successful episodes after {attempts} attempts"
+    )]
+    ExpertFailed {
+        /// Task id.
+        task_id: String,
+        /// Successful episodes so far.
+        kept: usize,
+        /// Episodes tried.
+        attempts: usize,
+    },
     /// Writing a file failed.
     #[error("cannot write {path}: {source}")]
     Io {

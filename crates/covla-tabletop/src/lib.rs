@@ -17,7 +17,8 @@
 //!
 //! Modules: [`scene`] (state, coordinate frame, kinematic rules), [`render`] (cameras and image
 //! layout), [`env`](mod@env) (episodes and observations), [`suites`] (tasks), [`expert`] and
-//! [`policy`] (policies), [`eval`] (closed-loop evaluation), [`image_io`] (PNG/GIF), [`bench`](mod@bench).
+//! [`policy`] (policies), [`eval`] (closed-loop evaluation), [`record`](mod@record)
+//! (expert demonstrations as a LeRobot dataset), [`image_io`] (PNG/GIF), [`bench`](mod@bench).
 
 pub mod bench;
 pub mod env;
@@ -26,6 +27,7 @@ pub mod eval;
 pub mod expert;
 pub mod image_io;
 pub mod policy;
+pub mod record;
 pub mod render;
 pub mod rng;
 pub mod scene;
@@ -39,6 +41,7 @@ pub use eval::{
 };
 pub use expert::{ExpertConfig, ExpertPolicy};
 pub use policy::{BUILTIN_POLICIES, Policy, PolicyError, PolicyInput, RandomPolicy, builtin};
+pub use record::{DemoConfig, RecordReport, RecordedEpisode, record, record_with};
 pub use render::{Camera, Image, Renderer};
 pub use scene::{Action, Colour, ObjectKind, ReceptacleKind, Scene, Shape};
 pub use suites::{Placement, Suite, Task, TaskInfo};

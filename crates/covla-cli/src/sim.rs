@@ -1,0 +1,46 @@
+use std::path::PathBuf;
+
+use covla_tabletop::Suite;
+
+/// `covla sim ...`: the built-in tabletop benchmark.
+#[derive(clap::Subcommand)]
+pub enum Sim {
+    /// Record scripted-expert demonstrations as a LeRobot v3.0 dataset.
+    Record {
+        /// Suite: spatial, object, goal or long.
+        #[arg(long, default_value = "spatial")]
+        suite: String,
+        /// Successful episodes per task (failed expert attempts are discarded).
+        #[arg(long, default_value_t = 50)]
+        episodes_per_task: usize,
+        /// Output dataset folder (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+        /// Store cameras as AV1 video instead of PNG images.
+        #[arg(long)]
+        video: bool,
+        /// Camera resolution (32 to 256).
+        #[arg(long, default_value_t = 64)]
+        resolution: usize,
+        /// Seed of the initial states and the expert's noise.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+pub fn run(s: &Sim) -> anyhow::Result<()> {
+    let Sim::Record { suite, episodes_per_task, out, video, resolution, seed } = s;
+    let suite: Suite = suite.parse()?;
+    let r =
+        covla_tabletop::record::record(suite, *episodes_per_task, *seed, out, *video, *resolution)?;
+    println!(
+        "wrote {} episodes ({} frames, {} discarded expert failures) of the {} suite to {} in {:.1} s",
+        r.episodes.len(),
+        r.frames,
+        r.discarded,
+        suite.name(),
+        r.out_dir.display(),
+        r.seconds
+    );
+    Ok(())
+}

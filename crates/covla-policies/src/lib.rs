@@ -1,0 +1,18 @@
+//! VLA policies on libtorch (tch): SmolVLA faithful to LeRobot 0.6.1, its checkpoints in and
+//! out, and the pieces local federated training needs.
+//!
+//! The engine sits behind [`nn`]; models are written against it, with variable names equal to
+//! LeRobot's state-dict keys. CPU and CUDA run the same code, selected by [`nn::Device`].
+
+mod error;
+pub mod hub;
+pub mod lora;
+pub mod nn;
+pub mod processor;
+pub mod smolvla;
+pub mod st_torch;
+pub mod tabletop;
+pub mod tokenizer;
+pub mod train;
+
+pub use error::{PolicyError, Result};

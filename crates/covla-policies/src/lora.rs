@@ -1,0 +1,333 @@
+//! LoRA and SoRA adapters on SmolVLA: targets, PEFT adapter folders in and out, merge/unmerge,
+//! SoRA pruning.
+//!
+//! Inside covla an adapter on the linear layer at path `P` is `P.lora_A.weight` (r, in),
+//! `P.lora_B.weight` (out, r) and, for SoRA, `P.lora_gate` (r,). PEFT saves
+//! `base_model.model.P.lora_A.weight`; the prefix is mapped here and nowhere else.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use covla_params::{DType, Data, ParamSet, Role};
+use regex::Regex;
+use serde_json::{Value, json};
+
+use crate::nn::{Kind, Linear, paramset_tensor};
+use crate::smolvla::policy::{SmolVlaPolicy, TrainMode, read_safetensors};
+use crate::{PolicyError, Result};
+
+/// PEFT's key prefix for the wrapped model.
+pub const PEFT_PREFIX: &str = "base_model.model.";
+
+/// LeRobot's default SmolVLA targets: the expert's q/v projections and the five projections.
+pub const LEROBOT_DEFAULT_TARGETS: &str = r"(model\.vlm_with_expert\.lm_expert\..*\.(q|v)_proj|model\.(state_proj|action_in_proj|action_out_proj|action_time_mlp_in|action_time_mlp_out))";
+
+/// Every linear layer of the expert plus the five projections.
+pub const EXPERT_AND_PROJECTIONS: &str = r"(model\.vlm_with_expert\.lm_expert\..*_proj|model\.(state_proj|action_in_proj|action_out_proj|action_time_mlp_in|action_time_mlp_out))";
+
+/// Every linear layer, the VLM's included (vision, connector, text), except the unused lm_head.
+pub const ALL_LINEAR: &str = r"(model\.vlm_with_expert\.(vlm\.model\..*|lm_expert\..*)|model\.(state_proj|action_in_proj|action_out_proj|action_time_mlp_in|action_time_mlp_out))";
+
+type Matcher = Box<dyn Fn(&str) -> bool>;
+
+/// Which linear layers get adapters.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LoraTargets {
+    /// [`LEROBOT_DEFAULT_TARGETS`] (what `lerobot-train --peft.r=…` uses).
+    LeRobotDefault,
+    /// [`EXPERT_AND_PROJECTIONS`].
+    ExpertAndProjections,
+    /// [`ALL_LINEAR`] (the Co-VLA paper's "all linear layers").
+    AllLinear,
+    /// A PEFT-style regex, matched against the whole module path.
+    Regex(String),
+    /// PEFT's list form: a module matches if its path equals an entry or ends with `.entry`.
+    Names(Vec<String>),
+}
+
+impl LoraTargets {
+    fn matcher(&self) -> Result<Matcher> {
+        let re = |s: &str| -> Result<Matcher> {
+            let r = Regex::new(&format!("^(?:{s})$"))
+                .map_err(|e| PolicyError::Config(format!("target regex: {e}")))?;
+            Ok(Box::new(move |k: &str| r.is_match(k)))
+        };
+        match self {
+            Self::LeRobotDefault => re(LEROBOT_DEFAULT_TARGETS),
+            Self::ExpertAndProjections => re(EXPERT_AND_PROJECTIONS),
+            Self::AllLinear => re(ALL_LINEAR),
+            Self::Regex(s) => re(s),
+            Self::Names(v) => {
+                let v = v.clone();
+                Ok(Box::new(move |k: &str| {
+                    v.iter().any(|t| k == t || k.ends_with(&format!(".{t}")))
+                }))
+            }
+        }
+    }
+}
+
+/// LoRA settings (PEFT's names).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LoraConfig {
+    /// Default rank.
+    pub r: i64,
+    /// Default alpha (scale = alpha / r).
+    pub lora_alpha: f64,
+    /// Target layers.
+    pub targets: LoraTargets,
+    /// Per-module ranks (PEFT `rank_pattern`, keys matched as `(.*\.)?key`).
+    pub rank_pattern: BTreeMap<String, i64>,
+    /// Per-module alphas (PEFT `alpha_pattern`).
+    pub alpha_pattern: BTreeMap<String, f64>,
+    /// Add a SoRA gate (f32) between A and B.
+    pub sora: bool,
+}
+
+impl LoraConfig {
+    /// PEFT defaults with rank `r` (alpha 8) on `targets`.
+    pub fn new(r: i64, targets: LoraTargets) -> Self {
+        Self {
+            r,
+            lora_alpha: 8.0,
+            targets,
+            rank_pattern: BTreeMap::new(),
+            alpha_pattern: BTreeMap::new(),
+            sora: false,
+        }
+    }
+
+    fn pattern<'a, V>(map: &'a BTreeMap<String, V>, key: &str) -> Option<&'a V> {
+        map.iter()
+            .find(|(k, _)| {
+                key == k.as_str()
+                    || Regex::new(&format!(r"^(.*\.)?(?:{k})$")).is_ok_and(|r| r.is_match(key))
+            })
+            .map(|(_, v)| v)
+    }
+
+    /// (rank, scale) for a module path.
+    pub fn rank_and_scale(&self, key: &str) -> (i64, f64) {
+        let r = *Self::pattern(&self.rank_pattern, key).unwrap_or(&self.r);
+        let a = *Self::pattern(&self.alpha_pattern, key).unwrap_or(&self.lora_alpha);
+        (r, a / r.max(1) as f64)
+    }
+
+    /// Reads PEFT's `adapter_config.json` (LoRA only, no DoRA/rsLoRA).
+    pub fn from_adapter_config(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
+        let bad = |m: String| PolicyError::Json { path: path.display().to_string(), message: m };
+        let v: Value = serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
+        if v.get("peft_type").and_then(Value::as_str).is_some_and(|t| t != "LORA") {
+            return Err(bad("peft_type is not LORA".into()));
+        }
+        for flag in ["use_dora", "use_rslora"] {
+            if v.get(flag).and_then(Value::as_bool) == Some(true) {
+                return Err(bad(format!("{flag} is not supported")));
+            }
+        }
+        let r = v.get("r").and_then(Value::as_i64).ok_or_else(|| bad("no `r`".into()))?;
+        let lora_alpha = v.get("lora_alpha").and_then(Value::as_f64).unwrap_or(8.0);
+        let targets = match v.get("target_modules") {
+            Some(Value::String(s)) => LoraTargets::Regex(s.clone()),
+            Some(Value::Array(a)) => LoraTargets::Names(
+                a.iter().filter_map(|x| x.as_str().map(str::to_string)).collect(),
+            ),
+            _ => return Err(bad("no `target_modules`".into())),
+        };
+        let map_i = |k: &str| -> BTreeMap<String, i64> {
+            v.get(k)
+                .and_then(Value::as_object)
+                .map(|m| m.iter().filter_map(|(a, b)| b.as_i64().map(|b| (a.clone(), b))).collect())
+                .unwrap_or_default()
+        };
+        let alpha_pattern = v
+            .get("alpha_pattern")
+            .and_then(Value::as_object)
+            .map(|m| m.iter().filter_map(|(a, b)| b.as_f64().map(|b| (a.clone(), b))).collect())
+            .unwrap_or_default();
+        Ok(Self {
+            r,
+            lora_alpha,
+            targets,
+            rank_pattern: map_i("rank_pattern"),
+            alpha_pattern,
+            sora: false,
+        })
+    }
+}
+
+impl SmolVlaPolicy {
+    /// Attaches fresh adapters to every target layer and makes only adapters trainable;
+    /// returns the adapted module paths.
+    pub fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
+        let m = cfg.targets.matcher()?;
+        let mut done = Vec::new();
+        for lin in self.model.linears_mut() {
+            if !m(lin.path()) {
+                continue;
+            }
+            let (r, s) = cfg.rank_and_scale(lin.path());
+            lin.add_lora(&mut self.store, r, s, cfg.sora)?;
+            done.push(lin.path().to_string());
+        }
+        if done.is_empty() {
+            return Err(PolicyError::Config("the LoRA targets match no linear layer".into()));
+        }
+        self.set_train_mode(TrainMode::AdapterOnly);
+        Ok(done)
+    }
+
+    /// Loads a PEFT adapter folder (`adapter_config.json`, `adapter_model.safetensors`):
+    /// adapters are attached where the config says and filled; any key the adapters do not
+    /// have, or adapter left unfilled, is an error.
+    pub fn load_peft_adapter(&mut self, dir: &Path) -> Result<Vec<String>> {
+        let cfg = LoraConfig::from_adapter_config(&dir.join("adapter_config.json"))?;
+        let modules = self.add_lora(&cfg)?;
+        let path = dir.join("adapter_model.safetensors");
+        let mut tensors = Vec::new();
+        let mut problems = Vec::new();
+        for (k, t) in read_safetensors(&path)? {
+            match k.strip_prefix(PEFT_PREFIX) {
+                Some(rest) => tensors.push((rest.replace(".default.", "."), t)),
+                None => problems.push(format!("key `{k}` lacks the `{PEFT_PREFIX}` prefix")),
+            }
+        }
+        let have: std::collections::BTreeSet<&str> =
+            tensors.iter().map(|(k, _)| k.as_str()).collect();
+        for m in &modules {
+            for leaf in ["lora_A.weight", "lora_B.weight"] {
+                let k = format!("{m}.{leaf}");
+                if !have.contains(k.as_str()) {
+                    problems.push(format!("missing key `{PEFT_PREFIX}{k}`"));
+                }
+            }
+        }
+        let src = path.display().to_string();
+        if !problems.is_empty() {
+            return Err(PolicyError::Checkpoint { source_name: src, problems });
+        }
+        self.store.load_tensors(&tensors, &src, false)?;
+        Ok(modules)
+    }
+
+    fn adapted(&mut self) -> Vec<&mut Linear> {
+        self.model.linears_mut().into_iter().filter(|l| l.lora.is_some()).collect()
+    }
+
+    /// Folds every adapter into its base weight.
+    pub fn merge_lora(&mut self) -> Result<()> {
+        self.adapted().into_iter().try_for_each(Linear::merge)
+    }
+
+    /// Takes every merged adapter back out.
+    pub fn unmerge_lora(&mut self) -> Result<()> {
+        self.adapted().into_iter().try_for_each(Linear::unmerge)
+    }
+
+    /// Writes the adapters as a PEFT folder LeRobot loads. SoRA gates are folded into B and
+    /// zero-gate ranks pruned; per-module ranks and alphas go to rank_pattern/alpha_pattern so
+    /// that every module keeps its scale s.
+    pub fn save_peft_adapter(&mut self, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
+        let mut set = ParamSet::new();
+        let mut rank_pattern = serde_json::Map::new();
+        let mut alpha_pattern = serde_json::Map::new();
+        let mut targets = Vec::new();
+        let mut entries = Vec::new();
+        for lin in self.adapted() {
+            let Some(l) = &lin.lora else { continue };
+            let _g = tch::no_grad_guard();
+            let (mut a, mut b) = (l.a.shallow_clone(), l.b.shallow_clone());
+            if let Some(g) = &l.gate {
+                let keep = g.f_ne(0.0)?.f_nonzero()?.f_squeeze_dim(1)?;
+                let gk = g.f_index_select(0, &keep)?;
+                a = a.f_index_select(0, &keep)?;
+                b = b
+                    .f_to_kind(Kind::Float)?
+                    .f_index_select(1, &keep)?
+                    .f_mul(&gk.f_unsqueeze(0)?)?
+                    .f_to_kind(l.b.kind())?;
+            }
+            let r = a.size()[0];
+            entries.push((lin.path().to_string(), a, b, r, l.scale));
+        }
+        entries.retain(|e| e.3 > 0);
+        let (dr, ds) = match entries.first() {
+            Some(e) => (e.3, e.4),
+            None => return Err(PolicyError::Config("no adapter to save".into())),
+        };
+        let default_alpha = ds * dr as f64;
+        for (path, a, b, r, s) in entries {
+            if r != dr {
+                rank_pattern.insert(path.clone(), json!(r));
+            }
+            let alpha = s * r as f64;
+            if (alpha - default_alpha).abs() > 1e-12 * default_alpha.abs().max(1.0) {
+                alpha_pattern.insert(path.clone(), json!(alpha));
+            }
+            set.push(
+                format!("{PEFT_PREFIX}{path}.lora_A.weight"),
+                paramset_tensor(&path, &a, Role::LoraA)?,
+            )?;
+            set.push(
+                format!("{PEFT_PREFIX}{path}.lora_B.weight"),
+                paramset_tensor(&path, &b, Role::LoraB)?,
+            )?;
+            targets.push(path);
+        }
+        std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
+        let escaped: Vec<String> = targets.iter().map(|t| regex::escape(t)).collect();
+        let cfg = json!({
+            "alpha_pattern": alpha_pattern,
+            "base_model_name_or_path": base_model_name_or_path,
+            "bias": "none",
+            "fan_in_fan_out": false,
+            "inference_mode": true,
+            "init_lora_weights": true,
+            "lora_alpha": default_alpha,
+            "lora_dropout": 0.0,
+            "modules_to_save": [],
+            "peft_type": "LORA",
+            "r": dr,
+            "rank_pattern": rank_pattern,
+            "target_modules": format!("({})", escaped.join("|")),
+            "task_type": null,
+            "use_dora": false,
+            "use_rslora": false,
+        });
+        let p = dir.join("adapter_config.json");
+        let text =
+            serde_json::to_string_pretty(&cfg).map_err(|e| PolicyError::Config(e.to_string()))?;
+        std::fs::write(&p, text).map_err(|e| PolicyError::io(&p, e))?;
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert("format".into(), "pt".into());
+        crate::st_torch::save(&set, &meta, &dir.join("adapter_model.safetensors"))?;
+        Ok(())
+    }
+
+    /// The adapter variables (A, B, gates) as a parameter set, covla names.
+    pub fn adapter_params(&self) -> Result<ParamSet> {
+        self.store.to_paramset(|n, _| crate::smolvla::policy::is_adapter_key(n))
+    }
+
+    /// Casts every variable but the SoRA gates to bf16 (or back to f32).
+    pub fn cast_weights(&mut self, dtype: DType) -> Result<()> {
+        let kind = crate::nn::kind_of_dtype(dtype);
+        self.store.cast(kind, |n| n.ends_with(".lora_gate"))
+    }
+}
+
+/// Soft-threshold-free pruning helper for tests and servers: the number of nonzero gate
+/// entries of each gated module.
+pub fn gate_ranks(set: &ParamSet) -> BTreeMap<String, usize> {
+    set.iter()
+        .filter_map(|(n, t)| {
+            let key = n.strip_suffix(".lora_gate")?;
+            let nz = match t.data() {
+                Data::F32(v) => v.iter().filter(|x| **x != 0.0).count(),
+                other => other.to_f64_vec().iter().filter(|x| **x != 0.0).count(),
+            };
+            Some((key.to_string(), nz))
+        })
+        .collect()
+}

@@ -1,0 +1,267 @@
+//! LeRobot 0.6.1's normaliser and unnormaliser processor steps, loaded from a saved pipeline
+//! (`policy_preprocessor.json` + `..._normalizer_processor.safetensors`,
+//! `policy_postprocessor.json` + `..._unnormalizer_processor.safetensors`).
+//!
+//! Modes and their maps (eps from the step config, 1e-8 by default):
+//! MEAN_STD (x − mean)/(std + eps), inverse x·std + mean; MIN_MAX 2(x − min)/d − 1 with
+//! d = max − min (eps where zero), inverse (x + 1)/2·d + min; QUANTILES / QUANTILE10 the same
+//! with q01/q99 or q10/q90, inverse (x + 1)·d/2 + q; IDENTITY unchanged. A feature without
+//! stats is left unchanged, as in LeRobot. The op order is LeRobot's, so results agree bit for bit.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use crate::nn::{Kind, Tensor};
+use crate::smolvla::config::{Feature, Ordered};
+use crate::smolvla::policy::{ACTION, Batch, read_safetensors};
+use crate::{PolicyError, Result};
+
+/// A normalisation mode (LeRobot's `NormalizationMode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NormMode {
+    /// Unchanged.
+    Identity,
+    /// (x − mean) / (std + eps).
+    MeanStd,
+    /// Affine map of [min, max] to [−1, 1].
+    MinMax,
+    /// Affine map of [q01, q99] to [−1, 1].
+    Quantiles,
+    /// Affine map of [q10, q90] to [−1, 1].
+    Quantile10,
+}
+
+impl NormMode {
+    /// Parses `IDENTITY`, `MEAN_STD`, `MIN_MAX`, `QUANTILES`, `QUANTILE10`.
+    pub fn parse(s: &str) -> Result<Self> {
+        Ok(match s {
+            "IDENTITY" => Self::Identity,
+            "MEAN_STD" => Self::MeanStd,
+            "MIN_MAX" => Self::MinMax,
+            "QUANTILES" => Self::Quantiles,
+            "QUANTILE10" => Self::Quantile10,
+            o => return Err(PolicyError::Config(format!("unknown normalization mode `{o}`"))),
+        })
+    }
+}
+
+/// Per-feature statistics: feature key -> stat name (`mean`, `std`, `min`, `max`, `q01`, ...) -> f32 tensor.
+pub type Stats = BTreeMap<String, BTreeMap<String, Tensor>>;
+
+/// One normaliser (or unnormaliser) step: features, mode per feature type, stats.
+#[derive(Debug)]
+pub struct Normalizer {
+    /// Features the step knows, in config order.
+    pub features: Vec<(String, Feature)>,
+    /// Mode per feature type (`VISUAL`, `STATE`, `ACTION`, ...); absent types are IDENTITY.
+    pub norm_map: Vec<(String, NormMode)>,
+    /// Division guard.
+    pub eps: f64,
+    /// When set, only these observation keys are transformed.
+    pub normalize_observation_keys: Option<Vec<String>>,
+    stats: Stats,
+}
+
+fn json_err(path: &Path, m: impl Into<String>) -> PolicyError {
+    PolicyError::Json { path: path.display().to_string(), message: m.into() }
+}
+
+impl Normalizer {
+    /// A step from features, a mode map and stats (f32; 1-D visual stats become (C, 1, 1)).
+    pub fn new(
+        features: Vec<(String, Feature)>,
+        norm_map: Vec<(String, NormMode)>,
+        eps: f64,
+        stats: Stats,
+    ) -> Result<Self> {
+        let mut n = Self { features, norm_map, eps, normalize_observation_keys: None, stats };
+        for (key, f) in &n.features {
+            let Some(s) = n.stats.get_mut(key) else { continue };
+            for t in s.values_mut() {
+                let mut v = t.f_to_kind(Kind::Float)?;
+                if f.kind == "VISUAL" && v.dim() == 1 {
+                    v = v.f_reshape([-1, 1, 1])?;
+                }
+                *t = v;
+            }
+        }
+        Ok(n)
+    }
+
+    /// Stats from a flat safetensors state (`"{feature}.{stat}"` keys, split at the last dot).
+    pub fn stats_from_flat(tensors: Vec<(String, Tensor)>) -> Stats {
+        let mut stats = Stats::new();
+        for (k, t) in tensors {
+            let (key, stat) = match k.rsplit_once('.') {
+                Some((a, b)) => (a.to_owned(), b.to_owned()),
+                None => (k.clone(), String::new()),
+            };
+            stats.entry(key).or_default().insert(stat, t);
+        }
+        stats
+    }
+
+    /// The step named `registry_name` (`normalizer_processor` or `unnormalizer_processor`) of a
+    /// saved pipeline JSON, with its `state_file` read from the same folder.
+    pub fn from_pipeline(path: &Path, registry_name: &str) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| json_err(path, e.to_string()))?;
+        let steps = v
+            .get("steps")
+            .and_then(|s| s.as_array())
+            .ok_or_else(|| json_err(path, "no `steps` list"))?;
+        let step = steps
+            .iter()
+            .find(|s| s.get("registry_name").and_then(|r| r.as_str()) == Some(registry_name))
+            .ok_or_else(|| json_err(path, format!("no `{registry_name}` step")))?;
+        let cfg = step.get("config").ok_or_else(|| json_err(path, "step without config"))?;
+        let features: Ordered<Feature> = serde_json::from_value(
+            cfg.get("features").cloned().unwrap_or(serde_json::json!({})),
+        )
+        .map_err(|e| json_err(path, format!("features: {e}")))?;
+        let raw_map: Ordered<String> = serde_json::from_value(
+            cfg.get("norm_map").cloned().unwrap_or(serde_json::json!({})),
+        )
+        .map_err(|e| json_err(path, format!("norm_map: {e}")))?;
+        let norm_map = raw_map
+            .0
+            .into_iter()
+            .map(|(k, m)| Ok((k, NormMode::parse(&m)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let eps = cfg.get("eps").and_then(|e| e.as_f64()).unwrap_or(1e-8);
+        let stats = match step.get("state_file").and_then(|s| s.as_str()) {
+            Some(f) => {
+                let dir = path.parent().unwrap_or(Path::new("."));
+                Self::stats_from_flat(read_safetensors(&dir.join(f))?)
+            }
+            None => Stats::new(),
+        };
+        let mut n = Self::new(features.0, norm_map, eps, stats)?;
+        n.normalize_observation_keys =
+            cfg.get("normalize_observation_keys").and_then(|k| k.as_array()).map(|a| {
+                a.iter().filter_map(|x| x.as_str().map(str::to_owned)).collect()
+            });
+        Ok(n)
+    }
+
+    /// The stats of one feature, if any.
+    pub fn stats(&self, key: &str) -> Option<&BTreeMap<String, Tensor>> {
+        self.stats.get(key)
+    }
+
+    /// The mode of a feature type (IDENTITY when unmapped).
+    pub fn mode(&self, feature_type: &str) -> NormMode {
+        self.norm_map.iter().find(|(k, _)| k == feature_type).map_or(NormMode::Identity, |(_, m)| *m)
+    }
+
+    /// `_apply_transform`: (un)normalises `t` (any shape broadcasting against the stats) as
+    /// feature `key` of type `feature_type`; returns a tensor of `t`'s shape and kind.
+    pub fn transform(&self, t: &Tensor, key: &str, feature_type: &str, inverse: bool) -> Result<Tensor> {
+        let mode = self.mode(feature_type);
+        let Some(stats) = self.stats.get(key) else { return Ok(t.shallow_clone()) };
+        if mode == NormMode::Identity {
+            return Ok(t.shallow_clone());
+        }
+        let stat = |name: &str| -> Result<Tensor> {
+            let s = stats.get(name).ok_or_else(|| {
+                PolicyError::Config(format!("{mode:?} normalisation of `{key}` needs stat `{name}`"))
+            })?;
+            Ok(s.f_to_kind(t.kind())?.f_to_device(t.device())?)
+        };
+        let eps_where_zero = |d: Tensor| -> Result<Tensor> {
+            let eps = Tensor::f_from_slice(&[self.eps])?.f_to_kind(t.kind())?.f_to_device(t.device())?;
+            Ok(eps.f_where_self(&d.f_eq(0.0)?, &d)?)
+        };
+        let (lo, hi) = match mode {
+            NormMode::MeanStd => {
+                let (mean, std) = (stat("mean")?, stat("std")?);
+                return Ok(if inverse {
+                    t.f_mul(&std)?.f_add(&mean)?
+                } else {
+                    t.f_sub(&mean)?.f_div(&std.f_add_scalar(self.eps)?)?
+                });
+            }
+            NormMode::MinMax => {
+                let (lo, hi) = (stat("min")?, stat("max")?);
+                let d = eps_where_zero(hi.f_sub(&lo)?)?;
+                return Ok(if inverse {
+                    t.f_add_scalar(1.0)?.f_div_scalar(2.0)?.f_mul(&d)?.f_add(&lo)?
+                } else {
+                    t.f_sub(&lo)?.f_mul_scalar(2.0)?.f_div(&d)?.f_sub_scalar(1.0)?
+                });
+            }
+            NormMode::Quantiles => (stat("q01")?, stat("q99")?),
+            NormMode::Quantile10 => (stat("q10")?, stat("q90")?),
+            NormMode::Identity => return Ok(t.shallow_clone()),
+        };
+        let d = eps_where_zero(hi.f_sub(&lo)?)?;
+        Ok(if inverse {
+            t.f_add_scalar(1.0)?.f_mul(&d)?.f_div_scalar(2.0)?.f_add(&lo)?
+        } else {
+            t.f_sub(&lo)?.f_mul_scalar(2.0)?.f_div(&d)?.f_sub_scalar(1.0)?
+        })
+    }
+
+    fn apply(&self, batch: &mut Batch, inverse: bool) -> Result<()> {
+        for (key, f) in &self.features {
+            if f.kind == "ACTION" {
+                continue;
+            }
+            if let Some(keys) = &self.normalize_observation_keys
+                && !keys.contains(key)
+            {
+                continue;
+            }
+            if let Some(t) = batch.get(key) {
+                let out = self.transform(t, key, &f.kind, inverse)?;
+                batch.insert(key.clone(), out);
+            }
+        }
+        if let Some(a) = batch.get(ACTION) {
+            let out = self.transform(a, ACTION, "ACTION", inverse)?;
+            batch.insert(ACTION.into(), out);
+        }
+        Ok(())
+    }
+
+    /// The normaliser step on a batch: observation features it knows, and `action`.
+    pub fn normalize(&self, batch: &mut Batch) -> Result<()> {
+        self.apply(batch, false)
+    }
+
+    /// The unnormaliser step on a batch.
+    pub fn unnormalize(&self, batch: &mut Batch) -> Result<()> {
+        self.apply(batch, true)
+    }
+
+    /// Unnormalises an action tensor (…, action_dim).
+    pub fn unnormalize_action(&self, action: &Tensor) -> Result<Tensor> {
+        self.transform(action, ACTION, "ACTION", true)
+    }
+}
+
+/// A policy folder's saved normaliser (input side) and unnormaliser (output side).
+#[derive(Debug)]
+pub struct PolicyProcessors {
+    /// `normalizer_processor` of `policy_preprocessor.json`.
+    pub normalizer: Normalizer,
+    /// `unnormalizer_processor` of `policy_postprocessor.json`.
+    pub unnormalizer: Normalizer,
+}
+
+impl PolicyProcessors {
+    /// Reads `policy_preprocessor.json` and `policy_postprocessor.json` in `dir`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        Ok(Self {
+            normalizer: Normalizer::from_pipeline(
+                &dir.join("policy_preprocessor.json"),
+                "normalizer_processor",
+            )?,
+            unnormalizer: Normalizer::from_pipeline(
+                &dir.join("policy_postprocessor.json"),
+                "unnormalizer_processor",
+            )?,
+        })
+    }
+}

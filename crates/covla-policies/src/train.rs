@@ -1,0 +1,438 @@
+//! Local training: AdamW as PyTorch's single-tensor implementation computes it, gradient-norm
+//! clipping as `clip_grad_norm_`, LeRobot's cosine schedule with warmup, and the
+//! [`covla_fed::LocalTrainer`] that federated strategies drive.
+
+use std::collections::HashMap;
+
+use covla_fed::{LocalJob, LocalReport, LocalTrainer, TrainError};
+use covla_params::ParamSet;
+
+use crate::nn::{Kind, Tensor, tensor_from_param};
+use crate::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy};
+use crate::{PolicyError, Result};
+
+/// AdamW hyper-parameters (LeRobot's `AdamWConfig`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamWConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// (beta1, beta2).
+    pub betas: (f64, f64),
+    /// Denominator epsilon.
+    pub eps: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// Max total gradient norm (≤ 0: no clipping).
+    pub grad_clip_norm: f64,
+}
+
+impl AdamWConfig {
+    /// SmolVLA's preset from its config (lr 1e-4, betas 0.9/0.95, eps 1e-8, wd 1e-10, clip 10).
+    pub fn from_smolvla(c: &SmolVlaConfig) -> Self {
+        Self {
+            lr: c.optimizer_lr,
+            betas: c.optimizer_betas,
+            eps: c.optimizer_eps,
+            weight_decay: c.optimizer_weight_decay,
+            grad_clip_norm: c.optimizer_grad_clip_norm,
+        }
+    }
+}
+
+struct Moments {
+    exp_avg: Tensor,
+    exp_avg_sq: Tensor,
+    step: u64,
+}
+
+/// AdamW with per-variable state keyed by name (so state survives re-loading values).
+pub struct AdamW {
+    /// Hyper-parameters.
+    pub config: AdamWConfig,
+    state: HashMap<String, Moments>,
+}
+
+impl std::fmt::Debug for AdamW {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AdamW")
+            .field("config", &self.config)
+            .field("tensors", &self.state.len())
+            .finish()
+    }
+}
+
+impl AdamW {
+    /// Fresh optimiser.
+    pub fn new(config: AdamWConfig) -> Self {
+        Self { config, state: HashMap::new() }
+    }
+
+    /// Forgets the moments and step counts.
+    pub fn reset(&mut self) {
+        self.state.clear();
+    }
+
+    /// One update of every variable that has a gradient, at learning rate `lr`. The op
+    /// sequence is `torch.optim.adamw`'s single-tensor path, so results agree bit for bit.
+    pub fn step(&mut self, params: &[(&str, &Tensor)], lr: f64) -> Result<()> {
+        let (b1, b2) = self.config.betas;
+        let (eps, wd) = (self.config.eps, self.config.weight_decay);
+        let _g = tch::no_grad_guard();
+        for (name, p) in params {
+            let grad = p.grad();
+            if !grad.defined() {
+                continue;
+            }
+            let m = match self.state.entry(name.to_string()) {
+                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
+                std::collections::hash_map::Entry::Vacant(e) => e.insert(Moments {
+                    exp_avg: p.f_zeros_like()?,
+                    exp_avg_sq: p.f_zeros_like()?,
+                    step: 0,
+                }),
+            };
+            m.step += 1;
+            let mut p = p.shallow_clone();
+            if wd != 0.0 {
+                let _ = p.f_mul_scalar_(1.0 - lr * wd)?;
+            }
+            let _ = m.exp_avg.f_lerp_(&grad, 1.0 - b1)?;
+            let _ = m.exp_avg_sq.f_mul_scalar_(b2)?;
+            // addcmul_(g, g, value=v) computes self + (v·g)·g: pre-scaling one factor keeps it exact.
+            let _ = m.exp_avg_sq.f_addcmul_(&grad.f_mul_scalar(1.0 - b2)?, &grad)?;
+            let step = m.step as f64;
+            let bc1 = 1.0 - b1.powf(step);
+            let bc2 = 1.0 - b2.powf(step);
+            let step_size = lr / bc1;
+            let denom = m.exp_avg_sq.f_sqrt()?.f_div_scalar(bc2.sqrt())?.f_add_scalar(eps)?;
+            let _ = p.f_addcdiv_(&m.exp_avg.f_mul_scalar(-step_size)?, &denom)?;
+        }
+        Ok(())
+    }
+}
+
+/// `clip_grad_norm_`: scales every gradient by min(1, max_norm / (‖g‖ + 1e-6)); returns ‖g‖.
+pub fn clip_grad_norm(params: &[(&str, &Tensor)], max_norm: f64) -> Result<f64> {
+    let _g = tch::no_grad_guard();
+    let grads: Vec<Tensor> = params.iter().map(|(_, p)| p.grad()).filter(|g| g.defined()).collect();
+    if grads.is_empty() {
+        return Ok(0.0);
+    }
+    let norms = grads.iter().map(|g| g.f_norm()).collect::<std::result::Result<Vec<_>, _>>()?;
+    let total = Tensor::f_stack(&norms, 0)?.f_norm()?;
+    if max_norm > 0.0 {
+        let coef =
+            total.f_add_scalar(1e-6)?.f_reciprocal()?.f_mul_scalar(max_norm)?.f_clamp_max(1.0)?;
+        for mut g in grads {
+            let _ = g.f_mul_(&coef.f_to_kind(g.kind())?)?;
+        }
+    }
+    Ok(total.f_double_value(&[])?)
+}
+
+/// LeRobot's `CosineDecayWithWarmupSchedulerConfig`, as a factor-free learning rate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CosineWarmup {
+    /// Peak learning rate.
+    pub peak_lr: f64,
+    /// Final learning rate.
+    pub decay_lr: f64,
+    /// Warmup steps (after auto-scaling).
+    pub warmup_steps: usize,
+    /// Decay steps (after auto-scaling).
+    pub decay_steps: usize,
+}
+
+impl CosineWarmup {
+    /// SmolVLA's preset, auto-scaled as LeRobot does when training is shorter than the decay.
+    pub fn from_smolvla(c: &SmolVlaConfig, num_training_steps: usize) -> Self {
+        let (mut w, mut d) = (c.scheduler_warmup_steps, c.scheduler_decay_steps);
+        if num_training_steps < d {
+            let scale = num_training_steps as f64 / d as f64;
+            w = (w as f64 * scale) as usize;
+            d = num_training_steps;
+        }
+        Self {
+            peak_lr: c.optimizer_lr,
+            decay_lr: c.scheduler_decay_lr,
+            warmup_steps: w,
+            decay_steps: d,
+        }
+    }
+
+    /// Learning rate at optimiser step `step` (0-based).
+    pub fn lr(&self, step: usize) -> f64 {
+        let factor = if step < self.warmup_steps {
+            let w = self.warmup_steps as f64;
+            if step == 0 {
+                1.0 / (w + 1.0)
+            } else {
+                let frac = 1.0 - step as f64 / w;
+                (1.0 / (w + 1.0) - 1.0) * frac + 1.0
+            }
+        } else {
+            let d = self.decay_steps.max(1) as f64;
+            let s = step.min(self.decay_steps) as f64;
+            let cosine = 0.5 * (1.0 + (std::f64::consts::PI * s / d).cos());
+            let alpha = self.decay_lr / self.peak_lr;
+            (1.0 - alpha) * cosine + alpha
+        };
+        self.peak_lr * factor
+    }
+}
+
+/// Where a trainer gets its batches (already on the policy's device or on the host).
+pub trait BatchSource {
+    /// The next training batch.
+    fn next_batch(&mut self) -> Result<Batch>;
+    /// Training samples behind this source.
+    fn num_samples(&self) -> u64;
+}
+
+/// Settings of local training beyond the optimiser.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainSettings {
+    /// Optimiser.
+    pub adamw: AdamWConfig,
+    /// Learning-rate schedule (None: constant `adamw.lr`).
+    pub schedule: Option<CosineWarmup>,
+    /// Micro-batches per optimiser step.
+    pub grad_accumulation: usize,
+}
+
+impl TrainSettings {
+    /// LeRobot's SmolVLA preset with the cosine schedule for `total_steps` steps.
+    pub fn smolvla(c: &SmolVlaConfig, total_steps: usize) -> Self {
+        Self {
+            adamw: AdamWConfig::from_smolvla(c),
+            schedule: Some(CosineWarmup::from_smolvla(c, total_steps)),
+            grad_accumulation: 1,
+        }
+    }
+}
+
+/// A federated client's local solver around a SmolVLA policy.
+#[derive(Debug)]
+pub struct SmolVlaTrainer<S> {
+    /// The policy being trained.
+    pub policy: SmolVlaPolicy,
+    /// Batches.
+    pub source: S,
+    /// Settings.
+    pub settings: TrainSettings,
+    opt: AdamW,
+    step: usize,
+}
+
+impl<S: BatchSource> SmolVlaTrainer<S> {
+    /// A trainer; the policy's trainable variables are what it optimises and exchanges.
+    pub fn new(policy: SmolVlaPolicy, source: S, settings: TrainSettings) -> Self {
+        Self { policy, source, opt: AdamW::new(settings.adamw), settings, step: 0 }
+    }
+
+    /// Optimiser steps taken so far (drives the schedule).
+    pub fn global_step(&self) -> usize {
+        self.step
+    }
+
+    /// One optimiser step on `loss_scale·f + rho/2‖x − c‖²`; returns the unscaled mean loss.
+    pub fn train_step(
+        &mut self,
+        loss_scale: f64,
+        prox: Option<(f64, &HashMap<String, Tensor>)>,
+    ) -> Result<f64> {
+        self.policy.store.zero_grad();
+        let accum = self.settings.grad_accumulation.max(1);
+        let mut total = 0.0;
+        for _ in 0..accum {
+            let batch = self.source.next_batch()?;
+            let out = self.policy.forward(&batch, None, None)?;
+            total += out.loss.f_double_value(&[])?;
+            out.loss.f_mul_scalar(loss_scale / accum as f64)?.f_backward()?;
+        }
+        let params: Vec<(&str, &Tensor)> = self.policy.store.trainable();
+        if let Some((rho, center)) = prox {
+            // ∇ rho/2‖x − c‖² = rho (x − c), added where backward left the loss gradient.
+            let _g = tch::no_grad_guard();
+            for (name, p) in &params {
+                let Some(c) = center.get(*name) else { continue };
+                let mut g = p.grad();
+                let d = p.f_sub(c)?.f_mul_scalar(rho)?;
+                if g.defined() {
+                    let _ = g.f_add_(&d)?;
+                } else {
+                    return Err(PolicyError::Input(format!("`{name}` has no gradient")));
+                }
+            }
+        }
+        if self.settings.adamw.grad_clip_norm > 0.0 {
+            clip_grad_norm(&params, self.settings.adamw.grad_clip_norm)?;
+        }
+        let lr = self.settings.schedule.map_or(self.settings.adamw.lr, |s| s.lr(self.step));
+        self.opt.step(&params, lr)?;
+        self.step += 1;
+        Ok(total / accum as f64)
+    }
+}
+
+impl<S: BatchSource> LocalTrainer for SmolVlaTrainer<S> {
+    fn load(&mut self, params: &ParamSet) -> std::result::Result<(), TrainError> {
+        Ok(self.policy.store.assign_paramset(params)?)
+    }
+
+    fn params(&self) -> std::result::Result<ParamSet, TrainError> {
+        Ok(self.policy.store.to_paramset(|_, p| p.trainable)?)
+    }
+
+    fn train(&mut self, job: &LocalJob<'_>) -> std::result::Result<LocalReport, TrainError> {
+        let center = match &job.prox {
+            Some(p) => {
+                let mut m = HashMap::new();
+                for (name, t) in p.center.iter() {
+                    let Some(var) = self.policy.store.get(name) else {
+                        return Err(Box::new(PolicyError::Input(format!(
+                            "prox centre has unknown `{name}`"
+                        ))));
+                    };
+                    let kind: Kind = var.tensor.kind();
+                    m.insert(
+                        name.to_string(),
+                        tensor_from_param(t, self.policy.store.device())?.f_to_kind(kind)?,
+                    );
+                }
+                Some((p.rho, m))
+            }
+            None => None,
+        };
+        let mut sum = 0.0;
+        for _ in 0..job.steps {
+            sum += self.train_step(job.loss_scale, center.as_ref().map(|(r, m)| (*r, m)))?;
+        }
+        Ok(LocalReport {
+            steps: job.steps,
+            mean_loss: if job.steps > 0 { sum / job.steps as f64 } else { 0.0 },
+        })
+    }
+
+    fn reset_optimizer(&mut self) {
+        self.opt.reset();
+    }
+
+    fn num_samples(&self) -> u64 {
+        self.source.num_samples()
+    }
+}
+
+/// A fixed list of batches served round-robin (a client whose data fits in memory).
+#[derive(Debug)]
+pub struct InMemoryBatches {
+    batches: Vec<Batch>,
+    next: usize,
+    samples: u64,
+}
+
+impl InMemoryBatches {
+    /// Serves `batches` in order, forever; `samples` is what the client reports.
+    pub fn new(batches: Vec<Batch>, samples: u64) -> Self {
+        Self { batches, next: 0, samples }
+    }
+}
+
+impl BatchSource for InMemoryBatches {
+    fn next_batch(&mut self) -> Result<Batch> {
+        if self.batches.is_empty() {
+            return Err(PolicyError::Input("no batches".into()));
+        }
+        let b = &self.batches[self.next % self.batches.len()];
+        self.next += 1;
+        Ok(b.iter().map(|(k, v)| (k.clone(), v.shallow_clone())).collect())
+    }
+
+    fn num_samples(&self) -> u64 {
+        self.samples
+    }
+}
+
+/// Converts a covla-data batch (row-major f32 arrays) to engine tensors on `device`, with the
+/// integer and boolean keys SmolVLA expects restored to int64 / bool.
+pub fn batch_from_host(b: &covla_data::sampler::Batch, device: crate::nn::Device) -> Result<Batch> {
+    let mut out = Batch::new();
+    for (k, (shape, v)) in &b.tensors {
+        let shape: Vec<i64> = shape.iter().map(|&d| d as i64).collect();
+        let t = Tensor::f_from_slice(v)?.f_reshape(&shape)?;
+        let t = if k == crate::smolvla::policy::OBS_TOKENS {
+            t.f_to_kind(Kind::Int64)?
+        } else if k == crate::smolvla::policy::OBS_TOKEN_MASK
+            || k.ends_with("_is_pad")
+            || k.ends_with("_padding_mask")
+        {
+            t.f_ne(0.0)?
+        } else {
+            t
+        };
+        out.insert(k.clone(), t.f_to_device(device.tch())?);
+    }
+    Ok(out)
+}
+
+/// Epochs of a covla-data loader, started by `make(epoch)` whenever the previous one ends
+/// (e.g. `|e| BatchLoader::new(ds.clone(), &frames, SamplerConfig { epoch: e, ..cfg.clone() })`).
+pub struct LoaderSource<F, I> {
+    make: F,
+    current: Option<I>,
+    epoch: u64,
+    device: crate::nn::Device,
+    samples: u64,
+}
+
+impl<F, I> std::fmt::Debug for LoaderSource<F, I> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LoaderSource")
+            .field("epoch", &self.epoch)
+            .field("samples", &self.samples)
+            .finish()
+    }
+}
+
+impl<F, I, E> LoaderSource<F, I>
+where
+    F: FnMut(u64) -> std::result::Result<I, E>,
+    I: Iterator<Item = std::result::Result<covla_data::sampler::Batch, E>>,
+    E: std::fmt::Display,
+{
+    /// A source over `samples` frames, its tensors moved to `device`.
+    pub fn new(make: F, samples: u64, device: crate::nn::Device) -> Self {
+        Self { make, current: None, epoch: 0, device, samples }
+    }
+}
+
+impl<F, I, E> BatchSource for LoaderSource<F, I>
+where
+    F: FnMut(u64) -> std::result::Result<I, E>,
+    I: Iterator<Item = std::result::Result<covla_data::sampler::Batch, E>>,
+    E: std::fmt::Display,
+{
+    fn next_batch(&mut self) -> Result<Batch> {
+        for _ in 0..2 {
+            if self.current.is_none() {
+                let it = (self.make)(self.epoch).map_err(|e| PolicyError::Input(e.to_string()))?;
+                self.epoch += 1;
+                self.current = Some(it);
+            }
+            if let Some(it) = &mut self.current {
+                match it.next() {
+                    Some(b) => {
+                        let b = b.map_err(|e| PolicyError::Input(e.to_string()))?;
+                        return batch_from_host(&b, self.device);
+                    }
+                    None => self.current = None,
+                }
+            }
+        }
+        Err(PolicyError::Input("the loader yields no batches".into()))
+    }
+
+    fn num_samples(&self) -> u64 {
+        self.samples
+    }
+}
