@@ -16,6 +16,22 @@ pub enum Bench {
         #[arg(long, default_value_t = 3)]
         repeats: usize,
     },
+    /// Data pipeline (decode + SmolVLA transform + batch) frames/s, against LeRobot's own
+    /// loader on the same files when a Python with lerobot is given.
+    Data {
+        /// Frames per synthetic dataset.
+        #[arg(long, default_value_t = 200)]
+        frames: usize,
+        /// Loader workers (covla threads; LeRobot DataLoader workers).
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
+        /// A Python interpreter with lerobot 0.6.1 installed, for the LeRobot baseline.
+        #[arg(long)]
+        lerobot_python: Option<std::path::PathBuf>,
+        /// Resize target of the SmolVLA transform (SmolVLA uses 512).
+        #[arg(long, default_value_t = 512)]
+        resize: usize,
+    },
     /// Tabletop environment steps per second with both cameras rendered, on one core.
     Tabletop {
         /// Camera resolutions to measure.
@@ -48,6 +64,9 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Bench::Data { frames, workers, lerobot_python, resize } => {
+            bench_data(*frames, *workers, lerobot_python.as_deref(), *resize)
+        }
         Bench::Tabletop { resolution, seconds } => {
             println!("{:<12} {:>12} {:>16}", "resolution", "steps/s", "ms per step");
             for &r in resolution {
@@ -62,4 +81,48 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn bench_data(
+    frames: usize,
+    workers: usize,
+    python: Option<&std::path::Path>,
+    resize: usize,
+) -> anyhow::Result<()> {
+    use covla_data::bench::{bench_dataset, synthetic_dataset};
+    use covla_data::sampler::ImageTransform;
+    let scratch = std::env::temp_dir().join(format!("covla-bench-data-{}", std::process::id()));
+    println!(
+        "{:<22} {:>12} {:>14} {:>8}   (decode + resize-with-pad to {resize} + [-1, 1] + batch 8, {workers} workers)",
+        "dataset", "covla fr/s", "LeRobot fr/s", "ratio"
+    );
+    for (dtype, name) in [("image", "png"), ("video", "av1")] {
+        for size in [64usize, 512] {
+            let dir = scratch.join(format!("{name}-{size}"));
+            let _ = std::fs::remove_dir_all(&dir);
+            synthetic_dataset(&dir, dtype, size, frames)?;
+            let ds = std::sync::Arc::new(covla_data::LeRobotDataset::open(&dir)?);
+            let ours = bench_dataset(ds, name, ImageTransform::SmolVla { size: resize }, workers)?;
+            let theirs = match python {
+                Some(py) => Some(covla_data::lerobot_baseline::lerobot_loader_fps(
+                    py, &dir, workers, resize,
+                )?),
+                None => None,
+            };
+            println!(
+                "{:<22} {:>12.1} {:>14} {:>8}",
+                format!("{name} {size}x{size}"),
+                ours.fps,
+                theirs.map_or("-".into(), |t| format!("{t:.1}")),
+                theirs.map_or("-".into(), |t| format!("{:.2}", ours.fps / t))
+            );
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+    }
+    if python.is_none() {
+        println!(
+            "(LeRobot not measured: pass --lerobot-python PATH to a Python with lerobot 0.6.1)"
+        );
+    }
+    Ok(())
 }

@@ -25,6 +25,7 @@ pub use tensor::{DType, Tensor, TensorData};
 pub mod bench;
 pub mod commands;
 pub mod hub;
+pub mod lerobot_baseline;
 pub mod normalize;
 pub mod sampler;
 pub mod split;

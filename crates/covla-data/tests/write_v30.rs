@@ -69,7 +69,8 @@ fn write_then_read_back_matches_lerobot_fixture() {
         serde_json::from_str(schema.metadata().get("pandas").expect("pandas metadata")).unwrap()
     };
     let ours_idx = pandas(dir.join("meta/tasks.parquet"))["index_columns"].clone();
-    let theirs_idx = pandas(fixture("lerobot_v30_image").join("meta/tasks.parquet"))["index_columns"].clone();
+    let theirs_idx =
+        pandas(fixture("lerobot_v30_image").join("meta/tasks.parquet"))["index_columns"].clone();
     assert_eq!(ours_idx, theirs_idx);
 
     let ours = LeRobotDataset::open(&dir).unwrap();
