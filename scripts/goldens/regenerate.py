@@ -502,7 +502,13 @@ def cmd_compare(args) -> int:
     for d in (out_dir, ref_dir):
         if not d.is_dir():
             raise GoldenError(f"not a folder: {d}")
+    import fnmatch
+
+    def ignored(rel: Path) -> bool:
+        return any(fnmatch.fnmatch(str(rel), pat) for pat in args.ignore)
+
     files = sorted(p.relative_to(ref_dir) for p in ref_dir.rglob("*.safetensors"))
+    files = [f for f in files if not ignored(f)]
     if not files:
         raise GoldenError(f"no .safetensors files under {ref_dir}")
     rows = []
@@ -541,6 +547,8 @@ def cmd_compare(args) -> int:
     jrows = []
     for p in sorted(ref_dir.rglob("*.json")):
         rel = p.relative_to(ref_dir)
+        if ignored(rel):
+            continue
         q = out_dir / rel
         if not q.is_file():
             jrows.append((str(rel), "MISSING in OUT_DIR"))
@@ -599,10 +607,26 @@ def max_diff(a, b) -> float:
     return (a.to(torch.float64) - b.to(torch.float64)).abs().max().item()
 
 
+def lerobot_results(policy_dir: Path, adapter: Path | None, inputs: dict) -> dict:
+    """Loss and action chunk of LeRobot's SmolVLAPolicy loaded from a folder (+ PEFT adapter)."""
+    import torch
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    policy = SmolVLAPolicy.from_pretrained(str(policy_dir), strict=True)
+    if adapter is not None:
+        from peft import PeftModel
+
+        policy = PeftModel.from_pretrained(policy, str(adapter)).get_base_model()
+    with torch.no_grad():
+        loss, _ = policy.forward(batch_of(inputs), noise=inputs["noise_train"],
+                                 time=inputs["time_train"])
+        chunk = policy.predict_action_chunk(batch_of(inputs), noise=inputs["noise_sample"])
+    return {"loss": loss.reshape(1), "predict_action_chunk": chunk, "policy": policy}
+
+
 def cmd_check_checkpoint(args) -> int:
     require_lerobot(need_peft=args.adapter is not None)
     import torch
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
     from safetensors.torch import load_file
 
     policy_dir = Path(args.policy_dir)
@@ -610,69 +634,68 @@ def cmd_check_checkpoint(args) -> int:
     for f in ("config.json", "model.safetensors"):
         if not (policy_dir / f).is_file():
             raise GoldenError(f"{policy_dir} is not a policy folder: {f} is missing")
+    adapter = Path(args.adapter) if args.adapter else None
+    if adapter is not None:
+        for f in ("adapter_config.json", "adapter_model.safetensors"):
+            if not (adapter / f).is_file():
+                raise GoldenError(f"{adapter} is not a PEFT adapter folder: {f} is missing")
     patch_offline_vlm(Path(args.vlm_config) if args.vlm_config else ref / "vlm_config.json")
     inputs = load_inputs(ref / "inputs.safetensors")
     golden = load_file(str(ref / "outputs.safetensors"))
     failures = []
 
-    def check(name, got, want):
+    def check(name, got, want, atol, what):
         d = max_diff(got, want)
-        ident = tensor_bytes(got.detach().contiguous()) == tensor_bytes(want)
-        ok = ident or d <= args.atol
-        print(f"  {name:<28} max|diff| {d:.3e}  {'identical' if ident else ('ok' if ok else 'FAIL')}")
+        ident = tensor_bytes(got.detach().contiguous()) == tensor_bytes(want.contiguous())
+        ok = ident or d <= atol
+        print(f"  {name:<26} vs {what:<34} max|diff| {d:.3e}  "
+              f"{'identical' if ident else ('ok (atol %g)' % atol if ok else 'FAIL')}")
         if not ok:
-            failures.append(name)
+            failures.append(f"{name} vs {what}")
 
-    print(f"SmolVLAPolicy.from_pretrained({str(policy_dir)!r}, strict=True)")
-    policy = SmolVLAPolicy.from_pretrained(str(policy_dir), strict=True)
-    ref_weights = ref / "policy" / "model.safetensors"
-    if ref_weights.is_file():
-        want = load_file(str(ref_weights))
-        sd = policy.state_dict()
-        differ = [k for k in want if k not in sd or not torch.equal(sd[k], want[k])]
-        print(f"  weights vs {ref_weights}: {len(want) - len(differ)}/{len(want)} equal"
-              + (f"; differ: {differ[:5]}" if differ else ""))
-        same_file = (policy_dir / "model.safetensors").read_bytes() == ref_weights.read_bytes()
-        print(f"  model.safetensors byte-identical to the reference: {same_file}")
-    with torch.no_grad():
-        loss, _ = policy.forward(batch_of(inputs), noise=inputs["noise_train"],
-                                 time=inputs["time_train"])
-        check("loss", loss.reshape(1), golden["loss"])
-        chunk = policy.predict_action_chunk(batch_of(inputs), noise=inputs["noise_sample"])
-        check("predict_action_chunk", chunk, golden["predict_action_chunk"])
-
-    if args.adapter:
-        from peft import PeftModel
-
-        adapter = Path(args.adapter)
-        for f in ("adapter_config.json", "adapter_model.safetensors"):
-            if not (adapter / f).is_file():
-                raise GoldenError(f"{adapter} is not a PEFT adapter folder: {f} is missing")
+    cases = [("", None, golden, ref / "policy", None)]
+    if adapter is not None:
         lgold = load_file(str(ref / "lora_outputs.safetensors"))
-        base = SmolVLAPolicy.from_pretrained(str(policy_dir), strict=True)
-        print(f"PeftModel.from_pretrained(policy, {str(adapter)!r})")
-        peft_model = PeftModel.from_pretrained(base, str(adapter))
-        lp = peft_model.get_base_model()
-        n_lora = sum(1 for n, _ in lp.named_parameters() if "lora_" in n)
-        print(f"  {n_lora} LoRA tensors injected")
-        ref_ad = ref / "lora" / "adapter_model.safetensors"
-        if ref_ad.is_file():
-            want = load_file(str(ref_ad))
-            sd = {n: p for n, p in lp.named_parameters()}
-            differ = []
-            for k, v in want.items():
-                name = k.removeprefix("base_model.model.").replace(".lora_A.weight",
-                       ".lora_A.default.weight").replace(".lora_B.weight", ".lora_B.default.weight")
-                if name not in sd or not torch.equal(sd[name].detach(), v):
-                    differ.append(k)
-            print(f"  adapter tensors vs {ref_ad}: {len(want) - len(differ)}/{len(want)} equal"
-                  + (f"; differ: {differ[:5]}" if differ else ""))
-        with torch.no_grad():
-            loss, _ = lp.forward(batch_of(inputs), noise=inputs["noise_train"],
-                                 time=inputs["time_train"])
-            check("lora.loss", loss.reshape(1), lgold["lora.loss"])
-            chunk = lp.predict_action_chunk(batch_of(inputs), noise=inputs["noise_sample"])
-            check("lora.predict_action_chunk", chunk, lgold["lora.predict_action_chunk"])
+        lgold = {k.removeprefix("lora."): v for k, v in lgold.items()}
+        cases.append(("lora.", adapter, lgold, ref / "policy", ref / "lora"))
+    for prefix, ad, gold, ref_policy, ref_adapter in cases:
+        print(f"SmolVLAPolicy.from_pretrained({str(policy_dir)!r}, strict=True)"
+              + (f" + PeftModel.from_pretrained(policy, {str(ad)!r})" if ad else ""))
+        got = lerobot_results(policy_dir, ad, inputs)
+        lp = got["policy"]
+        if ad is not None:
+            n_lora = sum(1 for n, _ in lp.named_parameters() if "lora_" in n)
+            print(f"  {n_lora} LoRA tensors injected")
+            ref_ad = ref / "lora" / "adapter_model.safetensors"
+            if ref_ad.is_file():
+                want = load_file(str(ref_ad))
+                sd = dict(lp.named_parameters())
+                differ = []
+                for k, v in want.items():
+                    name = k.removeprefix("base_model.model.")
+                    name = name.replace(".lora_A.weight", ".lora_A.default.weight")
+                    name = name.replace(".lora_B.weight", ".lora_B.default.weight")
+                    if name not in sd or not torch.equal(sd[name].detach(), v):
+                        differ.append(k)
+                print(f"  adapter tensors equal to {ref_ad}: {len(want) - len(differ)}/{len(want)}"
+                      + (f"; differ: {differ[:5]}" if differ else ""))
+        else:
+            ref_w = ref / "policy" / "model.safetensors"
+            if ref_w.is_file():
+                want = load_file(str(ref_w))
+                sd = lp.state_dict()
+                differ = [k for k in want if k not in sd or not torch.equal(sd[k], want[k])]
+                print(f"  state-dict tensors equal to {ref_w}: {len(want) - len(differ)}/{len(want)}"
+                      + (f"; differ: {differ[:5]}" if differ else ""))
+                same = (policy_dir / "model.safetensors").read_bytes() == ref_w.read_bytes()
+                print(f"  model.safetensors byte-identical to the reference file: {same}")
+        # 1) bit-exact against LeRobot's own folder run here, on this machine;
+        # 2) against the stored goldens (made on another CPU: MKL may round differently).
+        mine = lerobot_results(ref_policy, ref_adapter, inputs) if ref_policy.is_dir() else None
+        for key in ("loss", "predict_action_chunk"):
+            if mine is not None:
+                check(prefix + key, got[key], mine[key], 0.0, "reference folder, this machine")
+            check(prefix + key, got[key], gold[key], args.atol, "stored golden")
 
     if failures:
         raise GoldenError(f"check-checkpoint failed: {', '.join(failures)}")
@@ -903,6 +926,8 @@ def main(argv=None) -> int:
     p.add_argument("ref_dir")
     p.add_argument("--atol", type=float, default=0.0,
                    help="max abs diff accepted for a non-identical tensor (default 0)")
+    p.add_argument("--ignore", action="append", default=[], metavar="GLOB",
+                   help="skip reference files matching GLOB (relative path), e.g. 'processor/*'")
     p.set_defaults(fn=cmd_compare)
 
     p = sub.add_parser("check-checkpoint", help="LeRobot loads a policy folder (covla-written)")
@@ -910,7 +935,9 @@ def main(argv=None) -> int:
     p.add_argument("--adapter", help="a PEFT adapter folder to load on top of the policy")
     p.add_argument("--ref", default=str(SMOLVLA_REF), help="golden folder (inputs and outputs)")
     p.add_argument("--vlm-config", help="default: REF/vlm_config.json")
-    p.add_argument("--atol", type=float, default=0.0)
+    p.add_argument("--atol", type=float, default=1e-5,
+                   help="tolerance against the stored goldens (default 1e-5; the comparison with "
+                        "the reference folder run on this machine is always exact)")
     p.set_defaults(fn=cmd_check_checkpoint)
 
     p = sub.add_parser("datasets", help="rebuild the tiny v3.0 datasets with LeRobot's API")

@@ -1,0 +1,119 @@
+//! Step times of the tiny tabletop SmolVLA (`covla_policies::tabletop::tiny_tabletop_policy`)
+//! on the CPU: forward + backward + AdamW at batch 8 (every variable trainable, as from
+//! scratch), and `predict_action_chunk` (10 Euler steps, prefix cache) at batch 16. Inputs
+//! are real tabletop observations; training actions are random.
+//!
+//! ```text
+//! cargo run -p covla-policies --example tabletop_tiny_bench -- [THREADS=2] [REPS=10]
+//! ```
+
+use std::process::ExitCode;
+use std::time::Instant;
+
+use covla_policies::nn::{self, Device, Kind, Tensor};
+use covla_policies::smolvla::policy::{ACTION, ACTION_IS_PAD};
+use covla_policies::tabletop::{TabletopSmolVla, tiny_tabletop_policy};
+use covla_policies::train::{InMemoryBatches, SmolVlaTrainer, TrainSettings};
+use covla_tabletop::{Env, EnvConfig, Observation, Policy, PolicyInput, Suite};
+
+fn run() -> Result<(), Box<dyn std::error::Error>> {
+    let mut args = std::env::args().skip(1);
+    let threads: usize = args.next().map_or(Ok(2), |a| a.parse())?;
+    let reps: usize = args.next().map_or(Ok(10), |a| a.parse())?;
+    nn::set_num_threads(threads);
+    nn::manual_seed(0);
+    let env_cfg = EnvConfig::default();
+    let (policy, tok) = tiny_tabletop_policy(env_cfg.resolution, 0, Device::Cpu)?;
+    let params = policy.store.numel();
+    let trainable: usize = policy.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    let mut p = TabletopSmolVla::new(policy, tok)?;
+
+    let tasks: Vec<_> = Suite::ALL.iter().flat_map(|s| s.tasks()).collect();
+    let mut envs = Vec::new();
+    let mut obs: Vec<Observation> = Vec::new();
+    for (i, t) in tasks.iter().cycle().take(16).enumerate() {
+        let mut e = Env::new(t.clone(), &env_cfg, i as u64)?;
+        obs.push(e.observe());
+        envs.push(e);
+    }
+    let inputs: Vec<PolicyInput<'_>> = (0..16)
+        .map(|i| PolicyInput {
+            slot: i,
+            observation: &obs[i],
+            instruction: tasks[i % tasks.len()].instruction(),
+            task: tasks[i % tasks.len()].info(),
+            step: 0,
+            privileged: envs[i].scene(),
+        })
+        .collect();
+    for (i, t) in tasks.iter().cycle().take(16).enumerate() {
+        p.reset(i, t.info(), i as u64)?;
+    }
+
+    // Prediction at batch 16.
+    for _ in 0..2 {
+        p.act_batch(&inputs)?;
+    }
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        p.act_batch(&inputs)?;
+    }
+    let predict = t0.elapsed().as_secs_f64() / reps as f64;
+    // The model call alone, on a prepared batch (no image conversion or tokenisation).
+    let batch16 = p.batch(&inputs)?;
+    let c = &p.policy.config;
+    let noise =
+        Tensor::randn([16, c.chunk_size, c.max_action_dim], (Kind::Float, tch::Device::Cpu));
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        p.policy.predict_action_chunk(&batch16, Some(&noise))?;
+    }
+    let model_only = t0.elapsed().as_secs_f64() / reps as f64;
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        p.batch(&inputs)?;
+    }
+    let prep = t0.elapsed().as_secs_f64() / reps as f64;
+
+    // Training at batch 8.
+    let mut batch = p.batch(&inputs[..8])?;
+    let c = &p.policy.config;
+    batch.insert(
+        ACTION.into(),
+        Tensor::randn([8, c.chunk_size, 3], (Kind::Float, tch::Device::Cpu)),
+    );
+    batch.insert(
+        ACTION_IS_PAD.into(),
+        Tensor::zeros([8, c.chunk_size], (Kind::Bool, tch::Device::Cpu)),
+    );
+    let mut settings = TrainSettings::smolvla(c, 1000);
+    settings.schedule = None;
+    let mut tr = SmolVlaTrainer::new(p.policy, InMemoryBatches::new(vec![batch], 8), settings);
+    for _ in 0..2 {
+        tr.train_step(1.0, None)?;
+    }
+    let t0 = Instant::now();
+    let mut loss = 0.0;
+    for _ in 0..reps {
+        loss = tr.train_step(1.0, None)?;
+    }
+    let train = t0.elapsed().as_secs_f64() / reps as f64;
+    println!(
+        "tiny tabletop SmolVLA: {params} parameters, {trainable} trainable, {threads} threads"
+    );
+    println!("train step (fwd+bwd+AdamW) batch 8: {:.1} ms (loss {loss:.4})", train * 1e3);
+    println!("act_batch batch 16 (prep + predict): {:.1} ms", predict * 1e3);
+    println!("  predict_action_chunk alone:        {:.1} ms", model_only * 1e3);
+    println!("  batch preparation alone:           {:.1} ms", prep * 1e3);
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
