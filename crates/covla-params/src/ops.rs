@@ -72,11 +72,45 @@ pub trait Float:
     fn load(d: DataRef<'_>, start: usize, out: &mut [Self]);
     #[doc(hidden)]
     fn store(d: &mut DataMut<'_>, start: usize, src: &[Self]);
+    /// Copies `src` into `dst` (equal lengths), bypassing the cache where the platform can:
+    /// for outputs that are written once and not read again soon, this saves the read that a
+    /// cached store of a fresh line costs. Call [`Float::fence`] before the data is shared.
+    fn copy_streaming(dst: &mut [Self], src: &[Self]) {
+        dst.copy_from_slice(src);
+    }
+    /// Orders streaming stores before later stores (a no-op where there are none).
+    fn fence() {}
 }
 
 impl Float for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    fn copy_streaming(dst: &mut [Self], src: &[Self]) {
+        use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
+        let n = dst.len().min(src.len());
+        let mut i = 0;
+        while i < n && !(dst.as_ptr() as usize + 4 * i).is_multiple_of(16) {
+            dst[i] = src[i];
+            i += 1;
+        }
+        while i + 4 <= n {
+            // SAFETY: i + 4 <= n <= both lengths, so the 16 bytes read from `src` and written
+            // to `dst` lie inside the slices; `dst + i` is 16-byte aligned (the loop above
+            // stops on alignment and i then moves by 4 elements = 16 bytes), as _mm_stream_ps
+            // requires; SSE is part of the x86_64 baseline, so the intrinsics exist.
+            unsafe { _mm_stream_ps(dst.as_mut_ptr().add(i), _mm_loadu_ps(src.as_ptr().add(i))) };
+            i += 4;
+        }
+        dst[i..n].copy_from_slice(&src[i..n]);
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    fn fence() {
+        // SAFETY: sfence only orders stores; it has no memory-safety preconditions.
+        unsafe { std::arch::x86_64::_mm_sfence() };
+    }
     fn of(v: f64) -> Self {
         v as f32
     }
@@ -173,6 +207,8 @@ pub struct Block<'b, T> {
     pub role: Role,
     /// Elements in every slice.
     pub len: usize,
+    /// True when every slice is the operands' own memory (not a conversion buffer).
+    pub in_place: bool,
     /// Read-only operands.
     pub reads: Vec<&'b [T]>,
     /// Read-write operands.
@@ -357,6 +393,7 @@ fn run_jobs<T: Float, K: Kernel>(
                 name,
                 role: *role,
                 len,
+                in_place: all_native,
                 reads: Vec::with_capacity(nr),
                 updates: Vec::with_capacity(nu),
                 writes: Vec::with_capacity(nw),
@@ -428,25 +465,44 @@ struct WeightedSum<'a>(&'a [f64]);
 
 impl Kernel for WeightedSum<'_> {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        // Sub-blocks small enough that the accumulator stays in L1 while every input streams
-        // through once: one trip through memory for the output, none for partial sums.
-        const SUB: usize = 256;
+        // Short sub-blocks interleave all input streams finely (what the prefetchers like) while
+        // the accumulator stays in L1; inputs are folded in four at a time to cut its traffic.
+        const SUB: usize = 128;
         let out = &mut *b.writes[0];
+        let w: Vec<T> = self.0.iter().map(|&w| T::of(w)).collect();
         let mut acc = [T::ZERO; SUB];
         let mut off = 0;
         while off < b.len {
             let n = SUB.min(b.len - off);
             let acc = &mut acc[..n];
             acc.fill(T::ZERO);
-            for (x, &w) in b.reads.iter().zip(self.0) {
-                let w = T::of(w);
+            let mut i = 0;
+            while i + 4 <= b.reads.len() {
+                let (x0, x1, x2, x3) = (
+                    &b.reads[i][off..off + n],
+                    &b.reads[i + 1][off..off + n],
+                    &b.reads[i + 2][off..off + n],
+                    &b.reads[i + 3][off..off + n],
+                );
+                let (w0, w1, w2, w3) = (w[i], w[i + 1], w[i + 2], w[i + 3]);
+                for k in 0..n {
+                    acc[k] += w0 * x0[k] + w1 * x1[k] + w2 * x2[k] + w3 * x3[k];
+                }
+                i += 4;
+            }
+            for (x, &wi) in b.reads[i..].iter().zip(&w[i..]) {
                 for (a, &v) in acc.iter_mut().zip(&x[off..off + n]) {
-                    *a += w * v;
+                    *a += wi * v;
                 }
             }
-            out[off..off + n].copy_from_slice(acc);
+            if b.in_place {
+                T::copy_streaming(&mut out[off..off + n], acc);
+            } else {
+                out[off..off + n].copy_from_slice(acc);
+            }
             off += n;
         }
+        T::fence();
         0.0
     }
 }
