@@ -10,6 +10,18 @@ cd "$(dirname "$0")/.."
 
 TORCH_VERSION=2.11.0
 command -v cargo >/dev/null || { echo "covla needs a Rust toolchain (cargo) on PATH" >&2; exit 1; }
+# nasm assembles the AV1 decoder's SIMD kernels (the `asm` feature the CLI enables by default).
+if ! command -v nasm >/dev/null; then
+    if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+        echo "installing nasm (AV1 decoder assembly)"
+        apt-get update -qq >/dev/null && apt-get install -y -qq nasm >/dev/null
+    else
+        echo "covla's default build needs nasm (e.g. 'sudo apt-get install nasm'), or build the" >&2
+        echo "CLI with --no-default-features for the slower pure-Rust AV1 decoder" >&2
+        exit 1
+    fi
+fi
+
 PYTHON=${PYTHON:-python3}
 command -v "$PYTHON" >/dev/null || { echo "covla needs python3 (with venv) to install torch" >&2; exit 1; }
 

@@ -15,7 +15,7 @@ pub struct Measurement {
     pub name: String,
     /// Bytes read plus bytes written per pass.
     pub bytes: u64,
-    /// Best wall time over the repeats, seconds.
+    /// Median wall time over the repeats, seconds.
     pub seconds: f64,
 }
 
@@ -55,14 +55,10 @@ fn make_set(numel: usize, tensors: usize, fill: f32) -> Result<ParamSet, FedErro
     Ok(p)
 }
 
-fn best(repeats: usize, mut f: impl FnMut() -> Result<(), FedError>) -> Result<f64, FedError> {
-    let mut t = f64::INFINITY;
-    for _ in 0..repeats.max(1) {
-        let start = Instant::now();
-        f()?;
-        t = t.min(start.elapsed().as_secs_f64());
-    }
-    Ok(t)
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
 }
 
 fn parallel_copy(dst: &mut [f32], src: &[f32], threads: usize) {
@@ -89,46 +85,55 @@ pub fn aggregate(
         (0..clients).map(|i| make_set(params, 64, i as f32)).collect::<Result<_, _>>()?;
     let mut rows = Vec::new();
 
-    {
-        let src: Vec<f32> = (0..params).map(|k| (k % 1021) as f32).collect();
-        let mut dst = vec![0f32; params];
-        let t = best(repeats, || {
-            parallel_copy(&mut dst, &src, threads);
-            Ok(())
-        })?;
-        rows.push(Measurement { name: "memcpy (baseline)".into(), bytes: 2 * bytes, seconds: t });
-    }
-
+    // Memory bandwidth on a shared machine drifts from second to second, so the baseline and
+    // the passes are timed back to back within each repeat and the medians are compared.
+    let src: Vec<f32> = (0..params).map(|k| (k % 1021) as f32).collect();
+    let mut dst = vec![0f32; params];
     let mut out = inputs[0].zeros_like(Some(DType::F32));
     let refs: Vec<&ParamSet> = inputs.iter().collect();
     let w = vec![1.0 / clients as f64; clients];
-    let t = best(repeats, || Ok(ops::weighted_sum(&mut out, &refs, &w)?))?;
-    rows.push(Measurement {
-        name: format!("mean of {clients} clients (fused kernel)"),
-        bytes: (clients as u64 + 1) * bytes,
-        seconds: t,
-    });
-
-    // The Co-VLA client's relaxation pass: reads x, z, u; updates x̂; writes s.
-    if clients >= 3 {
-        let (x, z, u) = (&inputs[0], &inputs[1], &inputs[2]);
-        let mut xhat = inputs[0].zeros_like(Some(DType::F32));
-        let mut s = inputs[0].zeros_like(Some(DType::F32));
-        let alpha = 1.8;
-        let t = best(repeats, || {
+    let relax_ops = (clients >= 3).then(|| (&inputs[0], &inputs[1], &inputs[2]));
+    let mut xhat = inputs[0].zeros_like(Some(DType::F32));
+    let mut s = inputs[0].zeros_like(Some(DType::F32));
+    let mut times: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
+    // One untimed round first: it faults in the output pages.
+    for rep in 0..=repeats.max(1) {
+        let t0 = Instant::now();
+        parallel_copy(&mut dst, &src, threads);
+        let t1 = Instant::now();
+        ops::weighted_sum(&mut out, &refs, &w)?;
+        let t2 = Instant::now();
+        if let Some((x, z, u)) = relax_ops {
             ops::fused(
                 "co_vla.relax",
                 &[x, z, u],
                 &mut [&mut xhat],
                 &mut [&mut s],
-                &crate::admm::Relax { alpha },
+                &crate::admm::Relax { alpha: 1.8 },
             )?;
-            Ok(())
-        })?;
+        }
+        let t3 = Instant::now();
+        if rep > 0 {
+            times[0].push((t1 - t0).as_secs_f64());
+            times[1].push((t2 - t1).as_secs_f64());
+            times[2].push((t3 - t2).as_secs_f64());
+        }
+    }
+    rows.push(Measurement {
+        name: "memcpy (baseline)".into(),
+        bytes: 2 * bytes,
+        seconds: median(&times[0]),
+    });
+    rows.push(Measurement {
+        name: format!("mean of {clients} clients (fused kernel)"),
+        bytes: (clients as u64 + 1) * bytes,
+        seconds: median(&times[1]),
+    });
+    if relax_ops.is_some() {
         rows.push(Measurement {
             name: "co_vla client relax + upload (fused)".into(),
             bytes: 6 * bytes,
-            seconds: t,
+            seconds: median(&times[2]),
         });
     }
 
@@ -138,7 +143,7 @@ pub fn aggregate(
         let cfg = CoVlaConfig::default();
         let mut server = CoVlaServer::new(cfg, inputs[0].clone(), infos)?;
         // Cloning the uploads stands in for receiving them; only the aggregation is timed.
-        let mut agg = f64::INFINITY;
+        let mut agg = Vec::new();
         for _ in 0..repeats.max(1) {
             let round = server.round();
             let ups: Vec<(usize, Upload)> = inputs
@@ -158,12 +163,12 @@ pub fn aggregate(
                 .collect();
             let start = Instant::now();
             server.aggregate(ups)?;
-            agg = agg.min(start.elapsed().as_secs_f64());
+            agg.push(start.elapsed().as_secs_f64());
         }
         rows.push(Measurement {
             name: format!("co_vla server round, {clients} uploads (validate + mean)"),
             bytes: (clients as u64 + 1) * bytes,
-            seconds: agg,
+            seconds: median(&agg),
         });
     }
     ops::set_threads(0);
