@@ -12,8 +12,8 @@ pub enum Bench {
         /// Threads (0: one per core).
         #[arg(long, default_value_t = 0)]
         threads: usize,
-        /// Repeats (the best is kept).
-        #[arg(long, default_value_t = 3)]
+        /// Repeats (baseline and passes interleaved; medians reported).
+        #[arg(long, default_value_t = 7)]
         repeats: usize,
     },
     /// Data pipeline (decode + SmolVLA transform + batch) frames/s, against LeRobot's own
@@ -48,7 +48,7 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
         &Bench::Aggregate { params, clients, threads, repeats } => {
             let r = covla_fed::bench::aggregate(params, clients, threads, repeats)?;
             println!(
-                "{} clients x {} f32 parameters, {} threads, best of {repeats}",
+                "{} clients x {} f32 parameters, {} threads, median of {repeats} interleaved repeats",
                 r.clients, r.params, r.threads
             );
             println!("{:<52} {:>10} {:>9} {:>8}", "pass", "GB moved", "GB/s", "vs copy");

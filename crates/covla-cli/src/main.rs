@@ -4,6 +4,7 @@ mod bench;
 mod convex;
 mod dataset;
 mod eval;
+mod policy;
 mod sim;
 mod util;
 
@@ -30,6 +31,9 @@ enum Command {
     /// Evaluate a policy.
     #[command(subcommand)]
     Eval(eval::Eval),
+    /// SmolVLA policies: parameter counts, a forward pass on a saved batch.
+    #[command(subcommand)]
+    Policy(policy::Policy),
     /// Benchmarks that print their ratio against a baseline measured in the same run.
     #[command(subcommand)]
     Bench(bench::Bench),
@@ -41,6 +45,7 @@ fn main() -> anyhow::Result<()> {
         Command::Dataset(d) => dataset::run(&d),
         Command::Eval(e) => eval::run(&e),
         Command::Sim(s) => sim::run(&s),
+        Command::Policy(p) => policy::run(&p),
         Command::Bench(b) => bench::run(&b),
     }
 }

@@ -72,45 +72,11 @@ pub trait Float:
     fn load(d: DataRef<'_>, start: usize, out: &mut [Self]);
     #[doc(hidden)]
     fn store(d: &mut DataMut<'_>, start: usize, src: &[Self]);
-    /// Copies `src` into `dst` (equal lengths), bypassing the cache where the platform can:
-    /// for outputs that are written once and not read again soon, this saves the read that a
-    /// cached store of a fresh line costs. Call [`Float::fence`] before the data is shared.
-    fn copy_streaming(dst: &mut [Self], src: &[Self]) {
-        dst.copy_from_slice(src);
-    }
-    /// Orders streaming stores before later stores (a no-op where there are none).
-    fn fence() {}
 }
 
 impl Float for f32 {
     const ZERO: Self = 0.0;
     const ONE: Self = 1.0;
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    fn copy_streaming(dst: &mut [Self], src: &[Self]) {
-        use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
-        let n = dst.len().min(src.len());
-        let mut i = 0;
-        while i < n && !(dst.as_ptr() as usize + 4 * i).is_multiple_of(16) {
-            dst[i] = src[i];
-            i += 1;
-        }
-        while i + 4 <= n {
-            // SAFETY: i + 4 <= n <= both lengths, so the 16 bytes read from `src` and written
-            // to `dst` lie inside the slices; `dst + i` is 16-byte aligned (the loop above
-            // stops on alignment and i then moves by 4 elements = 16 bytes), as _mm_stream_ps
-            // requires; SSE is part of the x86_64 baseline, so the intrinsics exist.
-            unsafe { _mm_stream_ps(dst.as_mut_ptr().add(i), _mm_loadu_ps(src.as_ptr().add(i))) };
-            i += 4;
-        }
-        dst[i..n].copy_from_slice(&src[i..n]);
-    }
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    fn fence() {
-        // SAFETY: sfence only orders stores; it has no memory-safety preconditions.
-        unsafe { std::arch::x86_64::_mm_sfence() };
-    }
     fn of(v: f64) -> Self {
         v as f32
     }
@@ -467,6 +433,7 @@ impl Kernel for WeightedSum<'_> {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
         // Short sub-blocks interleave all input streams finely (what the prefetchers like) while
         // the accumulator stays in L1; inputs are folded in four at a time to cut its traffic.
+        // (Non-temporal stores for the output were tried and measured slower on this machine.)
         const SUB: usize = 128;
         let out = &mut *b.writes[0];
         let w: Vec<T> = self.0.iter().map(|&w| T::of(w)).collect();
@@ -495,14 +462,9 @@ impl Kernel for WeightedSum<'_> {
                     *a += wi * v;
                 }
             }
-            if b.in_place {
-                T::copy_streaming(&mut out[off..off + n], acc);
-            } else {
-                out[off..off + n].copy_from_slice(acc);
-            }
+            out[off..off + n].copy_from_slice(acc);
             off += n;
         }
-        T::fence();
         0.0
     }
 }

@@ -40,6 +40,8 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     Ok(())
 }
 
+// A command-line tool reports its failure on stderr.
+#[allow(clippy::print_stderr)]
 fn main() -> ExitCode {
     match run() {
         Ok(()) => ExitCode::SUCCESS,

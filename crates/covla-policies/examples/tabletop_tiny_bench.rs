@@ -1,7 +1,7 @@
 //! Step times of the tiny tabletop SmolVLA (`covla_policies::tabletop::tiny_tabletop_policy`)
 //! on the CPU: forward + backward + AdamW at batch 8 (every variable trainable, as from
 //! scratch), and `predict_action_chunk` (10 Euler steps, prefix cache) at batch 16. Inputs
-//! are real tabletop observations; training actions are random.
+//! are real tabletop observations; training actions are random. Prints medians over REPS.
 //!
 //! ```text
 //! cargo run -p covla-policies --example tabletop_tiny_bench -- [THREADS=2] [REPS=10]
@@ -50,30 +50,27 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
         p.reset(i, t.info(), i as u64)?;
     }
 
-    // Prediction at batch 16.
+    // Prediction at batch 16 (medians: a shared 2-core machine makes means noisy).
     for _ in 0..2 {
         p.act_batch(&inputs)?;
     }
-    let t0 = Instant::now();
-    for _ in 0..reps {
+    let predict = median_ms(reps, || {
         p.act_batch(&inputs)?;
-    }
-    let predict = t0.elapsed().as_secs_f64() / reps as f64;
+        Ok(())
+    })?;
     // The model call alone, on a prepared batch (no image conversion or tokenisation).
     let batch16 = p.batch(&inputs)?;
     let c = &p.policy.config;
     let noise =
         Tensor::randn([16, c.chunk_size, c.max_action_dim], (Kind::Float, tch::Device::Cpu));
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        p.policy.predict_action_chunk(&batch16, Some(&noise))?;
-    }
-    let model_only = t0.elapsed().as_secs_f64() / reps as f64;
-    let t0 = Instant::now();
-    for _ in 0..reps {
+    let model_only = median_ms(reps, || {
+        let _ = p.policy.predict_action_chunk(&batch16, Some(&noise))?;
+        Ok(())
+    })?;
+    let prep = median_ms(reps, || {
         p.batch(&inputs)?;
-    }
-    let prep = t0.elapsed().as_secs_f64() / reps as f64;
+        Ok(())
+    })?;
 
     // Training at batch 8.
     let mut batch = p.batch(&inputs[..8])?;
@@ -92,22 +89,38 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     for _ in 0..2 {
         tr.train_step(1.0, None)?;
     }
-    let t0 = Instant::now();
     let mut loss = 0.0;
-    for _ in 0..reps {
+    let train = median_ms(reps, || {
         loss = tr.train_step(1.0, None)?;
-    }
-    let train = t0.elapsed().as_secs_f64() / reps as f64;
+        Ok(())
+    })?;
     println!(
         "tiny tabletop SmolVLA: {params} parameters, {trainable} trainable, {threads} threads"
     );
-    println!("train step (fwd+bwd+AdamW) batch 8: {:.1} ms (loss {loss:.4})", train * 1e3);
-    println!("act_batch batch 16 (prep + predict): {:.1} ms", predict * 1e3);
-    println!("  predict_action_chunk alone:        {:.1} ms", model_only * 1e3);
-    println!("  batch preparation alone:           {:.1} ms", prep * 1e3);
+    println!("train step (fwd+bwd+AdamW) batch 8: {:.1} ms (loss {loss:.4})", train);
+    println!("act_batch batch 16 (prep + predict): {:.1} ms", predict);
+    println!("  predict_action_chunk alone:        {:.1} ms", model_only);
+    println!("  batch preparation alone:           {:.1} ms", prep);
     Ok(())
 }
 
+/// Median wall time of `reps` calls, in milliseconds.
+fn median_ms(
+    reps: usize,
+    mut f: impl FnMut() -> Result<(), Box<dyn std::error::Error>>,
+) -> Result<f64, Box<dyn std::error::Error>> {
+    let mut t = Vec::with_capacity(reps);
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        t.push(t0.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+// A command-line tool reports its failure on stderr.
+#[allow(clippy::print_stderr)]
 fn main() -> ExitCode {
     match run() {
         Ok(()) => ExitCode::SUCCESS,

@@ -52,8 +52,7 @@ impl HubCache {
     /// `models--{org}--{name}` for `org/name`.
     pub fn repo_dir(&self, repo_id: &str) -> Result<PathBuf> {
         let parts: Vec<&str> = repo_id.split('/').collect();
-        if parts.is_empty() || parts.len() > 2 || parts.iter().any(|p| p.is_empty() || *p == "..")
-        {
+        if parts.is_empty() || parts.len() > 2 || parts.iter().any(|p| p.is_empty() || *p == "..") {
             return Err(PolicyError::Hub {
                 repo_id: repo_id.into(),
                 message: "not of the form `org/name`".into(),

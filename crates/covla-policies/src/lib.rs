@@ -5,9 +5,12 @@
 //! LeRobot's state-dict keys. CPU and CUDA run the same code, selected by [`nn::Device`].
 
 mod error;
+pub mod forward;
 pub mod hub;
+pub mod info;
 pub mod lora;
 pub mod nn;
+pub mod pretrained;
 pub mod processor;
 pub mod smolvla;
 pub mod st_torch;

@@ -14,6 +14,7 @@ use std::path::Path;
 use crate::nn::{Kind, Tensor};
 use crate::smolvla::config::{Feature, Ordered};
 use crate::smolvla::policy::{ACTION, Batch, read_safetensors};
+use crate::tokenizer::PadTo;
 use crate::{PolicyError, Result};
 
 /// A normalisation mode (LeRobot's `NormalizationMode`).
@@ -116,14 +117,12 @@ impl Normalizer {
             .find(|s| s.get("registry_name").and_then(|r| r.as_str()) == Some(registry_name))
             .ok_or_else(|| json_err(path, format!("no `{registry_name}` step")))?;
         let cfg = step.get("config").ok_or_else(|| json_err(path, "step without config"))?;
-        let features: Ordered<Feature> = serde_json::from_value(
-            cfg.get("features").cloned().unwrap_or(serde_json::json!({})),
-        )
-        .map_err(|e| json_err(path, format!("features: {e}")))?;
-        let raw_map: Ordered<String> = serde_json::from_value(
-            cfg.get("norm_map").cloned().unwrap_or(serde_json::json!({})),
-        )
-        .map_err(|e| json_err(path, format!("norm_map: {e}")))?;
+        let features: Ordered<Feature> =
+            serde_json::from_value(cfg.get("features").cloned().unwrap_or(serde_json::json!({})))
+                .map_err(|e| json_err(path, format!("features: {e}")))?;
+        let raw_map: Ordered<String> =
+            serde_json::from_value(cfg.get("norm_map").cloned().unwrap_or(serde_json::json!({})))
+                .map_err(|e| json_err(path, format!("norm_map: {e}")))?;
         let norm_map = raw_map
             .0
             .into_iter()
@@ -138,10 +137,10 @@ impl Normalizer {
             None => Stats::new(),
         };
         let mut n = Self::new(features.0, norm_map, eps, stats)?;
-        n.normalize_observation_keys =
-            cfg.get("normalize_observation_keys").and_then(|k| k.as_array()).map(|a| {
-                a.iter().filter_map(|x| x.as_str().map(str::to_owned)).collect()
-            });
+        n.normalize_observation_keys = cfg
+            .get("normalize_observation_keys")
+            .and_then(|k| k.as_array())
+            .map(|a| a.iter().filter_map(|x| x.as_str().map(str::to_owned)).collect());
         Ok(n)
     }
 
@@ -152,12 +151,21 @@ impl Normalizer {
 
     /// The mode of a feature type (IDENTITY when unmapped).
     pub fn mode(&self, feature_type: &str) -> NormMode {
-        self.norm_map.iter().find(|(k, _)| k == feature_type).map_or(NormMode::Identity, |(_, m)| *m)
+        self.norm_map
+            .iter()
+            .find(|(k, _)| k == feature_type)
+            .map_or(NormMode::Identity, |(_, m)| *m)
     }
 
     /// `_apply_transform`: (un)normalises `t` (any shape broadcasting against the stats) as
     /// feature `key` of type `feature_type`; returns a tensor of `t`'s shape and kind.
-    pub fn transform(&self, t: &Tensor, key: &str, feature_type: &str, inverse: bool) -> Result<Tensor> {
+    pub fn transform(
+        &self,
+        t: &Tensor,
+        key: &str,
+        feature_type: &str,
+        inverse: bool,
+    ) -> Result<Tensor> {
         let mode = self.mode(feature_type);
         let Some(stats) = self.stats.get(key) else { return Ok(t.shallow_clone()) };
         if mode == NormMode::Identity {
@@ -165,12 +173,15 @@ impl Normalizer {
         }
         let stat = |name: &str| -> Result<Tensor> {
             let s = stats.get(name).ok_or_else(|| {
-                PolicyError::Config(format!("{mode:?} normalisation of `{key}` needs stat `{name}`"))
+                PolicyError::Config(format!(
+                    "{mode:?} normalisation of `{key}` needs stat `{name}`"
+                ))
             })?;
             Ok(s.f_to_kind(t.kind())?.f_to_device(t.device())?)
         };
         let eps_where_zero = |d: Tensor| -> Result<Tensor> {
-            let eps = Tensor::f_from_slice(&[self.eps])?.f_to_kind(t.kind())?.f_to_device(t.device())?;
+            let eps =
+                Tensor::f_from_slice(&[self.eps])?.f_to_kind(t.kind())?.f_to_device(t.device())?;
             Ok(eps.f_where_self(&d.f_eq(0.0)?, &d)?)
         };
         let (lo, hi) = match mode {
@@ -241,11 +252,59 @@ impl Normalizer {
     }
 }
 
-/// A policy folder's saved normaliser (input side) and unnormaliser (output side).
+/// The saved `tokenizer_processor` step's settings (full SmolVLA pipelines have one).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenizerStep {
+    /// Hub id or folder of the tokenizer (`vlm_model_name`), when saved.
+    pub tokenizer_name: Option<String>,
+    /// Truncation length.
+    pub max_length: usize,
+    /// `longest` or `max_length`.
+    pub padding: PadTo,
+}
+
+impl TokenizerStep {
+    /// The `tokenizer_processor` step of a pipeline JSON, if it has one. Settings covla does
+    /// not implement (left padding, no truncation) are an error rather than silently changed.
+    pub fn from_pipeline(path: &Path) -> Result<Option<Self>> {
+        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| json_err(path, e.to_string()))?;
+        let Some(step) = v.get("steps").and_then(|s| s.as_array()).and_then(|s| {
+            s.iter().find(|s| {
+                s.get("registry_name").and_then(|r| r.as_str()) == Some("tokenizer_processor")
+            })
+        }) else {
+            return Ok(None);
+        };
+        let cfg =
+            step.get("config").ok_or_else(|| json_err(path, "tokenizer step without config"))?;
+        let get_str = |k: &str| cfg.get(k).and_then(|x| x.as_str());
+        if get_str("padding_side").is_some_and(|s| s != "right") {
+            return Err(json_err(path, "tokenizer padding_side other than \"right\""));
+        }
+        if cfg.get("truncation").and_then(|t| t.as_bool()) == Some(false) {
+            return Err(json_err(path, "tokenizer without truncation"));
+        }
+        // LeRobot's `TokenizerProcessorStep` defaults: max_length 512, padding "max_length".
+        let max_length = cfg.get("max_length").and_then(|m| m.as_u64()).unwrap_or(512) as usize;
+        let padding = PadTo::parse(Some(get_str("padding").unwrap_or("max_length")))?;
+        Ok(Some(Self {
+            tokenizer_name: get_str("tokenizer_name").map(str::to_owned),
+            max_length,
+            padding,
+        }))
+    }
+}
+
+/// A policy folder's saved normaliser (input side), tokenizer settings and unnormaliser
+/// (output side).
 #[derive(Debug)]
 pub struct PolicyProcessors {
     /// `normalizer_processor` of `policy_preprocessor.json`.
     pub normalizer: Normalizer,
+    /// `tokenizer_processor` of `policy_preprocessor.json`, when present.
+    pub tokenizer: Option<TokenizerStep>,
     /// `unnormalizer_processor` of `policy_postprocessor.json`.
     pub unnormalizer: Normalizer,
 }
@@ -253,11 +312,10 @@ pub struct PolicyProcessors {
 impl PolicyProcessors {
     /// Reads `policy_preprocessor.json` and `policy_postprocessor.json` in `dir`.
     pub fn load(dir: &Path) -> Result<Self> {
+        let pre = dir.join("policy_preprocessor.json");
         Ok(Self {
-            normalizer: Normalizer::from_pipeline(
-                &dir.join("policy_preprocessor.json"),
-                "normalizer_processor",
-            )?,
+            normalizer: Normalizer::from_pipeline(&pre, "normalizer_processor")?,
+            tokenizer: TokenizerStep::from_pipeline(&pre)?,
             unnormalizer: Normalizer::from_pipeline(
                 &dir.join("policy_postprocessor.json"),
                 "unnormalizer_processor",

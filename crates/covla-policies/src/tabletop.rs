@@ -145,9 +145,9 @@ pub fn tiny_tabletop_config(resolution: usize, vocab_size: usize) -> (SmolVlaCon
     (config, vlm)
 }
 
-/// The tiny tabletop SmolVLA with seeded PyTorch-default random weights (Linear/Conv
-/// U(±1/√fan_in), embeddings N(0, 1), norms 1/0) and its tokenizer. Seeds libtorch's global
-/// generator, so build models one at a time.
+/// The tiny tabletop SmolVLA with seeded random weights drawn from PyTorch's default init
+/// distributions (Linear/Conv U(±1/√fan_in), embeddings N(0, 1), norms 1/0; see
+/// [`crate::nn::ParamStore::reinit_seeded`]) and its tokenizer.
 pub fn tiny_tabletop_policy(
     resolution: usize,
     seed: u64,
@@ -155,8 +155,9 @@ pub fn tiny_tabletop_policy(
 ) -> Result<(SmolVlaPolicy, LanguageTokenizer)> {
     let tokenizer = tabletop_tokenizer(TABLETOP_TOKENIZER_MAX_LENGTH)?;
     let (config, vlm) = tiny_tabletop_config(resolution, tokenizer.vocab_size());
-    crate::nn::manual_seed(seed);
-    Ok((SmolVlaPolicy::new(config, vlm, device)?, tokenizer))
+    let mut policy = SmolVlaPolicy::new(config, vlm, device)?;
+    policy.store.reinit_seeded(seed)?;
+    Ok((policy, tokenizer))
 }
 
 /// SmolVLA as a tabletop [`Policy`]: one `predict_action_chunk` per `act_batch` call.
@@ -245,7 +246,8 @@ impl TabletopSmolVla {
             }
             state.extend_from_slice(&i.observation.state);
         }
-        let state = Tensor::f_from_slice(&state)?.f_reshape([inputs.len() as i64, STATE_DIM as i64])?;
+        let state =
+            Tensor::f_from_slice(&state)?.f_reshape([inputs.len() as i64, STATE_DIM as i64])?;
         batch.insert(OBS_STATE.into(), state.f_to_device(dev)?);
         let tasks: Vec<&str> = inputs.iter().map(|i| i.instruction).collect();
         let (ids, mask) = self.tokenizer.tokenize(&tasks)?;
@@ -264,12 +266,17 @@ impl TabletopSmolVla {
         let per = (c.chunk_size * c.max_action_dim) as usize;
         let mut v = Vec::with_capacity(per * inputs.len());
         for i in inputs {
-            let rng = self.noise.get_mut(i.slot).ok_or_else(|| {
-                PolicyError::Input(format!("slot {} was never reset", i.slot))
-            })?;
+            let rng = self
+                .noise
+                .get_mut(i.slot)
+                .ok_or_else(|| PolicyError::Input(format!("slot {} was never reset", i.slot)))?;
             v.extend((0..per).map(|_| rng.normal()));
         }
-        let t = Tensor::f_from_slice(&v)?.f_reshape([inputs.len() as i64, c.chunk_size, c.max_action_dim])?;
+        let t = Tensor::f_from_slice(&v)?.f_reshape([
+            inputs.len() as i64,
+            c.chunk_size,
+            c.max_action_dim,
+        ])?;
         Ok(t.f_to_device(self.policy.store.device().tch())?)
     }
 
@@ -286,7 +293,11 @@ impl TabletopSmolVla {
             None => chunk,
         };
         let steps = (self.policy.config.n_action_steps as i64).min(chunk.size()[1]);
-        let chunk = chunk.f_narrow(1, 0, steps)?.f_to_kind(Kind::Float)?.f_to_device(tch::Device::Cpu)?.f_contiguous()?;
+        let chunk = chunk
+            .f_narrow(1, 0, steps)?
+            .f_to_kind(Kind::Float)?
+            .f_to_device(tch::Device::Cpu)?
+            .f_contiguous()?;
         let flat: Vec<f32> = Vec::<f32>::try_from(chunk.f_flatten(0, -1)?)?;
         let per = steps as usize * ACTION_DIM;
         Ok(flat

@@ -105,10 +105,10 @@ impl LanguageTokenizer {
         let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
         let cfg_path = path.with_file_name("tokenizer_config.json");
         let pad = if cfg_path.exists() {
-            let cfg = std::fs::read_to_string(&cfg_path).map_err(|e| PolicyError::io(&cfg_path, e))?;
-            let v: serde_json::Value = serde_json::from_str(&cfg).map_err(|e| PolicyError::Json {
-                path: cfg_path.display().to_string(),
-                message: e.to_string(),
+            let cfg =
+                std::fs::read_to_string(&cfg_path).map_err(|e| PolicyError::io(&cfg_path, e))?;
+            let v: serde_json::Value = serde_json::from_str(&cfg).map_err(|e| {
+                PolicyError::Json { path: cfg_path.display().to_string(), message: e.to_string() }
             })?;
             config_pad_token(&v)
         } else {
@@ -200,12 +200,26 @@ impl LanguageTokenizer {
         if texts.is_empty() {
             return Ok(Encoded { ids: Vec::new(), mask: Vec::new() });
         }
-        let encs = self.inner.encode_batch(texts.to_vec(), true).map_err(|e| {
-            PolicyError::Tokenizer { origin: self.origin.clone(), message: e.to_string() }
-        })?;
+        let err = |e: tokenizers::Error| PolicyError::Tokenizer {
+            origin: self.origin.clone(),
+            message: e.to_string(),
+        };
+        // `encode_batch` without its rayon pool: per-text encoding then batch padding is the
+        // same computation, and pool threads would compete with libtorch's on small batches.
+        let mut encs = texts
+            .iter()
+            .map(|t| self.inner.encode(*t, true))
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(err)?;
+        if let Some(params) = self.inner.get_padding() {
+            tokenizers::pad_encodings(&mut encs, params).map_err(err)?;
+        }
         Ok(Encoded {
             ids: encs.iter().map(|e| e.get_ids().iter().map(|&i| i64::from(i)).collect()).collect(),
-            mask: encs.iter().map(|e| e.get_attention_mask().iter().map(|&m| m != 0).collect()).collect(),
+            mask: encs
+                .iter()
+                .map(|e| e.get_attention_mask().iter().map(|&m| m != 0).collect())
+                .collect(),
         })
     }
 

@@ -29,6 +29,8 @@ pub struct Param {
     pub trainable: bool,
     /// Its role towards the federated strategies.
     pub role: Role,
+    /// How it was filled at registration (what [`ParamStore::reinit_seeded`] redraws).
+    pub init: Init,
 }
 
 /// An ordered collection of named variables on one device.
@@ -92,8 +94,39 @@ impl ParamStore {
         })?;
         let handle = t.shallow_clone();
         self.index.insert(name.to_string(), self.entries.len());
-        self.entries.push((name.to_string(), Param { tensor: t, trainable: false, role }));
+        self.entries.push((name.to_string(), Param { tensor: t, trainable: false, role, init }));
         Ok(handle)
+    }
+
+    /// Redraws every variable from its registration [`Init`] with a generator per variable,
+    /// seeded from `seed` and the variable's name: the same seed gives the same weights
+    /// whatever else uses libtorch's global generator meanwhile (other threads, tests).
+    pub fn reinit_seeded(&mut self, seed: u64) -> Result<()> {
+        let device = self.device.tch();
+        tch::no_grad(|| -> Result<()> {
+            for (name, p) in &mut self.entries {
+                // FNV-1a of the name: a stable per-variable stream independent of order.
+                let h = name.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+                    (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+                });
+                let mut rng = SplitMix64(seed ^ h.rotate_left(17));
+                let n = p.tensor.numel();
+                let vals: Vec<f32> = match p.init {
+                    Init::Zeros => vec![0.0; n],
+                    Init::Ones => vec![1.0; n],
+                    Init::Uniform(b) => {
+                        (0..n).map(|_| ((2.0 * rng.unit() - 1.0) * b) as f32).collect()
+                    }
+                    Init::Normal(s) => (0..n).map(|_| (rng.normal() * s) as f32).collect(),
+                };
+                let t = Tensor::f_from_slice(&vals)?
+                    .f_reshape(p.tensor.size())?
+                    .f_to_kind(p.tensor.kind())?
+                    .f_to_device(device)?;
+                p.tensor.f_copy_(&t)?;
+            }
+            Ok(())
+        })
     }
 
     /// Removes a variable (an adapter being dropped); modules must drop their handles too.
@@ -276,5 +309,30 @@ impl ParamStore {
             }
             Ok(())
         })
+    }
+}
+
+/// SplitMix64 (Steele, Lea & Flood 2014), for seeded initialisation off libtorch's generator.
+struct SplitMix64(u64);
+
+impl SplitMix64 {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    fn unit(&mut self) -> f64 {
+        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal (Box-Muller).
+    fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.unit();
+        let u2 = self.unit();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
     }
 }

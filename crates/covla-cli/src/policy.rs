@@ -1,0 +1,378 @@
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use covla_policies::lora::{LoraConfig, LoraTargets};
+use covla_policies::nn::Device;
+use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
+
+/// `covla policy ...`.
+#[derive(clap::Subcommand)]
+pub enum Policy {
+    /// Parameter counts per module group and trainable counts per training mode (as LeRobot
+    /// counts them).
+    Info {
+        /// Policy folder (`config.json`, `model.safetensors`).
+        dir: PathBuf,
+        /// A PEFT adapter folder; without one, the LoRA/SoRA counts are for LeRobot's default
+        /// targets at `--lora-rank`.
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        /// Rank of the default adapter counted when no `--adapter` is given (LeRobot's
+        /// `--peft.r` default).
+        #[arg(long, default_value_t = 16)]
+        lora_rank: i64,
+        /// The VLM's `config.json` (default: `DIR/vlm_config.json`, else `DIR/../vlm_config.json`).
+        #[arg(long)]
+        vlm_config: Option<PathBuf>,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// One batch through the policy with explicit noise and time: loss, velocity and sampled
+    /// actions, as safetensors.
+    Forward {
+        /// Policy folder.
+        #[arg(long)]
+        policy: PathBuf,
+        /// A PEFT adapter folder to apply.
+        #[arg(long)]
+        adapter: Option<PathBuf>,
+        /// The VLM's `config.json` (default as for `info`).
+        #[arg(long)]
+        vlm_config: Option<PathBuf>,
+        /// Input batch: LeRobot's keys plus `noise_train`, `time_train`, `noise_sample`.
+        #[arg(long)]
+        inputs: PathBuf,
+        /// Output `.safetensors` (`loss`, `loss_per_sample`, `losses_elementwise`, `v_t_train`,
+        /// `sampled_actions_padded`, `predict_action_chunk`).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Training-step time (forward + backward + clipping + AdamW, LeRobot's default
+    /// expert-only mode) and peak RSS on the CPU, against LeRobot on the same batch when a
+    /// Python with lerobot 0.6.1 is given.
+    Bench {
+        /// Configs: `tiny` (the test fixture's) and `mid` (VLM hidden 256, 4 layers, expert
+        /// 192, two 128x128 cameras, chunk 50).
+        #[arg(long, value_delimiter = ',', default_values_t = vec!["tiny".to_string(), "mid".to_string()])]
+        config: Vec<String>,
+        /// Batch size.
+        #[arg(long, default_value_t = 8)]
+        batch: i64,
+        /// Timed steps (the median is reported).
+        #[arg(long, default_value_t = 20)]
+        steps: usize,
+        /// Untimed warm-up steps.
+        #[arg(long, default_value_t = 3)]
+        warmup: usize,
+        /// Intra-op threads on both sides (`torch.set_num_threads`).
+        #[arg(long, default_value_t = 2)]
+        threads: i32,
+        /// A Python interpreter with lerobot 0.6.1 (runs scripts/bench/lerobot_train_step.py).
+        #[arg(long)]
+        lerobot_python: Option<PathBuf>,
+        /// Where the configs and batches are written (default: a temporary folder).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+    },
+}
+
+fn vlm_config_path(dir: &Path, given: Option<&PathBuf>) -> anyhow::Result<PathBuf> {
+    if let Some(p) = given {
+        return Ok(p.clone());
+    }
+    let candidates = [dir.join("vlm_config.json"), dir.join("../vlm_config.json")];
+    candidates.iter().find(|p| p.is_file()).cloned().with_context(|| {
+        format!(
+            "no vlm_config.json in {} or its parent; pass --vlm-config (the VLM's config.json)",
+            dir.display()
+        )
+    })
+}
+
+fn load(
+    dir: &Path,
+    adapter: Option<&PathBuf>,
+    vlm: Option<&PathBuf>,
+) -> anyhow::Result<SmolVlaPolicy> {
+    let vlm_path = vlm_config_path(dir, vlm)?;
+    let vlm_config = VlmConfig::from_file(&vlm_path)?;
+    let mut p = SmolVlaPolicy::load(dir, vlm_config, Device::Cpu)
+        .with_context(|| format!("loading the policy in {}", dir.display()))?;
+    if let Some(a) = adapter {
+        p.load_peft_adapter(a).with_context(|| format!("loading the adapter {}", a.display()))?;
+    }
+    Ok(p)
+}
+
+pub fn run(p: &Policy) -> anyhow::Result<()> {
+    match p {
+        Policy::Info { dir, adapter, lora_rank, vlm_config, json } => {
+            let mut policy = load(dir, adapter.as_ref(), vlm_config.as_ref())?;
+            if adapter.is_none() {
+                policy.add_lora(&LoraConfig::new(*lora_rank, LoraTargets::LeRobotDefault))?;
+            }
+            let info = covla_policies::info::param_info(&mut policy);
+            if *json {
+                println!("{}", serde_json::to_string_pretty(&info)?);
+            } else {
+                print!("{}", info.to_text());
+            }
+        }
+        Policy::Forward { policy, adapter, vlm_config, inputs, out } => {
+            let p = load(policy, adapter.as_ref(), vlm_config.as_ref())?;
+            let inp: BTreeMap<String, tch::Tensor> = tch::Tensor::read_safetensors(inputs)
+                .with_context(|| format!("reading {}", inputs.display()))?
+                .into_iter()
+                .collect();
+            let outs = covla_policies::forward::forward_outputs(&p, &inp)?;
+            tch::Tensor::write_safetensors(&outs, out)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {} tensors to {}", outs.len(), out.display());
+        }
+        Policy::Bench { config, batch, steps, warmup, threads, lerobot_python, work_dir } => {
+            let work = work_dir.clone().unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("covla-policy-bench-{}", std::process::id()))
+            });
+            tch::set_num_threads(*threads);
+            println!(
+                "config  batch  params  trainable  covla step (ms)  covla peak RSS (MiB)  \
+                 lerobot step (ms)  lerobot peak RSS (MiB)  step ratio  RSS ratio"
+            );
+            for name in config {
+                let dir = work.join(name);
+                write_bench_config(name, &dir)?;
+                let r = bench_covla(&dir, *batch, *steps, *warmup)?;
+                let mut line = format!(
+                    "{name:<6} {batch:>6} {:>8} {:>10} {:>16.2} {:>21.1}",
+                    r.params,
+                    r.trainable,
+                    r.median_s * 1e3,
+                    r.peak_rss_mib
+                );
+                if let Some(py) = lerobot_python {
+                    let l = bench_lerobot(py, &dir, *steps, *warmup, *threads)?;
+                    line.push_str(&format!(
+                        " {:>18.2} {:>23.1} {:>11.2} {:>10.2}",
+                        l.median_s * 1e3,
+                        l.peak_rss_mib,
+                        r.median_s / l.median_s,
+                        r.peak_rss_mib / l.peak_rss_mib
+                    ));
+                    if l.params != r.params || l.trainable != r.trainable {
+                        anyhow::bail!(
+                            "LeRobot built another model: {} params, {} trainable",
+                            l.params,
+                            l.trainable
+                        );
+                    }
+                }
+                println!("{line}");
+            }
+            println!("(ratios: covla / LeRobot; below 1 is better for covla)");
+        }
+    }
+    Ok(())
+}
+
+fn fixture_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../covla-policies/tests/data/smolvla_tiny")
+}
+
+fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+/// Writes `dir/config.json` and `dir/vlm_config.json` of a named bench config, starting from
+/// the tiny fixture's.
+fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
+    use serde_json::json;
+    let f = fixture_dir();
+    let mut cfg = read_json(&f.join("policy/config.json"))?;
+    let mut vlm = read_json(&f.join("vlm_config.json"))?;
+    match name {
+        "tiny" => {}
+        "mid" => {
+            let img = json!({"type": "VISUAL", "shape": [3, 128, 128]});
+            cfg["input_features"]["observation.images.top"] = img.clone();
+            cfg["input_features"]["observation.images.wrist"] = img;
+            cfg["resize_imgs_with_padding"] = json!([128, 128]);
+            cfg["chunk_size"] = json!(50);
+            cfg["n_action_steps"] = json!(50);
+            cfg["tokenizer_max_length"] = json!(16);
+            cfg["num_vlm_layers"] = json!(4);
+            let t = &mut vlm["text_config"];
+            t["hidden_size"] = json!(256);
+            t["intermediate_size"] = json!(1024);
+            t["num_attention_heads"] = json!(4);
+            t["num_key_value_heads"] = json!(2);
+            t["head_dim"] = json!(64);
+            t["num_hidden_layers"] = json!(4);
+            let v = &mut vlm["vision_config"];
+            v["hidden_size"] = json!(128);
+            v["intermediate_size"] = json!(512);
+            v["num_attention_heads"] = json!(2);
+            v["num_hidden_layers"] = json!(2);
+            v["image_size"] = json!(128);
+        }
+        other => anyhow::bail!("unknown bench config `{other}` (tiny, mid)"),
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&cfg)?)?;
+    std::fs::write(dir.join("vlm_config.json"), serde_json::to_string_pretty(&vlm)?)?;
+    Ok(())
+}
+
+struct BenchResult {
+    params: usize,
+    trainable: usize,
+    median_s: f64,
+    peak_rss_mib: f64,
+}
+
+/// VmHWM of this process in MiB.
+fn peak_rss_mib() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+}
+
+/// A random batch of `b` samples for the config in `dir`, written to `dir/batch.safetensors`
+/// (masks as uint8, tokens as int64) so that LeRobot trains on the same one.
+fn bench_batch(
+    p: &SmolVlaPolicy,
+    b: i64,
+    dir: &Path,
+) -> anyhow::Result<Vec<(String, tch::Tensor)>> {
+    use tch::{Kind, Tensor};
+    tch::manual_seed(0);
+    let c = &p.config;
+    let mut out = Vec::new();
+    for (k, f) in c.input_features.0.iter() {
+        let mut shape = vec![b];
+        shape.extend(f.shape.iter().map(|&d| d as i64));
+        let t = if k.starts_with("observation.images.") {
+            Tensor::f_rand(shape.as_slice(), (Kind::Float, tch::Device::Cpu))?
+        } else {
+            Tensor::f_randn(shape.as_slice(), (Kind::Float, tch::Device::Cpu))?
+        };
+        out.push((k.clone(), t));
+    }
+    let len = c.tokenizer_max_length as i64;
+    let vocab = p.vlm_config.text_config.vocab_size;
+    out.push((
+        "observation.language.tokens".into(),
+        Tensor::f_randint_low(3, vocab.min(100), [b, len], (Kind::Int64, tch::Device::Cpu))?,
+    ));
+    let mask = Tensor::f_ones([b, len], (Kind::Uint8, tch::Device::Cpu))?;
+    let _ = mask.f_narrow(1, len - 2, 2)?.f_narrow(0, 0, 1)?.f_fill_(0)?;
+    out.push(("observation.language.attention_mask".into(), mask));
+    let ad = c.action_dim()? as i64;
+    out.push((
+        "action".into(),
+        Tensor::f_randn([b, c.chunk_size, ad], (Kind::Float, tch::Device::Cpu))?,
+    ));
+    out.push((
+        "action_is_pad".into(),
+        Tensor::f_zeros([b, c.chunk_size], (Kind::Uint8, tch::Device::Cpu))?,
+    ));
+    Tensor::write_safetensors(&out, dir.join("batch.safetensors"))?;
+    Ok(out)
+}
+
+fn bench_covla(dir: &Path, b: i64, steps: usize, warmup: usize) -> anyhow::Result<BenchResult> {
+    use covla_policies::smolvla::TrainMode;
+    use covla_policies::train::{AdamW, AdamWConfig, clip_grad_norm};
+    // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
+    let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
+    let mut p = SmolVlaPolicy::new(cfg, vlm, Device::Cpu)?;
+    p.set_train_mode(TrainMode::ExpertOnly);
+    let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?.into_iter().collect();
+    let adamw = AdamWConfig::from_smolvla(&p.config);
+    let mut opt = AdamW::new(adamw);
+    let mut times = Vec::new();
+    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    for i in 0..warmup + steps {
+        let t0 = std::time::Instant::now();
+        p.store.zero_grad();
+        let out = p.forward(&batch, None, None)?;
+        let t1 = std::time::Instant::now();
+        out.loss.f_backward()?;
+        let t2 = std::time::Instant::now();
+        let params = p.store.trainable();
+        clip_grad_norm(&params, adamw.grad_clip_norm)?;
+        opt.step(&params, adamw.lr)?;
+        if i >= warmup {
+            let t3 = std::time::Instant::now();
+            times.push((t3 - t0).as_secs_f64());
+            phases[0].push((t1 - t0).as_secs_f64());
+            phases[1].push((t2 - t1).as_secs_f64());
+            phases[2].push((t3 - t2).as_secs_f64());
+        }
+    }
+    let [f, b, o] = phases.map(|v| median(v) * 1e3);
+    println!(
+        "  covla median phases: forward {f:.2} ms, backward {b:.2} ms, clip + AdamW {o:.2} ms"
+    );
+    let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    Ok(BenchResult {
+        params: p.store.numel(),
+        trainable,
+        median_s: median(times),
+        peak_rss_mib: peak_rss_mib(),
+    })
+}
+
+fn bench_lerobot(
+    python: &Path,
+    dir: &Path,
+    steps: usize,
+    warmup: usize,
+    threads: i32,
+) -> anyhow::Result<BenchResult> {
+    let script =
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench/lerobot_train_step.py");
+    let out = std::process::Command::new(python)
+        .arg(&script)
+        .arg("--config-dir")
+        .arg(dir)
+        .args(["--steps", &steps.to_string(), "--warmup", &warmup.to_string()])
+        .args(["--threads", &threads.to_string(), "--json"])
+        .output()
+        .with_context(|| format!("running {}", python.display()))?;
+    if !out.status.success() {
+        anyhow::bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let last = stdout.lines().rev().find(|l| l.starts_with('{')).context("no JSON line")?;
+    let v: serde_json::Value = serde_json::from_str(last)?;
+    let num = |k: &str| v[k].as_f64().with_context(|| format!("no `{k}` in {last}"));
+    if let (Ok(f), Ok(b), Ok(o)) =
+        (num("median_forward_s"), num("median_backward_s"), num("median_clip_adamw_s"))
+    {
+        println!(
+            "  LeRobot median phases: forward {:.2} ms, backward {:.2} ms, clip + AdamW {:.2} ms",
+            f * 1e3,
+            b * 1e3,
+            o * 1e3
+        );
+    }
+    Ok(BenchResult {
+        params: num("params")? as usize,
+        trainable: num("trainable")? as usize,
+        median_s: num("median_step_s")?,
+        peak_rss_mib: num("peak_rss_mib")?,
+    })
+}
