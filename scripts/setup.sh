@@ -14,7 +14,8 @@ command -v cargo >/dev/null || { echo "covla needs a Rust toolchain (cargo) on P
 if ! command -v nasm >/dev/null; then
     if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
         echo "installing nasm (AV1 decoder assembly)"
-        apt-get update -qq >/dev/null && apt-get install -y -qq nasm >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get update -qq >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -qq nasm >/dev/null
     else
         echo "covla's default build needs nasm (e.g. 'sudo apt-get install nasm'), or build the" >&2
         echo "CLI with --no-default-features for the slower pure-Rust AV1 decoder" >&2
