@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::{
     AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer, Prox,
-    ServerStrategy, StrategyState, Upload, check_uploads,
+    ServerStrategy, StrategyState, Upload, check_uploads, known_client,
 };
 
 /// What the consensus variables are.
@@ -360,9 +360,7 @@ impl ServerStrategy for CoVlaServer {
     }
 
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
-        if client >= self.clients.len() {
-            return Err(FedError::Protocol(format!("no client {client}")));
-        }
+        known_client(client, self.clients.len())?;
         Ok(Broadcast {
             round: self.round,
             params: self.z.clone(),

@@ -46,8 +46,8 @@ impl Quadratic {
     /// argmin_x scale·f(x) + ρ/2‖x − v‖² = (scale·A + ρI)⁻¹(scale·A·c + ρv).
     pub fn prox(&self, scale: f64, rho: f64, v: &[f64]) -> Result<Vec<f64>, FedError> {
         let n = self.c.len();
-        let lhs = self.a.add_scaled(0.0, &self.a);
-        let mut lhs = Mat { data: lhs.data.iter().map(|x| x * scale).collect(), ..lhs };
+        let mut lhs =
+            Mat { data: self.a.data.iter().map(|x| x * scale).collect(), ..self.a.clone() };
         for i in 0..n {
             lhs.set(i, i, lhs.at(i, i) + rho);
         }

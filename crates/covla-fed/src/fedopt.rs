@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::admm::client_metrics;
 use crate::{
     AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer, Prox,
-    ServerStrategy, StrategyState, Upload, check_uploads,
+    ServerStrategy, StrategyState, Upload, check_uploads, known_client,
 };
 
 /// How client models are weighted in the mean.
@@ -180,9 +180,7 @@ impl ServerStrategy for FedOptServer {
     }
 
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
-        if client >= self.clients.len() {
-            return Err(FedError::Protocol(format!("no client {client}")));
-        }
+        known_client(client, self.clients.len())?;
         Ok(Broadcast { round: self.round, params: self.z.clone(), loss_scale: 1.0 })
     }
 

@@ -33,5 +33,5 @@ pub use covla_params::{DType, Data, ParamSet, ParamSpec, Role};
 pub use error::{FedError, TrainError};
 pub use message::{AggregateReport, Broadcast, ClientInfo, Upload};
 pub use state::StrategyState;
-pub use strategy::{ClientStrategy, ServerStrategy, check_uploads};
+pub use strategy::{ClientStrategy, ServerStrategy, check_uploads, known_client};
 pub use trainer::{LocalJob, LocalReport, LocalTrainer, Prox};

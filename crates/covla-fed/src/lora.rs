@@ -23,7 +23,7 @@ use crate::admm::client_metrics;
 use crate::linalg::{Mat, Svd};
 use crate::{
     AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer,
-    ServerStrategy, StrategyState, Upload, check_uploads,
+    ServerStrategy, StrategyState, Upload, check_uploads, known_client,
 };
 
 /// Suffix of LoRA A tensors.
@@ -308,9 +308,7 @@ impl ServerStrategy for FloraServer {
         self.round
     }
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
-        if client >= self.clients.len() {
-            return Err(FedError::Protocol(format!("no client {client}")));
-        }
+        known_client(client, self.clients.len())?;
         let mut params = self.base.clone();
         for (n, t) in self.full.iter() {
             params.push(n, t.clone())?;
@@ -598,9 +596,7 @@ impl ServerStrategy for FlexLoraServer {
         self.round
     }
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
-        if client >= self.clients.len() {
-            return Err(FedError::Protocol(format!("no client {client}")));
-        }
+        known_client(client, self.clients.len())?;
         Ok(Broadcast { round: self.round, params: self.factors_for(client)?, loss_scale: 1.0 })
     }
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {

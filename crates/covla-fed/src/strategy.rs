@@ -40,6 +40,14 @@ pub trait ClientStrategy: Send {
     fn restore(&mut self, state: &StrategyState) -> Result<(), FedError>;
 }
 
+/// Fails unless `client` is one of the federation's `n` clients.
+pub fn known_client(client: usize, n: usize) -> Result<(), FedError> {
+    if client >= n {
+        return Err(FedError::Protocol(format!("no client {client} (federation has {n})")));
+    }
+    Ok(())
+}
+
 /// Validates a round's uploads before any state changes: known and distinct clients, the
 /// round number, the layout the server expects from each, finite values.
 pub fn check_uploads(
