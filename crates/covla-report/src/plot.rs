@@ -3,6 +3,8 @@ use std::sync::Once;
 
 use plotters::prelude::*;
 
+use crate::metrics::Record;
+
 /// DejaVu Sans (Bitstream Vera licence, see assets/DejaVuSans-LICENSE.txt).
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 const FAMILY: &str = "covla-sans";
@@ -183,6 +185,58 @@ impl LineChart {
     }
 }
 
+/// A chart of `metric` against round, one series per run (in order of first appearance).
+///
+/// Records lacking the metric are skipped; a round logged twice in one run keeps its last value.
+/// `metric` may also be `step` or `wall_s`.
+pub fn metric_chart(records: &[Record], metric: &str, title: &str, y_log: bool) -> LineChart {
+    let mut runs: Vec<(String, Vec<(u64, f64)>)> = Vec::new();
+    for r in records {
+        let Some(v) = r.get(metric) else { continue };
+        let i = match runs.iter().position(|(name, _)| *name == r.run) {
+            Some(i) => i,
+            None => {
+                runs.push((r.run.clone(), Vec::new()));
+                runs.len() - 1
+            }
+        };
+        runs[i].1.push((r.round, v));
+    }
+    let series = runs
+        .into_iter()
+        .map(|(label, mut pts)| {
+            // A stable sort keeps logging order within a round, so dedup keeps the last entry.
+            pts.sort_by_key(|p| p.0);
+            pts.reverse();
+            pts.dedup_by_key(|p| p.0);
+            pts.reverse();
+            let points = pts.into_iter().map(|(x, y)| (x as f64, y)).collect();
+            Series { label, points }
+        })
+        .collect();
+    LineChart {
+        title: title.to_string(),
+        x_label: "round".into(),
+        y_label: metric.to_string(),
+        log_y: y_log,
+        series,
+    }
+}
+
+/// Plots `metric` against round, one line per run, to a 900x560 PNG and SVG (atomically).
+pub fn plot_metric(
+    records: &[Record],
+    metric: &str,
+    title: &str,
+    y_log: bool,
+    out_png: &Path,
+    out_svg: &Path,
+) -> Result<(), ReportError> {
+    let chart = metric_chart(records, metric, title, y_log);
+    chart.save_png(out_png, 900, 560)?;
+    chart.save_svg(out_svg, 900, 560)
+}
+
 /// Short tick labels: integers as integers, tiny or huge values in scientific notation.
 fn tick(v: f64) -> String {
     if v == 0.0 {
@@ -255,6 +309,49 @@ mod tests {
         assert!(text.contains("co_vla") && text.contains("relative distance"));
         let empty = LineChart { series: vec![], ..chart };
         assert!(matches!(empty.save_png(&png, 10, 10), Err(ReportError::Empty(_))));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    fn rec(run: &str, round: u64, loss: Option<f64>) -> Record {
+        Record {
+            run: run.into(),
+            round,
+            step: round * 4,
+            wall_s: 0.0,
+            values: loss.map(|l| ("loss".to_string(), l)).into_iter().collect(),
+        }
+    }
+
+    #[test]
+    fn metric_chart_groups_by_run() {
+        let records = vec![
+            rec("fedavg", 2, Some(0.5)),
+            rec("co_vla", 1, Some(0.9)),
+            rec("fedavg", 1, Some(0.8)),
+            rec("co_vla", 2, None),
+            rec("fedavg", 2, Some(0.4)),
+        ];
+        let chart = metric_chart(&records, "loss", "loss", false);
+        let got: Vec<(&str, &[(f64, f64)])> =
+            chart.series.iter().map(|s| (s.label.as_str(), s.points.as_slice())).collect();
+        assert_eq!(
+            got,
+            vec![("fedavg", &[(1.0, 0.8), (2.0, 0.4)][..]), ("co_vla", &[(1.0, 0.9)][..])]
+        );
+        let steps = metric_chart(&records, "step", "s", false);
+        assert_eq!(steps.series[1].points, vec![(1.0, 4.0), (2.0, 8.0)]);
+
+        let dir = std::env::temp_dir().join(format!("covla-plot-metric-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (png, svg) = (dir.join("loss.png"), dir.join("loss.svg"));
+        plot_metric(&records, "loss", "training loss", true, &png, &svg).unwrap();
+        assert_eq!(&std::fs::read(&png).unwrap()[1..4], b"PNG");
+        let text = std::fs::read_to_string(&svg).unwrap();
+        assert!(
+            text.contains("fedavg") && text.contains("co_vla") && text.contains("training loss")
+        );
+        let missing = plot_metric(&records, "acc", "acc", false, &png, &svg);
+        assert!(matches!(missing, Err(ReportError::Empty(_))));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
