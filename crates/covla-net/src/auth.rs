@@ -1,0 +1,351 @@
+//! Credentials: bearer tokens, the server's registry of token hashes, and credential files.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
+use tonic::metadata::MetadataValue;
+use tonic::{Request, Status};
+
+use crate::NetError;
+
+/// Bytes of randomness in an issued token (hex-encoded to twice as many characters).
+pub const TOKEN_BYTES: usize = 32;
+
+/// A client's credential file: who it is, its secret token and how to reach the server.
+#[derive(Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ClientCredential {
+    /// The client id the server's registry binds to this token.
+    pub client_id: String,
+    /// The secret bearer token (hex).
+    pub token: String,
+    /// Server address, `https://host:port` (or `http://` for loopback tests only).
+    pub server_url: String,
+    /// PEM file of the CA that signed the server certificate; system roots are not used.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ca_cert: Option<PathBuf>,
+}
+
+impl std::fmt::Debug for ClientCredential {
+    // The token never reaches logs through a `{:?}`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ClientCredential")
+            .field("client_id", &self.client_id)
+            .field("token", &"<redacted>")
+            .field("server_url", &self.server_url)
+            .field("ca_cert", &self.ca_cert)
+            .finish()
+    }
+}
+
+impl ClientCredential {
+    /// Reads a credential TOML file.
+    pub fn load(path: &Path) -> Result<Self, NetError> {
+        read_toml(path)
+    }
+
+    /// Writes the credential as TOML (to a temporary sibling, then renamed).
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        write_toml(path, self)
+    }
+}
+
+/// One line of the server's registry: a client id and the SHA-256 of its token.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegistryEntry {
+    /// The client id.
+    pub id: String,
+    /// Hex SHA-256 of the client's token.
+    pub token_sha256: String,
+}
+
+/// The server's registry file: `[[clients]]` entries.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RegistryFile {
+    /// Every registered client.
+    #[serde(default)]
+    pub clients: Vec<RegistryEntry>,
+}
+
+impl RegistryFile {
+    /// Reads a registry TOML file.
+    pub fn load(path: &Path) -> Result<Self, NetError> {
+        read_toml(path)
+    }
+
+    /// Writes the registry as TOML (to a temporary sibling, then renamed).
+    pub fn save(&self, path: &Path) -> Result<(), NetError> {
+        write_toml(path, self)
+    }
+}
+
+/// Validated registry used by the auth layer: token hashes to client ids.
+#[derive(Clone, Debug)]
+pub struct TokenRegistry {
+    entries: Vec<(String, [u8; 32])>,
+}
+
+impl TokenRegistry {
+    /// Checks every entry (non-empty unique ids, 64-hex-digit hashes, no repeated hash).
+    pub fn new(file: &RegistryFile) -> Result<Self, NetError> {
+        let mut entries: Vec<(String, [u8; 32])> = Vec::with_capacity(file.clients.len());
+        for entry in &file.clients {
+            let bad = |reason: &str| NetError::Registry {
+                client: entry.id.clone(),
+                reason: reason.to_owned(),
+            };
+            if entry.id.is_empty() {
+                return Err(bad("empty client id"));
+            }
+            let hash: [u8; 32] = hex_decode(&entry.token_sha256)
+                .and_then(|v| v.try_into().ok())
+                .ok_or_else(|| bad("token_sha256 is not 64 hex digits"))?;
+            if entries.iter().any(|(id, _)| *id == entry.id) {
+                return Err(bad("client id listed twice"));
+            }
+            if entries.iter().any(|(_, h)| *h == hash) {
+                return Err(bad("token hash shared with another client"));
+            }
+            entries.push((entry.id.clone(), hash));
+        }
+        Ok(Self { entries })
+    }
+
+    /// The client id whose token this is, if any.
+    pub fn identify(&self, token: &str) -> Option<&str> {
+        let hash: [u8; 32] = Sha256::digest(token.as_bytes()).into();
+        // Every entry is compared, without early exit, so timing says nothing about which
+        // entry (or how much of a hash) matched.
+        let mut found = None;
+        for (id, stored) in &self.entries {
+            if bool::from(stored.ct_eq(&hash)) {
+                found = Some(id.as_str());
+            }
+        }
+        found
+    }
+
+    /// Number of registered clients.
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// Whether no client is registered.
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+}
+
+/// The authenticated client id, put into request extensions by the auth layer.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ClientId(pub String);
+
+/// Server-side interceptor: maps `authorization: Bearer <token>` to a [`ClientId`].
+#[derive(Clone, Debug)]
+pub struct AuthLayer {
+    registry: std::sync::Arc<TokenRegistry>,
+    service: &'static str,
+}
+
+impl AuthLayer {
+    /// An interceptor for `service` (used in logs) over `registry`.
+    pub fn new(registry: std::sync::Arc<TokenRegistry>, service: &'static str) -> Self {
+        Self { registry, service }
+    }
+}
+
+impl tonic::service::Interceptor for AuthLayer {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        let peer = request.remote_addr();
+        let Some(value) = request.metadata().get("authorization") else {
+            tracing::warn!(service = self.service, ?peer, "refused: no credentials");
+            return Err(Status::unauthenticated("missing authorization: Bearer <token>"));
+        };
+        let token = value.to_str().ok().and_then(|v| v.strip_prefix("Bearer "));
+        let Some(id) = token.and_then(|t| self.registry.identify(t.trim())) else {
+            tracing::warn!(service = self.service, ?peer, "refused: unknown credentials");
+            return Err(Status::unauthenticated("invalid credentials"));
+        };
+        let id = ClientId(id.to_owned());
+        request.extensions_mut().insert(id);
+        Ok(request)
+    }
+}
+
+/// Client-side interceptor that attaches the bearer token to every call.
+#[derive(Clone)]
+pub struct BearerToken {
+    value: MetadataValue<tonic::metadata::Ascii>,
+}
+
+impl std::fmt::Debug for BearerToken {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("BearerToken(<redacted>)")
+    }
+}
+
+impl BearerToken {
+    /// Wraps a token; fails if it cannot travel in an HTTP header.
+    pub fn new(token: &str) -> Result<Self, NetError> {
+        let mut value: MetadataValue<tonic::metadata::Ascii> = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| NetError::Credential("token is not printable ASCII".to_owned()))?;
+        value.set_sensitive(true);
+        Ok(Self { value })
+    }
+}
+
+impl tonic::service::Interceptor for BearerToken {
+    fn call(&mut self, mut request: Request<()>) -> Result<Request<()>, Status> {
+        request.metadata_mut().insert("authorization", self.value.clone());
+        Ok(request)
+    }
+}
+
+/// Hex SHA-256 of a token, as stored in the registry.
+pub fn token_sha256(token: &str) -> String {
+    hex_encode(&Sha256::digest(token.as_bytes()))
+}
+
+/// Issues a new credential: a random 32-byte token from the OS CSPRNG, hex-encoded, and the
+/// registry entry (its hash) for the server.
+pub fn issue_credential(
+    client_id: &str,
+    server_url: &str,
+    ca_cert: Option<PathBuf>,
+) -> Result<(ClientCredential, RegistryEntry), NetError> {
+    if client_id.is_empty() || client_id.chars().any(|c| c.is_control()) {
+        return Err(NetError::Credential(format!("invalid client id {client_id:?}")));
+    }
+    let mut secret = [0u8; TOKEN_BYTES];
+    getrandom::fill(&mut secret)
+        .map_err(|e| NetError::Credential(format!("OS random generator failed: {e}")))?;
+    let token = hex_encode(&secret);
+    let entry = RegistryEntry { id: client_id.to_owned(), token_sha256: token_sha256(&token) };
+    let credential = ClientCredential {
+        client_id: client_id.to_owned(),
+        token,
+        server_url: server_url.to_owned(),
+        ca_cert,
+    };
+    Ok((credential, entry))
+}
+
+/// Lower-case hex of `bytes`.
+pub fn hex_encode(bytes: &[u8]) -> String {
+    const DIGITS: &[u8; 16] = b"0123456789abcdef";
+    let mut out = String::with_capacity(bytes.len() * 2);
+    for b in bytes {
+        out.push(char::from(DIGITS[usize::from(b >> 4)]));
+        out.push(char::from(DIGITS[usize::from(b & 0xf)]));
+    }
+    out
+}
+
+/// Bytes of a hex string (either case), or `None` if it is not hex of even length.
+pub fn hex_decode(text: &str) -> Option<Vec<u8>> {
+    let digits = text.as_bytes();
+    if !digits.len().is_multiple_of(2) {
+        return None;
+    }
+    let nibble = |c: u8| char::from(c).to_digit(16).and_then(|d| u8::try_from(d).ok());
+    digits.chunks_exact(2).map(|p| Some(nibble(p[0])? << 4 | nibble(p[1])?)).collect()
+}
+
+fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, NetError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
+    toml::from_str(&text)
+        .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })
+}
+
+fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
+    let text = toml::to_string(value)
+        .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    let io = |source| NetError::Io { path: path.to_path_buf(), source };
+    std::fs::write(&tmp, text).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sha256_matches_the_published_vector() {
+        // FIPS 180-2 example "abc".
+        assert_eq!(
+            token_sha256("abc"),
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+    }
+
+    #[test]
+    fn hex_round_trips_and_rejects_garbage() {
+        assert_eq!(hex_encode(&[0x00, 0xab, 0xff]), "00abff");
+        assert_eq!(hex_decode("00ABff"), Some(vec![0x00, 0xab, 0xff]));
+        assert_eq!(hex_decode("abc"), None);
+        assert_eq!(hex_decode("zz"), None);
+    }
+
+    #[test]
+    fn issued_credentials_identify_their_client_only() {
+        let (a, ea) = issue_credential("site-a", "https://localhost:1", None).unwrap();
+        let (b, eb) = issue_credential("site-b", "https://localhost:1", None).unwrap();
+        assert_eq!(a.token.len(), 2 * TOKEN_BYTES);
+        assert_ne!(a.token, b.token);
+        let reg = TokenRegistry::new(&RegistryFile { clients: vec![ea, eb] }).unwrap();
+        assert_eq!(reg.identify(&a.token), Some("site-a"));
+        assert_eq!(reg.identify(&b.token), Some("site-b"));
+        assert_eq!(reg.identify(&a.token[1..]), None);
+        assert_eq!(reg.identify(""), None);
+    }
+
+    #[test]
+    fn registry_rejects_duplicates_and_bad_hashes() {
+        let e = |id: &str, h: &str| RegistryEntry { id: id.into(), token_sha256: h.into() };
+        let h = token_sha256("t");
+        let dup_id = RegistryFile { clients: vec![e("a", &h), e("a", &token_sha256("u"))] };
+        assert!(TokenRegistry::new(&dup_id).is_err());
+        let dup_hash = RegistryFile { clients: vec![e("a", &h), e("b", &h)] };
+        assert!(TokenRegistry::new(&dup_hash).is_err());
+        assert!(TokenRegistry::new(&RegistryFile { clients: vec![e("a", "12")] }).is_err());
+    }
+
+    #[test]
+    fn credential_files_round_trip_in_the_documented_format() {
+        let dir = std::env::temp_dir().join(format!("covla-net-cred-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let client = dir.join("client.toml");
+        std::fs::write(
+            &client,
+            "client_id = \"site-a\"\ntoken = \"00ff\"\nserver_url = \"https://fed.example:7443\"\nca_cert = \"ca.pem\"\n",
+        )
+        .unwrap();
+        let cred = ClientCredential::load(&client).unwrap();
+        assert_eq!(cred.client_id, "site-a");
+        assert_eq!(cred.ca_cert.as_deref(), Some(Path::new("ca.pem")));
+        cred.save(&client).unwrap();
+        assert_eq!(ClientCredential::load(&client).unwrap(), cred);
+
+        let registry = dir.join("registry.toml");
+        std::fs::write(
+            &registry,
+            format!("[[clients]]\nid = \"site-a\"\ntoken_sha256 = \"{}\"\n", token_sha256("00ff")),
+        )
+        .unwrap();
+        let file = RegistryFile::load(&registry).unwrap();
+        assert_eq!(TokenRegistry::new(&file).unwrap().identify("00ff"), Some("site-a"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn debug_output_hides_the_token() {
+        let (cred, _) = issue_credential("site-a", "https://localhost:1", None).unwrap();
+        assert!(!format!("{cred:?}").contains(&cred.token));
+    }
+}

@@ -1,0 +1,532 @@
+//! Server-side state of a federated run, shared by the gRPC service and the coordinator.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use bytes::Bytes;
+use tokio::sync::watch;
+
+use crate::compress::{Compression, compress};
+use crate::proto::federation as pb;
+use crate::{NetError, PROTOCOL_VERSION};
+
+/// Limits and timings of a federated run.
+#[derive(Clone, Debug)]
+pub struct HubConfig {
+    /// Identifier of the run, returned on Join.
+    pub run_id: String,
+    /// How often clients must heartbeat.
+    pub heartbeat_interval: Duration,
+    /// A client unheard of for this long counts as disconnected.
+    pub heartbeat_timeout: Duration,
+    /// Largest payload in either direction, on the wire and decompressed.
+    pub max_payload_bytes: u64,
+    /// Size of each payload chunk on the NextTask stream.
+    pub chunk_bytes: usize,
+    /// How long one NextTask call waits for a task before returning an empty stream.
+    pub long_poll: Duration,
+    /// When set, a client whose layout digest differs is refused at Join.
+    pub layout_digest: Option<String>,
+    /// How task payloads are sent.
+    pub compression: Compression,
+}
+
+impl Default for HubConfig {
+    fn default() -> Self {
+        Self {
+            run_id: "covla".to_owned(),
+            heartbeat_interval: Duration::from_secs(5),
+            heartbeat_timeout: Duration::from_secs(20),
+            max_payload_bytes: 2 << 30,
+            chunk_bytes: crate::DEFAULT_CHUNK_BYTES,
+            long_poll: Duration::from_secs(30),
+            layout_digest: None,
+            compression: Compression::None,
+        }
+    }
+}
+
+/// What the coordinator knows about a client.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ClientStatus {
+    /// The client id (from its credential).
+    pub id: String,
+    /// Training samples it reported at Join.
+    pub num_samples: u64,
+    /// When it was last heard from.
+    pub last_seen: SystemTime,
+    /// Whether it was heard from within the heartbeat timeout.
+    pub connected: bool,
+    /// Layout digest it reported at Join.
+    pub layout_digest: String,
+    /// Software it reported at Join.
+    pub client_software: String,
+}
+
+/// What a task asks the client to do.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TaskKind {
+    /// Train locally, upload parameters.
+    Train,
+    /// Evaluate, upload metrics.
+    Eval,
+}
+
+/// One client's work for a round.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Task {
+    /// Train or evaluate.
+    pub kind: TaskKind,
+    /// Local steps.
+    pub steps: u64,
+    /// When the upload must have arrived.
+    pub deadline: SystemTime,
+    /// Opaque payload (safetensors bytes).
+    pub payload: Vec<u8>,
+}
+
+/// An accepted upload.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Received {
+    /// Decompressed payload.
+    pub payload: Vec<u8>,
+    /// Metrics the client reported.
+    pub metrics: BTreeMap<String, f64>,
+}
+
+/// The shared state of a run; cheap to clone (all clones are the same hub).
+#[derive(Clone, Debug)]
+pub struct Hub {
+    inner: Arc<Inner>,
+}
+
+#[derive(Debug)]
+struct Inner {
+    config: HubConfig,
+    state: Mutex<State>,
+    // Bumped on every change; waiters re-check their condition when it moves.
+    tick: watch::Sender<u64>,
+}
+
+#[derive(Debug, Default)]
+struct State {
+    clients: BTreeMap<String, ClientEntry>,
+    round: u64,
+    stopped: bool,
+    closed: bool,
+    tasks: BTreeMap<String, Pending>,
+    uploads: BTreeMap<String, Received>,
+}
+
+#[derive(Debug)]
+struct ClientEntry {
+    num_samples: u64,
+    layout_digest: String,
+    software: String,
+    last_seen: Instant,
+    last_seen_wall: SystemTime,
+}
+
+#[derive(Debug)]
+struct Pending {
+    kind: TaskKind,
+    steps: u64,
+    deadline: SystemTime,
+    wire: Bytes,
+    uploading: bool,
+    uploaded: bool,
+}
+
+/// What NextTask hands a client.
+#[derive(Debug)]
+pub(crate) enum Offer {
+    Stop,
+    Task { header: pb::TaskHeader, wire: Bytes },
+}
+
+/// Why a call was refused, for the log and the client.
+pub(crate) type Refusal = String;
+
+impl Hub {
+    /// A hub with no clients and no round yet.
+    pub fn new(config: HubConfig) -> Self {
+        let (tick, _) = watch::channel(0);
+        Self { inner: Arc::new(Inner { config, state: Mutex::new(State::default()), tick }) }
+    }
+
+    /// The hub's configuration.
+    pub fn config(&self) -> &HubConfig {
+        &self.inner.config
+    }
+
+    fn lock(&self) -> MutexGuard<'_, State> {
+        // A panic while holding the lock cannot leave State half-updated (every mutation
+        // validates first), so a poisoned lock is still consistent.
+        self.inner.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    fn notify(&self) {
+        self.inner.tick.send_modify(|t| *t = t.wrapping_add(1));
+    }
+
+    /// Waits until the state changes or `until` passes; false when the time is up.
+    async fn wait_change(rx: &mut watch::Receiver<u64>, until: tokio::time::Instant) -> bool {
+        tokio::time::timeout_at(until, rx.changed()).await.is_ok()
+    }
+
+    /// Every client that has joined, by id.
+    pub fn clients(&self) -> Vec<ClientStatus> {
+        let timeout = self.inner.config.heartbeat_timeout;
+        self.lock()
+            .clients
+            .iter()
+            .map(|(id, c)| ClientStatus {
+                id: id.clone(),
+                num_samples: c.num_samples,
+                last_seen: c.last_seen_wall,
+                connected: c.last_seen.elapsed() < timeout,
+                layout_digest: c.layout_digest.clone(),
+                client_software: c.software.clone(),
+            })
+            .collect()
+    }
+
+    /// Waits until at least `min` clients are connected; returns them all.
+    pub async fn wait_for_clients(
+        &self,
+        min: usize,
+        timeout: Duration,
+    ) -> Result<Vec<ClientStatus>, NetError> {
+        let until = tokio::time::Instant::now() + timeout;
+        let mut rx = self.inner.tick.subscribe();
+        loop {
+            rx.borrow_and_update();
+            let clients = self.clients();
+            let have = clients.iter().filter(|c| c.connected).count();
+            if have >= min {
+                return Ok(clients);
+            }
+            if !Self::wait_change(&mut rx, until).await {
+                return Err(NetError::NotEnoughClients { have, need: min });
+            }
+        }
+    }
+
+    /// The latest dispatched round (0 before the first).
+    pub fn round(&self) -> u64 {
+        self.lock().round
+    }
+
+    /// Starts `round`: each listed client gets its task on its next NextTask call. Rounds must
+    /// increase; every client must have joined; payloads must fit the limit.
+    pub fn dispatch(&self, round: u64, tasks: Vec<(String, Task)>) -> Result<(), NetError> {
+        let max = self.inner.config.max_payload_bytes;
+        {
+            let state = self.lock();
+            validate_dispatch(&state, round, &tasks, max)?;
+        }
+        // Compression runs outside the lock: it can take seconds on large payloads.
+        let mut prepared = BTreeMap::new();
+        for (id, task) in tasks {
+            let wire = Bytes::from(compress(&task.payload, self.inner.config.compression)?);
+            let pending = Pending {
+                kind: task.kind,
+                steps: task.steps,
+                deadline: task.deadline,
+                wire,
+                uploading: false,
+                uploaded: false,
+            };
+            prepared.insert(id, pending);
+        }
+        let mut state = self.lock();
+        if round <= state.round {
+            return Err(NetError::Coordinator(format!(
+                "round {round} raced with round {} dispatched meanwhile",
+                state.round
+            )));
+        }
+        state.round = round;
+        state.closed = false;
+        state.tasks = prepared;
+        state.uploads.clear();
+        drop(state);
+        tracing::info!(round, "dispatched");
+        self.notify();
+        Ok(())
+    }
+
+    /// Waits until every client of `round` has uploaded or `deadline` passes, closes the round
+    /// to further uploads, and returns what arrived (by client id); fewer than `min_uploads` is
+    /// an error.
+    pub async fn collect(
+        &self,
+        round: u64,
+        deadline: SystemTime,
+        min_uploads: usize,
+    ) -> Result<Vec<(String, Received)>, NetError> {
+        let until = tokio::time::Instant::now()
+            + deadline.duration_since(SystemTime::now()).unwrap_or(Duration::ZERO);
+        let mut rx = self.inner.tick.subscribe();
+        loop {
+            rx.borrow_and_update();
+            {
+                let state = self.lock();
+                if state.round != round {
+                    return Err(NetError::Coordinator(format!(
+                        "collect for round {round}, but the current round is {}",
+                        state.round
+                    )));
+                }
+                if state.tasks.values().all(|t| t.uploaded) {
+                    break;
+                }
+            }
+            if !Self::wait_change(&mut rx, until).await {
+                break;
+            }
+        }
+        let mut state = self.lock();
+        state.closed = true;
+        let uploads: Vec<_> = std::mem::take(&mut state.uploads).into_iter().collect();
+        let missing: Vec<_> =
+            state.tasks.iter().filter(|(_, t)| !t.uploaded).map(|(id, _)| id.clone()).collect();
+        drop(state);
+        if !missing.is_empty() {
+            tracing::warn!(round, ?missing, "round closed without these uploads");
+        }
+        if uploads.len() < min_uploads {
+            return Err(NetError::TooFewUploads { round, got: uploads.len(), need: min_uploads });
+        }
+        Ok(uploads)
+    }
+
+    /// Ends the run: every client's next (or pending) NextTask returns STOP.
+    pub fn stop(&self) {
+        self.lock().stopped = true;
+        tracing::info!("run stopped");
+        self.notify();
+    }
+
+    fn touch(state: &mut State, id: &str) -> bool {
+        match state.clients.get_mut(id) {
+            Some(c) => {
+                c.last_seen = Instant::now();
+                c.last_seen_wall = SystemTime::now();
+                true
+            }
+            None => false,
+        }
+    }
+
+    pub(crate) fn join(&self, id: &str, req: &pb::JoinRequest) -> Result<pb::JoinReply, Refusal> {
+        if req.protocol_version != PROTOCOL_VERSION {
+            return Err(format!(
+                "protocol version {} is not supported (server speaks {PROTOCOL_VERSION})",
+                req.protocol_version
+            ));
+        }
+        if let Some(expected) = &self.inner.config.layout_digest
+            && *expected != req.layout_digest
+        {
+            return Err(format!(
+                "layout digest {:?} differs from the run's {expected:?}",
+                req.layout_digest
+            ));
+        }
+        let entry = ClientEntry {
+            num_samples: req.num_samples,
+            layout_digest: req.layout_digest.clone(),
+            software: req.client_software.clone(),
+            last_seen: Instant::now(),
+            last_seen_wall: SystemTime::now(),
+        };
+        self.lock().clients.insert(id.to_owned(), entry);
+        self.notify();
+        let interval = self.inner.config.heartbeat_interval;
+        Ok(pb::JoinReply {
+            client_id: id.to_owned(),
+            run_id: self.inner.config.run_id.clone(),
+            heartbeat_interval_ms: u64::try_from(interval.as_millis()).unwrap_or(u64::MAX),
+        })
+    }
+
+    pub(crate) fn heartbeat(&self, id: &str) -> Result<u64, Refusal> {
+        let mut state = self.lock();
+        if !Self::touch(&mut state, id) {
+            return Err("join first".to_owned());
+        }
+        Ok(state.round)
+    }
+
+    /// Waits (up to the long-poll time) for a task of a round after `after_round`, or STOP.
+    pub(crate) async fn next_task(
+        &self,
+        id: &str,
+        after_round: u64,
+    ) -> Result<Option<Offer>, Refusal> {
+        let until = tokio::time::Instant::now() + self.inner.config.long_poll;
+        let mut rx = self.inner.tick.subscribe();
+        loop {
+            rx.borrow_and_update();
+            {
+                let mut state = self.lock();
+                if !Self::touch(&mut state, id) {
+                    return Err("join first".to_owned());
+                }
+                if state.stopped {
+                    return Ok(Some(Offer::Stop));
+                }
+                let round = state.round;
+                if let Some(task) = state.tasks.get(id)
+                    && round > after_round
+                    && !task.uploaded
+                {
+                    let header = pb::TaskHeader {
+                        round,
+                        steps: task.steps,
+                        deadline_unix_ms: unix_ms(task.deadline),
+                        payload_bytes: task.wire.len() as u64,
+                        compression: self.inner.config.compression.wire().into(),
+                        kind: match task.kind {
+                            TaskKind::Train => pb::TaskKind::Train,
+                            TaskKind::Eval => pb::TaskKind::Eval,
+                        }
+                        .into(),
+                    };
+                    return Ok(Some(Offer::Task { header, wire: task.wire.clone() }));
+                }
+            }
+            if !Self::wait_change(&mut rx, until).await {
+                return Ok(None);
+            }
+        }
+    }
+
+    /// Checks an upload header against the client's task and reserves the slot, so that a
+    /// second concurrent upload for the same round is refused.
+    pub(crate) fn begin_upload(
+        &self,
+        id: &str,
+        header: &pb::UploadHeader,
+    ) -> Result<UploadSlot, Refusal> {
+        let max = self.inner.config.max_payload_bytes;
+        if header.payload_bytes > max {
+            return Err(format!(
+                "declared payload of {} bytes exceeds the limit of {max} bytes",
+                header.payload_bytes
+            ));
+        }
+        if pb::Compression::try_from(header.compression).is_err() {
+            return Err(format!("unknown compression {}", header.compression));
+        }
+        if let Some((k, v)) = header.metrics.iter().find(|(_, v)| !v.is_finite()) {
+            return Err(format!("metric {k:?} is not finite ({v})"));
+        }
+        let mut state = self.lock();
+        if !Self::touch(&mut state, id) {
+            return Err("join first".to_owned());
+        }
+        let round = state.round;
+        let closed = state.closed;
+        let Some(task) = state.tasks.get_mut(id).filter(|_| header.round == round) else {
+            return Err(format!("round {} was not given to this client", header.round));
+        };
+        if task.uploaded || task.uploading {
+            return Err(format!("already uploaded for round {round}"));
+        }
+        if closed || SystemTime::now() > task.deadline {
+            return Err(format!("the deadline of round {round} has passed"));
+        }
+        task.uploading = true;
+        Ok(UploadSlot { hub: self.clone(), id: id.to_owned(), round, committed: false })
+    }
+
+    fn commit(&self, slot: &mut UploadSlot, received: Received) -> Result<(), Refusal> {
+        let mut state = self.lock();
+        let closed = state.closed;
+        let current = state.round == slot.round;
+        let task = state.tasks.get_mut(&slot.id).filter(|_| current);
+        let Some(task) = task else {
+            return Err(format!("round {} ended while uploading", slot.round));
+        };
+        if closed || SystemTime::now() > task.deadline {
+            return Err(format!("the deadline of round {} passed while uploading", slot.round));
+        }
+        task.uploaded = true;
+        task.uploading = false;
+        state.uploads.insert(slot.id.clone(), received);
+        slot.committed = true;
+        drop(state);
+        self.notify();
+        Ok(())
+    }
+}
+
+/// A reserved upload; dropping it uncommitted frees the slot for a retry.
+#[derive(Debug)]
+pub(crate) struct UploadSlot {
+    hub: Hub,
+    id: String,
+    round: u64,
+    committed: bool,
+}
+
+impl UploadSlot {
+    /// Stores the upload if the round is still open.
+    pub(crate) fn commit(mut self, received: Received) -> Result<(), Refusal> {
+        let hub = self.hub.clone();
+        hub.commit(&mut self, received)
+    }
+}
+
+impl Drop for UploadSlot {
+    fn drop(&mut self) {
+        if self.committed {
+            return;
+        }
+        let mut state = self.hub.lock();
+        let current = state.round == self.round;
+        if let Some(task) = state.tasks.get_mut(&self.id).filter(|_| current) {
+            task.uploading = false;
+        }
+    }
+}
+
+fn validate_dispatch(
+    state: &State,
+    round: u64,
+    tasks: &[(String, Task)],
+    max: u64,
+) -> Result<(), NetError> {
+    let bad = |m: String| Err(NetError::Coordinator(m));
+    if state.stopped {
+        return bad("the run was stopped".to_owned());
+    }
+    if round <= state.round {
+        return bad(format!("round {round} is not after the current round {}", state.round));
+    }
+    if tasks.is_empty() {
+        return bad(format!("round {round} has no tasks"));
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    for (id, task) in tasks {
+        if !state.clients.contains_key(id) {
+            return bad(format!("round {round}: client {id:?} has not joined"));
+        }
+        if !seen.insert(id.as_str()) {
+            return bad(format!("round {round}: client {id:?} listed twice"));
+        }
+        let bytes = task.payload.len() as u64;
+        if bytes > max {
+            return Err(NetError::TooLarge { bytes, limit: max });
+        }
+    }
+    Ok(())
+}
+
+/// Milliseconds since the Unix epoch (0 for earlier times).
+pub(crate) fn unix_ms(t: SystemTime) -> u64 {
+    t.duration_since(UNIX_EPOCH).map_or(0, |d| u64::try_from(d.as_millis()).unwrap_or(u64::MAX))
+}

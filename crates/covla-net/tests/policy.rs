@@ -1,0 +1,172 @@
+//! The policy service end to end over loopback TLS, with a deterministic test provider.
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use common::{credentials, pki};
+use covla_net::proto::policy as pb;
+use covla_net::{
+    ActionProvider, Actions, ClientCredential, ImageSpec, Observation, PolicyClient,
+    PolicyDescription, ProviderError, RunningServer, ServerOptions, serve_policy,
+};
+use tonic::Code;
+
+/// Actions are a closed form of the inputs, so the test can recompute them independently:
+/// a[t][d] = seed + (t + 1) * sum(state) + d + first byte of each image (summed).
+struct Echo {
+    seeds: Mutex<HashMap<String, u64>>,
+}
+
+fn description() -> PolicyDescription {
+    let spec =
+        |key: &str, h, w| ImageSpec { key: key.to_owned(), height: h, width: w, channels: 3 };
+    PolicyDescription {
+        name: "echo".to_owned(),
+        images: vec![spec("observation.images.top", 4, 6), spec("observation.images.wrist", 2, 2)],
+        state_dim: 3,
+        action_dim: 2,
+        chunk_size: 4,
+        n_action_steps: 2,
+    }
+}
+
+impl ActionProvider for Echo {
+    fn info(&self) -> PolicyDescription {
+        description()
+    }
+
+    fn reset(&self, session: &str, seed: u64) -> Result<(), ProviderError> {
+        self.seeds.lock().unwrap().insert(session.to_owned(), seed);
+        Ok(())
+    }
+
+    fn infer(&self, obs: Observation) -> Result<Actions, ProviderError> {
+        let seed =
+            *self.seeds.lock().unwrap().get(&obs.session).ok_or_else(|| {
+                ProviderError::Invalid(format!("unknown session {:?}", obs.session))
+            })?;
+        assert_eq!(obs.images[0].key, "observation.images.top");
+        assert_eq!(obs.images[0].shape, [4, 6, 3]);
+        let pixels: f32 = obs.images.iter().map(|i| f32::from(i.data[0])).sum();
+        let s: f32 = obs.state.iter().sum();
+        let mut actions = Vec::new();
+        for t in 0..4 {
+            for d in 0..2 {
+                actions.push(seed as f32 + (t + 1) as f32 * s + d as f32 + pixels);
+            }
+        }
+        Ok(Actions { actions, steps: 4, action_dim: 2 })
+    }
+}
+
+async fn start(max_message: usize) -> (common::Pki, RunningServer, ClientCredential) {
+    let pki = pki();
+    let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
+    let options =
+        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
+    let server = serve_policy(&options, registry, provider, max_message).await.unwrap();
+    creds[0].server_url = format!("https://127.0.0.1:{}", server.local_addr().port());
+    (pki, server, creds.remove(0))
+}
+
+fn image(key: &str, h: u32, w: u32, first: u8) -> pb::Image {
+    let mut data = vec![0u8; (h * w * 3) as usize];
+    data[0] = first;
+    pb::Image { key: key.to_owned(), height: h, width: w, channels: 3, data: data.into() }
+}
+
+fn request() -> pb::InferRequest {
+    pb::InferRequest {
+        session: "ep".to_owned(),
+        // Given in the opposite order from the description: the server reorders.
+        images: vec![
+            image("observation.images.wrist", 2, 2, 20),
+            image("observation.images.top", 4, 6, 10),
+        ],
+        state: vec![0.5, 1.0, 1.5],
+        instruction: "put the bowl on the plate".to_owned(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn info_reset_infer_round_trip() {
+    let (_pki, server, cred) = start(covla_net::DEFAULT_POLICY_MESSAGE_BYTES).await;
+    let mut client = PolicyClient::connect(&cred, 1 << 20).await.unwrap();
+    let info = client.info().await.unwrap();
+    assert_eq!(info.name, "echo");
+    let keys: Vec<_> =
+        info.image_keys.iter().map(|k| (k.key.as_str(), k.height, k.width)).collect();
+    assert_eq!(keys, [("observation.images.top", 4, 6), ("observation.images.wrist", 2, 2)]);
+    assert_eq!(
+        (info.state_dim, info.action_dim, info.chunk_size, info.n_action_steps),
+        (3, 2, 4, 2)
+    );
+
+    client.reset("ep", 100).await.unwrap();
+    let chunk = client.infer(request()).await.unwrap();
+    assert_eq!((chunk.steps, chunk.action_dim), (4, 2));
+    // seed 100, sum(state) 3, pixels 10 + 20.
+    let expected: Vec<f32> =
+        (0..4).flat_map(|t| (0..2).map(move |d| 130.0 + 3.0 * (t + 1) as f32 + d as f32)).collect();
+    assert_eq!(chunk.actions, expected);
+    assert!(chunk.latency_ms >= 0.0);
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_requests_are_invalid_arguments() {
+    let (_pki, _server, cred) = start(64 << 10).await;
+    let mut client = PolicyClient::connect(&cred, 1 << 20).await.unwrap();
+    client.reset("ep", 1).await.unwrap();
+    let check = |req: pb::InferRequest, needle: &'static str| {
+        let mut client = client.clone();
+        async move {
+            let err = client.infer(req).await.unwrap_err();
+            assert_eq!(err.code(), Some(Code::InvalidArgument), "{err}");
+            assert!(err.to_string().contains(needle), "{err} lacks {needle:?}");
+        }
+    };
+    let mut r = request();
+    r.images[1].data.truncate(10);
+    check(r, "has 10 bytes").await;
+    let mut r = request();
+    r.images[1].width = 5;
+    check(r, "the policy expects 4x6x3").await;
+    let mut r = request();
+    r.images.pop();
+    check(r, "is missing").await;
+    let mut r = request();
+    r.images.push(image("observation.images.top", 4, 6, 0));
+    check(r, "given twice").await;
+    let mut r = request();
+    r.images.push(image("observation.images.side", 1, 1, 0));
+    check(r, "not one the policy takes").await;
+    let mut r = request();
+    r.state[1] = f32::NAN;
+    check(r, "state[1] is not finite").await;
+    let mut r = request();
+    r.state.push(0.0);
+    check(r, "state has 4 values").await;
+    let mut r = request();
+    r.session = "never-reset".to_owned();
+    check(r, "unknown session").await;
+
+    // Over the server's message limit: refused by the transport, never decoded.
+    let mut r = request();
+    r.instruction = "x".repeat(128 << 10);
+    let err = client.infer(r).await.unwrap_err();
+    assert_eq!(err.code(), Some(Code::OutOfRange), "{err}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_token_is_unauthenticated() {
+    let (_pki, _server, mut cred) = start(1 << 20).await;
+    cred.token = "ab".repeat(32);
+    let mut client = PolicyClient::connect(&cred, 1 << 20).await.unwrap();
+    let err = client.info().await.unwrap_err();
+    assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
+}
