@@ -200,10 +200,23 @@ impl std::fmt::Debug for BatchLoader {
 impl BatchLoader {
     /// Starts the workers for one epoch over `frames` (global frame indices).
     pub fn new(ds: Arc<LeRobotDataset>, frames: &[usize], cfg: SamplerConfig) -> Result<Self> {
+        Self::starting_at(ds, frames, cfg, 0)
+    }
+
+    /// As [`BatchLoader::new`], skipping the epoch's first `first` batches without building
+    /// them (a resumed run continues mid-epoch with the same order).
+    pub fn starting_at(
+        ds: Arc<LeRobotDataset>,
+        frames: &[usize],
+        cfg: SamplerConfig,
+        first: usize,
+    ) -> Result<Self> {
         if let Some(&bad) = frames.iter().find(|&&i| i >= ds.len()) {
             return Err(DataError::IndexOutOfRange { index: bad, len: ds.len() });
         }
-        let batches = Arc::new(epoch_batches(frames, &cfg));
+        let mut all = epoch_batches(frames, &cfg);
+        all.drain(..first.min(all.len()));
+        let batches = Arc::new(all);
         let cfg = Arc::new(cfg);
         let mut receivers = Vec::new();
         let mut handles = Vec::new();

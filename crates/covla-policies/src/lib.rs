@@ -17,5 +17,6 @@ pub mod st_torch;
 pub mod tabletop;
 pub mod tokenizer;
 pub mod train;
+mod util;
 
 pub use error::{PolicyError, Result};

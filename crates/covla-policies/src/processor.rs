@@ -323,3 +323,152 @@ impl PolicyProcessors {
         })
     }
 }
+
+impl Normalizer {
+    /// A step over `features` with a dataset's `meta/stats.json` statistics (as LeRobot builds
+    /// its processors from `dataset.meta.stats`); stats of other features are dropped.
+    pub fn from_dataset_stats(
+        features: Vec<(String, Feature)>,
+        norm_map: Vec<(String, NormMode)>,
+        stats: &covla_data::meta::Stats,
+    ) -> Result<Self> {
+        let mut out = Stats::new();
+        for (key, _) in &features {
+            let Some(s) = stats.get(key) else { continue };
+            let mut m = BTreeMap::new();
+            for (name, v) in s {
+                let vals: Vec<f32> = v.values.iter().map(|&x| x as f32).collect();
+                let shape: Vec<i64> = v.shape.iter().map(|&d| d as i64).collect();
+                m.insert(name.clone(), Tensor::f_from_slice(&vals)?.f_reshape(&shape)?);
+            }
+            out.insert(key.clone(), m);
+        }
+        Self::new(features, norm_map, 1e-8, out)
+    }
+
+    /// The step's JSON config (LeRobot's `NormalizerProcessorStep` fields).
+    fn config_json(&self) -> serde_json::Value {
+        let features: serde_json::Map<String, serde_json::Value> = self
+            .features
+            .iter()
+            .map(|(k, f)| (k.clone(), serde_json::json!({"type": f.kind, "shape": f.shape})))
+            .collect();
+        let norm_map: serde_json::Map<String, serde_json::Value> = self
+            .norm_map
+            .iter()
+            .map(|(k, m)| (k.clone(), serde_json::Value::from(m.name())))
+            .collect();
+        serde_json::json!({"eps": self.eps, "features": features, "norm_map": norm_map})
+    }
+
+    /// The stats as LeRobot's flat state file (`"{feature}.{stat}"`, f32).
+    fn state_set(&self) -> Result<covla_params::ParamSet> {
+        let mut set = covla_params::ParamSet::new();
+        for (key, stats) in &self.stats {
+            for (name, t) in stats {
+                let full = format!("{key}.{name}");
+                set.push(
+                    full.clone(),
+                    crate::nn::paramset_tensor(&full, t, covla_params::Role::Frozen)?,
+                )?;
+            }
+        }
+        Ok(crate::smolvla::policy::sort_like_safetensors(&set))
+    }
+}
+
+impl NormMode {
+    /// LeRobot's spelling.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Identity => "IDENTITY",
+            Self::MeanStd => "MEAN_STD",
+            Self::MinMax => "MIN_MAX",
+            Self::Quantiles => "QUANTILES",
+            Self::Quantile10 => "QUANTILE10",
+        }
+    }
+}
+
+impl PolicyProcessors {
+    /// SmolVLA's processors for `config` with a dataset's stats: the normaliser over every
+    /// input and output feature, the unnormaliser over the outputs.
+    pub fn from_dataset_stats(
+        config: &crate::smolvla::SmolVlaConfig,
+        stats: &covla_data::meta::Stats,
+        tokenizer: Option<TokenizerStep>,
+    ) -> Result<Self> {
+        let norm_map = config
+            .normalization_mapping
+            .0
+            .iter()
+            .map(|(k, m)| Ok((k.clone(), NormMode::parse(m)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let mut all = config.input_features.0.clone();
+        all.extend(config.output_features.0.iter().cloned());
+        Ok(Self {
+            normalizer: Normalizer::from_dataset_stats(all, norm_map.clone(), stats)?,
+            tokenizer,
+            unnormalizer: Normalizer::from_dataset_stats(
+                config.output_features.0.clone(),
+                norm_map,
+                stats,
+            )?,
+        })
+    }
+
+    /// Writes `policy_preprocessor.json` and `policy_postprocessor.json` with their state files
+    /// into `dir`, in LeRobot 0.6.1's step order for SmolVLA (so LeRobot loads them too).
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
+        let device = serde_json::json!({"registry_name": "device_processor",
+            "config": {"device": "cpu", "float_dtype": null}});
+        let mut pre = vec![
+            serde_json::json!({"registry_name": "rename_observations_processor",
+                "config": {"rename_map": {}}}),
+            serde_json::json!({"registry_name": "to_batch_processor", "config": {}}),
+            serde_json::json!({"registry_name": "smolvla_new_line_processor", "config": {}}),
+        ];
+        if let Some(t) = &self.tokenizer {
+            let mut cfg = serde_json::json!({
+                "max_length": t.max_length,
+                "task_key": "task",
+                "padding_side": "right",
+                "padding": match t.padding { PadTo::Longest => "longest", PadTo::MaxLength => "max_length" },
+                "truncation": true,
+            });
+            if let Some(n) = &t.tokenizer_name {
+                cfg["tokenizer_name"] = serde_json::Value::from(n.as_str());
+            }
+            pre.push(serde_json::json!({"registry_name": "tokenizer_processor", "config": cfg}));
+        }
+        pre.push(device.clone());
+        let norm_file =
+            format!("policy_preprocessor_step_{}_normalizer_processor.safetensors", pre.len());
+        pre.push(serde_json::json!({"registry_name": "normalizer_processor",
+            "config": self.normalizer.config_json(), "state_file": norm_file}));
+        let unnorm_file = "policy_postprocessor_step_0_unnormalizer_processor.safetensors";
+        let post = vec![
+            serde_json::json!({"registry_name": "unnormalizer_processor",
+                "config": self.unnormalizer.config_json(), "state_file": unnorm_file}),
+            device,
+        ];
+        crate::st_torch::save(
+            &self.normalizer.state_set()?,
+            &BTreeMap::new(),
+            &dir.join(&norm_file),
+        )?;
+        crate::st_torch::save(
+            &self.unnormalizer.state_set()?,
+            &BTreeMap::new(),
+            &dir.join(unnorm_file),
+        )?;
+        for (name, steps) in [("policy_preprocessor", pre), ("policy_postprocessor", post)] {
+            let doc = serde_json::json!({"name": name, "steps": steps});
+            let text = serde_json::to_string_pretty(&doc)
+                .map_err(|e| PolicyError::Config(e.to_string()))?;
+            crate::util::write_atomic(&dir.join(format!("{name}.json")), text.as_bytes())?;
+        }
+        Ok(())
+    }
+}

@@ -7,7 +7,9 @@ use std::collections::HashMap;
 use covla_fed::{LocalJob, LocalReport, LocalTrainer, TrainError};
 use covla_params::ParamSet;
 
-use crate::nn::{Kind, Tensor, tensor_from_param};
+use covla_params::Role;
+
+use crate::nn::{Kind, Tensor, paramset_tensor, tensor_from_param};
 use crate::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy};
 use crate::{PolicyError, Result};
 
@@ -70,6 +72,51 @@ impl AdamW {
     /// Forgets the moments and step counts.
     pub fn reset(&mut self) {
         self.state.clear();
+    }
+
+    /// The moments as host parameter sets (first and second, same names as the variables)
+    /// and the per-variable step counts.
+    pub fn export(&self) -> Result<(ParamSet, ParamSet, Vec<(String, u64)>)> {
+        let mut names: Vec<&String> = self.state.keys().collect();
+        names.sort();
+        let (mut avg, mut sq, mut steps) = (ParamSet::new(), ParamSet::new(), Vec::new());
+        for n in names {
+            let m = &self.state[n];
+            avg.push(n.clone(), paramset_tensor(n, &m.exp_avg, Role::Frozen)?)?;
+            sq.push(n.clone(), paramset_tensor(n, &m.exp_avg_sq, Role::Frozen)?)?;
+            steps.push((n.clone(), m.step));
+        }
+        Ok((avg, sq, steps))
+    }
+
+    /// Replaces the state with [`AdamW::export`] output, tensors moved to `device`.
+    pub fn import(
+        &mut self,
+        avg: &ParamSet,
+        sq: &ParamSet,
+        steps: &[(String, u64)],
+        device: crate::nn::Device,
+    ) -> Result<()> {
+        self.state.clear();
+        for (n, step) in steps {
+            let (a, s) = match (avg.get(n), sq.get(n)) {
+                (Some(a), Some(s)) => (a, s),
+                _ => {
+                    return Err(PolicyError::Input(format!(
+                        "optimiser state for `{n}` lacks its moments"
+                    )));
+                }
+            };
+            self.state.insert(
+                n.clone(),
+                Moments {
+                    exp_avg: tensor_from_param(a, device)?,
+                    exp_avg_sq: tensor_from_param(s, device)?,
+                    step: *step,
+                },
+            );
+        }
+        Ok(())
     }
 
     /// One update of every variable that has a gradient, at learning rate `lr`. The op
@@ -198,6 +245,10 @@ pub struct TrainSettings {
     pub schedule: Option<CosineWarmup>,
     /// Micro-batches per optimiser step.
     pub grad_accumulation: usize,
+    /// Draw each step's flow-matching noise and time on the host from this seed and the step
+    /// number (so training is reproducible across processes, resumptions and devices);
+    /// `None` draws them from libtorch's global generator, as LeRobot does.
+    pub noise_seed: Option<u64>,
 }
 
 impl TrainSettings {
@@ -207,6 +258,7 @@ impl TrainSettings {
             adamw: AdamWConfig::from_smolvla(c),
             schedule: Some(CosineWarmup::from_smolvla(c, total_steps)),
             grad_accumulation: 1,
+            noise_seed: None,
         }
     }
 }
@@ -222,12 +274,15 @@ pub struct SmolVlaTrainer<S> {
     pub settings: TrainSettings,
     opt: AdamW,
     step: usize,
+    /// Which noise stream of `settings.noise_seed` this trainer draws from (federated clients
+    /// sharing one device model each keep their own; part of [`SmolVlaTrainer::trainer_state`]).
+    pub noise_stream: u64,
 }
 
 impl<S: BatchSource> SmolVlaTrainer<S> {
     /// A trainer; the policy's trainable variables are what it optimises and exchanges.
     pub fn new(policy: SmolVlaPolicy, source: S, settings: TrainSettings) -> Self {
-        Self { policy, source, opt: AdamW::new(settings.adamw), settings, step: 0 }
+        Self { policy, source, opt: AdamW::new(settings.adamw), settings, step: 0, noise_stream: 0 }
     }
 
     /// Optimiser steps taken so far (drives the schedule).
@@ -244,9 +299,16 @@ impl<S: BatchSource> SmolVlaTrainer<S> {
         self.policy.store.zero_grad();
         let accum = self.settings.grad_accumulation.max(1);
         let mut total = 0.0;
-        for _ in 0..accum {
+        for micro in 0..accum {
             let batch = self.source.next_batch()?;
-            let out = self.policy.forward(&batch, None, None)?;
+            let (noise, time) = match self.settings.noise_seed {
+                Some(seed) => {
+                    let (n, t) = self.seeded_noise(&batch, seed, micro)?;
+                    (Some(n), Some(t))
+                }
+                None => (None, None),
+            };
+            let out = self.policy.forward(&batch, noise.as_ref(), time.as_ref())?;
             total += out.loss.f_double_value(&[])?;
             out.loss.f_mul_scalar(loss_scale / accum as f64)?.f_backward()?;
         }
@@ -272,6 +334,61 @@ impl<S: BatchSource> SmolVlaTrainer<S> {
         self.opt.step(&params, lr)?;
         self.step += 1;
         Ok(total / accum as f64)
+    }
+}
+
+impl<S> SmolVlaTrainer<S> {
+    /// Noise (B, chunk, max_action_dim) ~ N(0, 1) and time (B,) ~ Beta(1.5, 1)·0.999 + 0.001
+    /// (inverse CDF U^(2/3), as [`SmolVlaPolicy::sample_time`]) from `seed`, step and micro-batch.
+    fn seeded_noise(&self, batch: &Batch, seed: u64, micro: usize) -> Result<(Tensor, Tensor)> {
+        let b = self.policy.prepare_action(batch)?.size()[0];
+        let c = &self.policy.config;
+        let mut rng = covla_tabletop::rng::SplitMix64::new(covla_tabletop::rng::derive_seed(
+            seed,
+            &[self.noise_stream, self.step as u64, micro as u64],
+        ));
+        let n = (b * c.chunk_size * c.max_action_dim) as usize;
+        let noise: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
+        let time: Vec<f32> =
+            (0..b).map(|_| rng.next_f32().powf(1.0 / 1.5) * 0.999 + 0.001).collect();
+        let dev = self.policy.store.device().tch();
+        Ok((
+            Tensor::f_from_slice(&noise)?
+                .f_reshape([b, c.chunk_size, c.max_action_dim])?
+                .f_to_device(dev)?,
+            Tensor::f_from_slice(&time)?.f_to_device(dev)?,
+        ))
+    }
+
+    /// The trainer's own state (optimiser moments and step counts, the schedule's step) as a
+    /// [`covla_fed::StrategyState`]: sets `exp_avg`, `exp_avg_sq`; scalars `step`,
+    /// `noise_stream`, `adam_step/{name}`. Parameters are not included (the strategy exchanges those).
+    pub fn trainer_state(&self) -> Result<covla_fed::StrategyState> {
+        let mut st = covla_fed::StrategyState::default();
+        let (avg, sq, steps) = self.opt.export()?;
+        st.sets.insert("exp_avg".into(), avg);
+        st.sets.insert("exp_avg_sq".into(), sq);
+        for (n, k) in steps {
+            st.scalars.insert(format!("adam_step/{n}"), k as f64);
+        }
+        st.scalars.insert("step".into(), self.step as f64);
+        st.scalars.insert("noise_stream".into(), self.noise_stream as f64);
+        Ok(st)
+    }
+
+    /// Restores [`SmolVlaTrainer::trainer_state`] output (an empty state: a fresh optimiser).
+    pub fn load_trainer_state(&mut self, st: &covla_fed::StrategyState) -> Result<()> {
+        self.step = st.scalars.get("step").copied().unwrap_or(0.0) as usize;
+        self.noise_stream = st.scalars.get("noise_stream").copied().unwrap_or(0.0) as u64;
+        let empty = ParamSet::new();
+        let avg = st.sets.get("exp_avg").unwrap_or(&empty);
+        let sq = st.sets.get("exp_avg_sq").unwrap_or(&empty);
+        let steps: Vec<(String, u64)> = st
+            .scalars
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix("adam_step/").map(|n| (n.to_owned(), *v as u64)))
+            .collect();
+        self.opt.import(avg, sq, &steps, self.policy.store.device())
     }
 }
 

@@ -9,8 +9,16 @@ use serde::{Deserialize, Serialize};
 use crate::{PolicyError, Result};
 
 /// A JSON object read in file order (LeRobot iterates `input_features` in that order).
-#[derive(Debug, Clone, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct Ordered<V>(pub Vec<(String, V)>);
+
+// Written back as the JSON object it was read from (in the same order), so that a saved
+// `config.json` loads again, in covla and in LeRobot.
+impl<V: Serialize> Serialize for Ordered<V> {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> std::result::Result<S::Ok, S::Error> {
+        s.collect_map(self.0.iter().map(|(k, v)| (k, v)))
+    }
+}
 
 impl<'de, V: Deserialize<'de>> Deserialize<'de> for Ordered<V> {
     fn deserialize<D: Deserializer<'de>>(d: D) -> std::result::Result<Self, D::Error> {
@@ -366,4 +374,16 @@ pub fn expert_intermediate_size(hidden: i64) -> i64 {
     let h = (2 * hidden) / 3;
     let h = 4 * h;
     256 * ((h + 255) / 256)
+}
+
+#[cfg(test)]
+mod ordered_tests {
+    use super::Ordered;
+
+    #[test]
+    fn ordered_objects_are_written_as_objects_in_file_order() {
+        let text = r#"{"z":1,"a":2,"m":3}"#;
+        let o: Ordered<i32> = serde_json::from_str(text).unwrap();
+        assert_eq!(serde_json::to_string(&o).unwrap(), text);
+    }
 }
