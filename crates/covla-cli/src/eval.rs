@@ -46,6 +46,9 @@ pub struct ClosedLoop {
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Device of a trained policy: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 pub fn run(e: &Eval) -> anyhow::Result<()> {
@@ -58,18 +61,28 @@ pub fn run(e: &Eval) -> anyhow::Result<()> {
             .map(|s| s.trim().parse::<Suite>().map_err(anyhow::Error::from))
             .collect::<anyhow::Result<_>>()?
     };
-    let mut policy = match covla_tabletop::policy::builtin(&a.policy) {
-        Ok(p) => p,
-        Err(_) if std::path::Path::new(&a.policy).is_dir() => {
-            bail!(
-                "`{}` is a folder, but loading trained policies needs covla's SmolVLA backend, \
-                 which this build does not include yet; built-in policies: {}",
-                a.policy,
-                covla_tabletop::policy::BUILTIN_POLICIES.join(", ")
-            )
-        }
-        Err(e) => return Err(e.into()),
-    };
+    let mut policy: Box<dyn covla_tabletop::Policy> =
+        match covla_tabletop::policy::builtin(&a.policy) {
+            Ok(p) => p,
+            Err(_) if std::path::Path::new(&a.policy).is_dir() => {
+                let device = covla_policies::nn::Device::parse(&a.device).with_context(|| {
+                    format!("--device `{}` is not cpu, cuda or cuda:N", a.device)
+                })?;
+                Box::new(
+                    covla_policies::tabletop::load_policy_dir(
+                        std::path::Path::new(&a.policy),
+                        device,
+                    )
+                    .with_context(|| format!("loading the policy folder {}", a.policy))?,
+                )
+            }
+            Err(e) => {
+                bail!(
+                    "{e}; --policy takes a trained policy folder or one of: {}",
+                    covla_tabletop::policy::BUILTIN_POLICIES.join(", ")
+                )
+            }
+        };
     let config = EvalConfig {
         episodes_per_task: a.episodes_per_task,
         seed: a.seed,

@@ -1,0 +1,436 @@
+//! Experiment files (TOML). Every field has a default, so a file names only what it changes;
+//! unknown fields are errors (a typo must not silently fall back to a default).
+//!
+//! Presets (`covla simulate --preset NAME`, or `preset = "NAME"` at the top of a file whose
+//! other fields then override it) are embedded from `presets/*.toml`: see [`PRESETS`].
+
+use std::path::PathBuf;
+
+use covla_fed::StrategyConfig;
+use covla_tabletop::Suite;
+use serde::{Deserialize, Serialize};
+
+use crate::{Result, RuntimeError};
+
+/// A whole experiment: data, model, training, the runs side by side, evaluation, runtime.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExperimentConfig {
+    /// Preset this file starts from (its fields override the preset's).
+    pub preset: Option<String>,
+    /// Experiment name (the output folder's default name).
+    pub name: String,
+    /// Master seed: data order, initial weights, noise, participation, evaluation.
+    pub seed: u64,
+    /// Output folder (`runs/<name>` when empty).
+    pub out_dir: Option<PathBuf>,
+    /// Where the data comes from and how it is split.
+    pub data: DataConfig,
+    /// The policy.
+    pub model: ModelConfig,
+    /// Local training.
+    pub train: TrainConfig,
+    /// Federation: rounds, local steps, participation.
+    pub federation: FederationConfig,
+    /// The algorithms compared, each a run of its own.
+    pub runs: Vec<RunConfig>,
+    /// Closed-loop evaluation after training (tabletop data only).
+    pub eval: EvalConfig,
+    /// Devices, threads, checkpoints.
+    pub runtime: RuntimeConfig,
+}
+
+impl Default for ExperimentConfig {
+    fn default() -> Self {
+        Self {
+            preset: None,
+            name: "experiment".into(),
+            seed: 0,
+            out_dir: None,
+            data: DataConfig::default(),
+            model: ModelConfig::default(),
+            train: TrainConfig::default(),
+            federation: FederationConfig::default(),
+            runs: Vec::new(),
+            eval: EvalConfig::default(),
+            runtime: RuntimeConfig::default(),
+        }
+    }
+}
+
+/// The data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// `tabletop` (expert demonstrations recorded on first use) or `lerobot` (`path`).
+    pub source: DataSource,
+    /// Tabletop suite.
+    pub suite: Suite,
+    /// Tabletop: successful expert episodes per task.
+    pub episodes_per_task: usize,
+    /// Tabletop: camera side in pixels.
+    pub resolution: usize,
+    /// Tabletop: where the demonstrations are kept (default `<out_dir>/data/<suite>`);
+    /// LeRobot: the dataset folder.
+    pub path: Option<PathBuf>,
+    /// Clients, one per task in task order (`None`: every task).
+    pub clients: Option<usize>,
+    /// Fraction of each client's episodes held out for open-loop evaluation.
+    pub heldout_fraction: f64,
+    /// Background threads decoding and batching per client.
+    pub loader_workers: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            source: DataSource::Tabletop,
+            suite: Suite::Spatial,
+            episodes_per_task: 20,
+            resolution: 64,
+            path: None,
+            clients: None,
+            heldout_fraction: 0.1,
+            loader_workers: 1,
+        }
+    }
+}
+
+/// Data sources.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DataSource {
+    /// The built-in benchmark's expert demonstrations.
+    Tabletop,
+    /// A LeRobot dataset folder.
+    Lerobot,
+}
+
+/// The policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelConfig {
+    /// `tiny`: the benchmark's tiny SmolVLA (hidden 64, 4 text layers, 2 vision layers),
+    /// trained from scratch, its features taken from the dataset.
+    pub preset: String,
+}
+
+impl Default for ModelConfig {
+    fn default() -> Self {
+        Self { preset: "tiny".into() }
+    }
+}
+
+/// Local training (shared by every run; the centralized run uses it on the pooled data).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Peak learning rate (AdamW).
+    pub lr: f64,
+    /// AdamW betas.
+    pub betas: (f64, f64),
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Gradient-norm clip (0: none).
+    pub grad_clip_norm: f64,
+    /// Linear warmup steps of the cosine schedule (per client).
+    pub warmup_steps: usize,
+    /// Final learning rate of the cosine schedule.
+    pub decay_lr: f64,
+    /// Optimiser steps of the centralized run (`None`: rounds × local_steps × clients, the
+    /// federated runs' total compute).
+    pub centralized_steps: Option<usize>,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 16,
+            lr: 1e-3,
+            betas: (0.9, 0.95),
+            weight_decay: 1e-10,
+            grad_clip_norm: 10.0,
+            warmup_steps: 50,
+            decay_lr: 5e-5,
+            centralized_steps: None,
+        }
+    }
+}
+
+/// Rounds and participation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FederationConfig {
+    /// Communication rounds.
+    pub rounds: usize,
+    /// Local optimiser steps per round (the paper's K).
+    pub local_steps: usize,
+    /// Fraction of clients drawn each round (seeded).
+    pub participation: f64,
+    /// Fewest uploads a round needs.
+    pub min_clients: usize,
+    /// Per-round deadline for a deployment's clients, seconds.
+    pub round_deadline_s: f64,
+}
+
+impl Default for FederationConfig {
+    fn default() -> Self {
+        Self {
+            rounds: 12,
+            local_steps: 10,
+            participation: 1.0,
+            min_clients: 1,
+            round_deadline_s: 600.0,
+        }
+    }
+}
+
+/// One algorithm of the comparison.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Name in tables and plots (default: the strategy's name).
+    #[serde(default)]
+    pub label: Option<String>,
+    /// The strategy and its settings.
+    pub strategy: StrategyConfig,
+}
+
+impl RunConfig {
+    /// The label, or the strategy's name.
+    pub fn label(&self) -> String {
+        self.label.clone().unwrap_or_else(|| strategy_name(&self.strategy).to_owned())
+    }
+}
+
+/// The serde name of a strategy.
+pub fn strategy_name(s: &StrategyConfig) -> &'static str {
+    match s {
+        StrategyConfig::CoVla(_) => "co_vla",
+        StrategyConfig::FedAvg { .. } => "fedavg",
+        StrategyConfig::FedProx { .. } => "fedprox",
+        StrategyConfig::FedAvgM { .. } => "fedavgm",
+        StrategyConfig::FedAdam { .. } => "fedadam",
+        StrategyConfig::FedYogi { .. } => "fedyogi",
+        StrategyConfig::FedAdagrad { .. } => "fedadagrad",
+        StrategyConfig::DiLoCo { .. } => "diloco",
+        StrategyConfig::Flora(_) => "flora",
+        StrategyConfig::FlexLora(_) => "flexlora",
+        StrategyConfig::Centralized => "centralized",
+    }
+}
+
+/// Closed-loop evaluation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Episodes per task (0: no closed-loop evaluation).
+    pub episodes_per_task: usize,
+    /// Seed of the initial states (distinct from the demonstrations').
+    pub seed: u64,
+    /// Environments stepped in lock step (the policy's batch).
+    pub batch_size: usize,
+    /// Also evaluate the random policy as the floor.
+    pub random_baseline: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self { episodes_per_task: 10, seed: 1000, batch_size: 50, random_baseline: true }
+    }
+}
+
+/// Devices and bookkeeping.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RuntimeConfig {
+    /// Devices clients time-share: `["cpu"]`, `["cuda:0", "cuda:1"]`, or `["auto"]` (every
+    /// CUDA device, else the CPU).
+    pub devices: Vec<String>,
+    /// libtorch intra-op threads.
+    pub threads: usize,
+    /// Checkpoint every this many rounds (0: only at the end).
+    pub checkpoint_every: usize,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self { devices: vec!["auto".into()], threads: 2, checkpoint_every: 4 }
+    }
+}
+
+/// Embedded presets: (name, TOML text, one-line description).
+pub const PRESETS: &[(&str, &str, &str)] = &[
+    (
+        "tabletop-spatial",
+        include_str!("../presets/tabletop-spatial.toml"),
+        "the README's main job: tabletop spatial suite, 10 clients, tiny SmolVLA, Co-VLA vs FedAvg vs DiLoCo vs centralized on 2 CPU cores",
+    ),
+    (
+        "tabletop-smoke",
+        include_str!("../presets/tabletop-smoke.toml"),
+        "seconds-long version of tabletop-spatial for tests (3 clients, 2 rounds)",
+    ),
+    (
+        "libero-paper",
+        include_str!("../presets/libero-paper.toml"),
+        "the paper's LIBERO setting: 10 clients one task each, 100 local steps, rho 1e-4, alpha 1.8, DiLoCo 0.7/0.9",
+    ),
+];
+
+impl ExperimentConfig {
+    /// Parses a file's text, applying its `preset` first when it names one.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let value: toml::Table = text
+            .parse()
+            .map_err(|e: toml::de::Error| RuntimeError::Config(format!("{origin}: {e}")))?;
+        let merged = match value.get("preset").and_then(|p| p.as_str()) {
+            Some(name) => {
+                let (_, base, _) =
+                    PRESETS.iter().find(|(n, _, _)| *n == name).ok_or_else(|| {
+                        RuntimeError::Config(format!(
+                            "{origin}: unknown preset `{name}` (known: {})",
+                            PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", ")
+                        ))
+                    })?;
+                let mut base: toml::Table = base
+                    .parse()
+                    .map_err(|e: toml::de::Error| RuntimeError::Config(format!("preset: {e}")))?;
+                merge(&mut base, value);
+                base
+            }
+            None => value,
+        };
+        let cfg: Self = merged
+            .try_into()
+            .map_err(|e: toml::de::Error| RuntimeError::Config(format!("{origin}: {e}")))?;
+        cfg.validate(origin)?;
+        Ok(cfg)
+    }
+
+    /// An embedded preset.
+    pub fn preset(name: &str) -> Result<Self> {
+        Self::from_toml(&format!("preset = \"{name}\""), &format!("preset {name}"))
+    }
+
+    /// Reads a file.
+    pub fn from_file(path: &std::path::Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| RuntimeError::io(path, e))?;
+        Self::from_toml(&text, &path.display().to_string())
+    }
+
+    /// Checks ranges and consistency, naming the field.
+    pub fn validate(&self, origin: &str) -> Result<()> {
+        let bad = |m: String| Err(RuntimeError::Config(format!("{origin}: {m}")));
+        if self.runs.is_empty() {
+            return bad("no [[runs]]: name at least one strategy".into());
+        }
+        let mut labels: Vec<String> = self.runs.iter().map(RunConfig::label).collect();
+        labels.sort();
+        if let Some(w) = labels.windows(2).find(|w| w[0] == w[1]) {
+            return bad(format!("two runs are labelled `{}`; give them distinct `label`s", w[0]));
+        }
+        for r in &self.runs {
+            if let StrategyConfig::CoVla(c) = &r.strategy {
+                c.validate().map_err(|e| RuntimeError::Config(format!("{origin}: {e}")))?;
+            }
+        }
+        if self.federation.rounds == 0 || self.federation.local_steps == 0 {
+            return bad("federation.rounds and federation.local_steps must be at least 1".into());
+        }
+        if !(self.federation.participation > 0.0 && self.federation.participation <= 1.0) {
+            return bad(format!(
+                "federation.participation must be in (0, 1], got {}",
+                self.federation.participation
+            ));
+        }
+        if self.train.batch_size == 0 {
+            return bad("train.batch_size must be at least 1".into());
+        }
+        if !(self.train.lr.is_finite() && self.train.lr > 0.0) {
+            return bad(format!("train.lr must be positive, got {}", self.train.lr));
+        }
+        if self.data.source == DataSource::Lerobot && self.data.path.is_none() {
+            return bad("data.source = \"lerobot\" needs data.path".into());
+        }
+        if self.runtime.devices.is_empty() {
+            return bad("runtime.devices is empty".into());
+        }
+        if self.model.preset != "tiny" {
+            return bad(format!("model.preset `{}` is unknown (known: tiny)", self.model.preset));
+        }
+        Ok(())
+    }
+
+    /// The output folder.
+    pub fn out_dir(&self) -> PathBuf {
+        self.out_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(&self.name))
+    }
+
+    /// Serialises back to TOML (written beside the results).
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string_pretty(self).map_err(|e| RuntimeError::Config(e.to_string()))
+    }
+}
+
+/// Overlays `top` on `base`: tables merge key by key, everything else (arrays included, so a
+/// file's `[[runs]]` replaces the preset's) is replaced.
+fn merge(base: &mut toml::Table, top: toml::Table) {
+    for (k, v) in top {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(t)) => merge(b, t),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_parse_and_validate() {
+        for (name, _, _) in PRESETS {
+            let c = ExperimentConfig::preset(name).unwrap();
+            assert!(!c.runs.is_empty(), "{name}");
+        }
+    }
+
+    #[test]
+    fn file_overrides_preset_and_typos_are_errors() {
+        let c = ExperimentConfig::from_toml(
+            "preset = \"tabletop-spatial\"\n[federation]\nrounds = 3\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(c.federation.rounds, 3);
+        let base = ExperimentConfig::preset("tabletop-spatial").unwrap();
+        assert_eq!(c.federation.local_steps, base.federation.local_steps);
+        assert_eq!(c.runs, base.runs);
+        let e = ExperimentConfig::from_toml(
+            "preset = \"tabletop-spatial\"\n[federation]\nround = 3\n",
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("round"), "{e}");
+        let e = ExperimentConfig::from_toml("preset = \"nope\"", "t").unwrap_err();
+        assert!(e.to_string().contains("unknown preset"), "{e}");
+        let e = ExperimentConfig::from_toml(
+            "preset = \"tabletop-spatial\"\n[federation]\nparticipation = 0\n",
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("participation"), "{e}");
+    }
+
+    #[test]
+    fn round_trips_through_toml() {
+        let c = ExperimentConfig::preset("tabletop-spatial").unwrap();
+        let back = ExperimentConfig::from_toml(&c.to_toml().unwrap(), "t").unwrap();
+        assert_eq!(back, c);
+    }
+}

@@ -1,0 +1,719 @@
+//! `covla simulate`: every run of an experiment, one after another, each a federation of
+//! in-process clients over the [`InMemory`] transport (the centralized run is one client
+//! holding the pooled data), with per-round metrics, checkpoints, the trained policy saved as a
+//! LeRobot folder, closed-loop evaluation on the tabletop, and a report.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use covla_data::normalize::NormMode as HostNorm;
+use covla_data::sampler::SamplerConfig;
+use covla_fed::{ClientInfo, StrategyConfig, StrategyState};
+use covla_params::ParamSet;
+use covla_policies::nn::{self, Device, Kind, Tensor};
+use covla_policies::processor::PolicyProcessors;
+use covla_policies::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy, VlmConfig};
+use covla_policies::tabletop::{
+    TabletopSmolVla, save_policy_dir, tabletop_tokenizer_json, tiny_tabletop_config,
+};
+use covla_policies::tokenizer::{LanguageTokenizer, PadTo};
+use covla_policies::train::{AdamWConfig, CosineWarmup, SmolVlaTrainer, TrainSettings};
+use covla_report::{EventWriter, MetricsLog, Record};
+use covla_tabletop::{EvalReport, RandomPolicy};
+use serde::Serialize;
+
+use crate::checkpoint;
+use crate::config::{DataSource, ExperimentConfig, RunConfig};
+use crate::coordinator::{Coordinator, InMemory, RoundOutcome};
+use crate::data::{ClientData, DemoStamp, ensure_demos};
+use crate::node::{ClientNode, DeviceWorker, SourceSlot};
+use crate::source::DatasetSource;
+use crate::{Result, RuntimeError};
+
+/// Something worth telling the user while an experiment runs.
+#[derive(Debug, Clone)]
+pub enum Progress {
+    /// A phase started (data, a run's evaluation, the report).
+    Phase(String),
+    /// A round of `run` finished.
+    Round {
+        /// Run label.
+        run: String,
+        /// Round (from 1).
+        round: usize,
+        /// Rounds in the run.
+        rounds: usize,
+        /// Mean global-model loss over the clients' data.
+        loss: f64,
+        /// Seconds the round took.
+        seconds: f64,
+    },
+}
+
+/// Options of one invocation.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Continue each run from its checkpoint when one exists.
+    pub resume: bool,
+    /// Only these run labels (empty: all).
+    pub only: Vec<String>,
+    /// Stop after this many rounds of each run (a crash test; the run stays resumable).
+    pub stop_after_rounds: Option<usize>,
+}
+
+/// One run's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    /// Label.
+    pub label: String,
+    /// Strategy name.
+    pub strategy: String,
+    /// Rounds done.
+    pub rounds: usize,
+    /// Final mean global-model loss over the clients' data.
+    pub final_loss: f64,
+    /// Closed-loop success rate over the suite (None without evaluation).
+    pub success_rate: Option<f64>,
+    /// Per-task success.
+    pub task_success: Vec<(String, f64)>,
+    /// Bytes sent to / received from clients over the run.
+    pub bytes_down: u64,
+    /// See `bytes_down`.
+    pub bytes_up: u64,
+    /// Training wall time.
+    pub train_seconds: f64,
+    /// The saved policy.
+    pub policy_dir: PathBuf,
+}
+
+/// The experiment's outcome.
+#[derive(Debug, Clone, Serialize)]
+pub struct ExperimentSummary {
+    /// Name.
+    pub name: String,
+    /// Output folder.
+    pub out_dir: PathBuf,
+    /// Each run.
+    pub runs: Vec<RunSummary>,
+    /// The random policy's success (the floor), when evaluated.
+    pub random_success: Option<f64>,
+    /// The markdown report.
+    pub report_path: PathBuf,
+}
+
+/// Everything the runs share: data split, model config, tokenizer, normalisation.
+pub struct Prepared {
+    /// Clients' data.
+    pub data: ClientData,
+    /// Policy config.
+    pub config: SmolVlaConfig,
+    /// VLM config.
+    pub vlm: VlmConfig,
+    /// `tokenizer.json` text.
+    pub tokenizer_json: String,
+    /// Tokenizer.
+    pub tokenizer: Arc<LanguageTokenizer>,
+    /// Devices the clients share.
+    pub devices: Vec<Device>,
+}
+
+/// Resolves `runtime.devices`.
+pub fn resolve_devices(names: &[String]) -> Result<Vec<Device>> {
+    let mut out = Vec::new();
+    for n in names {
+        if n == "auto" {
+            let k = nn::cuda_device_count();
+            if k == 0 {
+                out.push(Device::Cpu);
+            } else {
+                out.extend((0..k).map(Device::Cuda));
+            }
+        } else {
+            out.push(Device::parse(n).ok_or_else(|| {
+                RuntimeError::Config(format!("runtime.devices: `{n}` is not cpu, cuda or cuda:N"))
+            })?);
+        }
+    }
+    Ok(out)
+}
+
+/// Records or opens the data and builds the model config for it.
+pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Result<Prepared> {
+    let out = cfg.out_dir();
+    let (root, tabletop) = match cfg.data.source {
+        DataSource::Tabletop => {
+            let root = cfg
+                .data
+                .path
+                .clone()
+                .unwrap_or_else(|| out.join("data").join(cfg.data.suite.name()));
+            let stamp = DemoStamp {
+                suite: cfg.data.suite,
+                episodes_per_task: cfg.data.episodes_per_task,
+                seed: cfg.seed,
+                resolution: cfg.data.resolution,
+            };
+            progress(Progress::Phase(format!("expert demonstrations in {}", root.display())));
+            ensure_demos(&stamp, &root)?;
+            (root, true)
+        }
+        DataSource::Lerobot => {
+            let p = cfg.data.path.clone().ok_or_else(|| {
+                RuntimeError::Config("data.source = \"lerobot\" needs data.path".into())
+            })?;
+            (p, false)
+        }
+    };
+    let (mut config, vlm, tokenizer_json) = if tabletop {
+        let json = tabletop_tokenizer_json()?;
+        let tok = LanguageTokenizer::from_json(&json, None, 24, PadTo::Longest, "tabletop")?;
+        let (c, v) = tiny_tabletop_config(cfg.data.resolution, tok.vocab_size());
+        (c, v, json)
+    } else {
+        tiny_for_dataset(&root)?
+    };
+    config.scheduler_warmup_steps = cfg.train.warmup_steps;
+    let data = ClientData::open(
+        &root,
+        config.chunk_size as usize,
+        cfg.data.heldout_fraction,
+        cfg.seed,
+        cfg.data.clients,
+    )?;
+    let tokenizer = Arc::new(LanguageTokenizer::from_json(
+        &tokenizer_json,
+        None,
+        config.tokenizer_max_length,
+        PadTo::Longest,
+        "experiment tokenizer",
+    )?);
+    let devices = resolve_devices(&cfg.runtime.devices)?;
+    Ok(Prepared { data, config, vlm, tokenizer_json, tokenizer, devices })
+}
+
+/// The tiny config with a LeRobot dataset's cameras, state and action, and a word-level
+/// tokenizer over its tasks.
+fn tiny_for_dataset(root: &Path) -> Result<(SmolVlaConfig, VlmConfig, String)> {
+    use covla_policies::smolvla::config::{Feature, Ordered};
+    let meta = covla_data::DatasetMeta::read(root)?;
+    let tasks: Vec<&str> = meta.tasks.values().map(String::as_str).collect();
+    let json = covla_policies::tokenizer::word_level_json(tasks.iter().copied())?;
+    let longest = tasks.iter().map(|t| t.split_whitespace().count()).max().unwrap_or(0) + 4;
+    let tok = LanguageTokenizer::from_json(&json, None, longest, PadTo::Longest, "dataset")?;
+    let (mut c, v) = tiny_tabletop_config(64, tok.vocab_size());
+    let mut inputs = Vec::new();
+    for key in meta.info.camera_keys() {
+        let f = &meta.info.features[&key];
+        let (ch, h, w) = f.chw().ok_or_else(|| {
+            RuntimeError::Config(format!("{}: camera `{key}` has no CHW shape", root.display()))
+        })?;
+        inputs.push((key.clone(), Feature { kind: "VISUAL".into(), shape: vec![ch, h, w] }));
+    }
+    let dim =
+        |k: &str| -> Result<usize> {
+            meta.info.features.get(k).and_then(|f| f.shape.first().copied()).ok_or_else(|| {
+                RuntimeError::Config(format!("{}: no `{k}` feature", root.display()))
+            })
+        };
+    inputs.push((
+        "observation.state".into(),
+        Feature { kind: "STATE".into(), shape: vec![dim("observation.state")?] },
+    ));
+    c.input_features = Ordered(inputs);
+    c.output_features = Ordered(vec![(
+        "action".into(),
+        Feature { kind: "ACTION".into(), shape: vec![dim("action")?] },
+    )]);
+    c.tokenizer_max_length = longest;
+    Ok((c, v, json))
+}
+
+/// Local-training settings of a run with `total_steps` optimiser steps per client.
+pub fn train_settings(cfg: &ExperimentConfig, total_steps: usize, seed: u64) -> TrainSettings {
+    let t = &cfg.train;
+    TrainSettings {
+        adamw: AdamWConfig {
+            lr: t.lr,
+            betas: t.betas,
+            eps: 1e-8,
+            weight_decay: t.weight_decay,
+            grad_clip_norm: t.grad_clip_norm,
+        },
+        schedule: Some(CosineWarmup {
+            peak_lr: t.lr,
+            decay_lr: t.decay_lr,
+            warmup_steps: t.warmup_steps,
+            decay_steps: total_steps.max(1),
+        }),
+        grad_accumulation: 1,
+        noise_seed: Some(seed),
+    }
+}
+
+/// The host-side normalisation mode of every feature of `config`.
+pub fn host_modes(config: &SmolVlaConfig) -> Result<BTreeMap<String, HostNorm>> {
+    let mut out = BTreeMap::new();
+    let mut feats = config.input_features.0.clone();
+    feats.extend(config.output_features.0.iter().cloned());
+    for (key, f) in feats {
+        let mode = config
+            .normalization_mapping
+            .0
+            .iter()
+            .find(|(k, _)| *k == f.kind)
+            .map_or("IDENTITY", |(_, m)| m.as_str());
+        out.insert(key, mode.parse::<HostNorm>()?);
+    }
+    Ok(out)
+}
+
+/// The sampler of client `client` (`usize::MAX`: the centralized run's pooled data).
+pub fn sampler_config(
+    cfg: &ExperimentConfig,
+    host_norm: &covla_data::normalize::Normalizer,
+    client: usize,
+) -> SamplerConfig {
+    SamplerConfig {
+        batch_size: cfg.train.batch_size,
+        seed: covla_tabletop::rng::derive_seed(cfg.seed, &[1, client as u64]),
+        num_workers: cfg.data.loader_workers,
+        normalizer: Some(host_norm.clone()),
+        ..SamplerConfig::default()
+    }
+}
+
+/// The experiment's initial model on `device` (the same weights for every run and client).
+pub fn initial_policy(prep: &Prepared, seed: u64, device: Device) -> Result<SmolVlaPolicy> {
+    let mut p = SmolVlaPolicy::new(prep.config.clone(), prep.vlm.clone(), device)?;
+    p.store.reinit_seeded(seed)?;
+    Ok(p)
+}
+
+/// Deterministic evaluation inputs of one client: a fixed batch with fixed noise and time.
+struct EvalProbe {
+    batch: Batch,
+    noise: Tensor,
+    time: Tensor,
+}
+
+fn probe(src: &DatasetSource, config: &SmolVlaConfig, size: usize, seed: u64) -> Result<EvalProbe> {
+    let batch = src.fixed_batch(size)?;
+    let b = batch
+        .get("action")
+        .map(|a| a.size()[0])
+        .ok_or_else(|| RuntimeError::Config("evaluation batch without `action`".into()))?;
+    let mut rng = covla_tabletop::rng::SplitMix64::new(seed);
+    let n = (b * config.chunk_size * config.max_action_dim) as usize;
+    let noise: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
+    let time: Vec<f32> = (0..b).map(|_| rng.next_f32().powf(1.0 / 1.5) * 0.999 + 0.001).collect();
+    let dev = batch.values().next().map_or(tch::Device::Cpu, Tensor::device);
+    Ok(EvalProbe {
+        noise: Tensor::f_from_slice(&noise)?
+            .f_reshape([b, config.chunk_size, config.max_action_dim])?
+            .f_to_device(dev)?,
+        time: Tensor::f_from_slice(&time)?.f_to_device(dev)?,
+        batch,
+    })
+}
+
+fn global_losses(policy: &SmolVlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
+    let _g = tch::no_grad_guard();
+    probes
+        .iter()
+        .map(|p| {
+            let out = policy.forward(&p.batch, Some(&p.noise), Some(&p.time))?;
+            Ok(out.loss.f_to_kind(Kind::Double)?.f_double_value(&[])?)
+        })
+        .collect()
+}
+
+/// Runs the whole experiment and writes its report.
+pub fn run_experiment(
+    cfg: &ExperimentConfig,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ExperimentSummary> {
+    nn::set_num_threads(cfg.runtime.threads.max(1));
+    let out = cfg.out_dir();
+    std::fs::create_dir_all(&out).map_err(|e| RuntimeError::io(&out, e))?;
+    write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+    let prep = prepare(cfg, progress)?;
+    let mut runs = Vec::new();
+    for run in &cfg.runs {
+        if !opts.only.is_empty() && !opts.only.contains(&run.label()) {
+            continue;
+        }
+        runs.push(run_one(cfg, &prep, run, opts, progress)?);
+    }
+    let tabletop = cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0;
+    let random_success = if tabletop && cfg.eval.random_baseline {
+        let mut p = RandomPolicy::new();
+        Some(closed_loop(cfg, &mut p)?.success_rate)
+    } else {
+        None
+    };
+    progress(Progress::Phase("report".into()));
+    let report_path = crate::report::write_report(cfg, &out, &runs, random_success)?;
+    let summary = ExperimentSummary {
+        name: cfg.name.clone(),
+        out_dir: out.clone(),
+        runs,
+        random_success,
+        report_path,
+    };
+    let json =
+        serde_json::to_string_pretty(&summary).map_err(|e| RuntimeError::Report(e.to_string()))?;
+    write_atomic(&out.join("summary.json"), json.as_bytes())?;
+    Ok(summary)
+}
+
+/// Closed-loop evaluation of a policy on the experiment's suite.
+pub fn closed_loop(
+    cfg: &ExperimentConfig,
+    policy: &mut dyn covla_tabletop::Policy,
+) -> Result<EvalReport> {
+    let ec = covla_tabletop::EvalConfig {
+        episodes_per_task: cfg.eval.episodes_per_task,
+        seed: cfg.eval.seed,
+        batch_size: cfg.eval.batch_size.max(1),
+        threads: 1,
+        env: covla_tabletop::EnvConfig {
+            resolution: cfg.data.resolution,
+            ..covla_tabletop::EnvConfig::default()
+        },
+        ..covla_tabletop::EvalConfig::default()
+    };
+    let tasks: Vec<covla_tabletop::Task> = match cfg.data.clients {
+        Some(n) => cfg.data.suite.tasks().into_iter().take(n).collect(),
+        None => cfg.data.suite.tasks(),
+    };
+    let reports = covla_tabletop::eval::evaluate_tasks(policy, &tasks, &ec)?;
+    let success_rate =
+        reports.iter().map(|t| t.success_rate).sum::<f64>() / reports.len().max(1) as f64;
+    Ok(EvalReport {
+        policy: policy.name(),
+        seed: ec.seed,
+        episodes_per_task: ec.episodes_per_task,
+        resolution: ec.env.resolution,
+        success_rate,
+        suites: vec![covla_tabletop::eval::SuiteReport {
+            suite: cfg.data.suite,
+            success_rate,
+            tasks: reports,
+        }],
+        env_steps: 0,
+        policy_calls: 0,
+        wall_seconds: 0.0,
+    })
+}
+
+/// Whether a run is the centralized baseline.
+pub fn is_centralized(run: &RunConfig) -> bool {
+    matches!(run.strategy, StrategyConfig::Centralized)
+}
+
+/// Rounds, local steps and clients of a run.
+pub fn run_shape(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    run: &RunConfig,
+) -> (usize, usize, usize) {
+    let n = prep.data.clients.len();
+    let rounds = cfg.federation.rounds;
+    if is_centralized(run) {
+        let total = cfg.train.centralized_steps.unwrap_or(rounds * cfg.federation.local_steps * n);
+        // The same number of rounds, so curves line up; each "round" is a slice of steps.
+        (rounds, total.div_ceil(rounds).max(1), 1)
+    } else {
+        (rounds, cfg.federation.local_steps, n)
+    }
+}
+
+fn run_one(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    run: &RunConfig,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunSummary> {
+    let label = run.label();
+    let run_dir = cfg.out_dir().join("runs").join(&label);
+    std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
+    let (rounds, local_steps, n_clients) = run_shape(cfg, prep, run);
+    progress(Progress::Phase(format!(
+        "{label}: {n_clients} client(s), {rounds} rounds x {local_steps} local steps"
+    )));
+    let seed = cfg.seed;
+    // The initial model: the same for every run of the experiment.
+    nn::manual_seed(seed);
+    let make_policy = |device: Device| initial_policy(prep, seed, device);
+    let host_norm = prep.data.host_normalizer(&host_modes(&prep.config)?)?;
+    let sampler = |client: usize| sampler_config(cfg, &host_norm, client);
+    let device0 = prep.devices.first().copied().unwrap_or_default();
+    let total_local = rounds * local_steps;
+    let mut workers = Vec::new();
+    for (w, &d) in prep.devices.iter().enumerate() {
+        let settings = train_settings(cfg, total_local, seed);
+        let _ = w;
+        workers.push(DeviceWorker {
+            device: d,
+            trainer: SmolVlaTrainer::new(make_policy(d)?, SourceSlot::default(), settings),
+        });
+    }
+    let init: ParamSet = workers[0].trainer.policy.store.to_paramset(|_, p| p.trainable)?;
+    // Clients' data: one per task, or everything pooled for the centralized run.
+    let mut nodes = Vec::new();
+    let mut probes = Vec::new();
+    for c in 0..prep.data.clients.len() {
+        let frames = prep.data.train_frames(c)?;
+        let src = DatasetSource::new(
+            prep.data.ds.clone(),
+            frames,
+            sampler(c),
+            prep.tokenizer.clone(),
+            device0,
+        )?;
+        probes.push(probe(&src, &prep.config, cfg.train.batch_size.max(8), seed ^ c as u64)?);
+        if !is_centralized(run) {
+            nodes.push((c, src));
+        }
+    }
+    if is_centralized(run) {
+        let src = DatasetSource::new(
+            prep.data.ds.clone(),
+            prep.data.pooled_frames()?,
+            sampler(usize::MAX),
+            prep.tokenizer.clone(),
+            device0,
+        )?;
+        nodes.push((0, src));
+    }
+    let infos: Vec<ClientInfo> = nodes
+        .iter()
+        .map(|(_, s)| ClientInfo {
+            num_samples: covla_policies::train::BatchSource::num_samples(s),
+        })
+        .collect();
+    let server = run.strategy.server(&init, &infos)?;
+    let mut nodes: Vec<ClientNode> = nodes
+        .into_iter()
+        .enumerate()
+        .map(|(i, (_, src))| {
+            let num_samples = covla_policies::train::BatchSource::num_samples(&src);
+            Ok(ClientNode {
+                id: i,
+                strategy: run.strategy.client(i)?,
+                source: Some(src),
+                params: init.clone(),
+                trainer_state: client_seed_state(i),
+                num_samples,
+            })
+        })
+        .collect::<Result<_>>()?;
+    let mut coord = Coordinator {
+        server,
+        local_steps,
+        min_clients: if is_centralized(run) {
+            1
+        } else {
+            cfg.federation.min_clients.min(n_clients)
+        },
+    };
+    // Resume.
+    let ckpt_dir = run_dir.join("checkpoint");
+    let metrics_path = run_dir.join("metrics.jsonl");
+    let mut start_round = 0usize;
+    let mut bytes = (0u64, 0u64);
+    let mut wall_offset = 0.0;
+    if opts.resume && checkpoint::exists(&ckpt_dir) {
+        let ck = checkpoint::load(&ckpt_dir, &label, nodes.len())?;
+        coord.server.restore(&ck.server)?;
+        for (node, st) in nodes.iter_mut().zip(&ck.clients) {
+            node.restore(st)?;
+        }
+        start_round = ck.round;
+        bytes = (ck.bytes_down, ck.bytes_up);
+        wall_offset = ck.wall_s;
+        progress(Progress::Phase(format!("{label}: resumed after round {start_round}")));
+    }
+    let mut log = if start_round > 0 {
+        MetricsLog::resume(&metrics_path, start_round as u64)
+    } else {
+        MetricsLog::create(&metrics_path)
+    }
+    .map_err(|e| RuntimeError::Report(e.to_string()))?;
+    let mut tb = EventWriter::create(&cfg.out_dir().join("tensorboard").join(&label))
+        .map_err(|e| RuntimeError::Report(e.to_string()))?;
+    let t_run = Instant::now();
+    let mut last_loss = f64::NAN;
+    let rng_round = |r: usize| {
+        covla_fed::sim::sample_participants(
+            n_clients,
+            if is_centralized(run) { 1.0 } else { cfg.federation.participation },
+            &mut covla_fed::sim::rng(covla_tabletop::rng::derive_seed(seed, &[2, r as u64])),
+        )
+    };
+    let mut round = start_round;
+    while round < rounds {
+        if opts.stop_after_rounds.is_some_and(|s| round >= start_round + s) {
+            break;
+        }
+        let t0 = Instant::now();
+        let participants = rng_round(round);
+        let outcome = {
+            let mut tr = InMemory { nodes: &mut nodes, workers: &mut workers };
+            coord.round(&participants, &mut tr)?
+        };
+        // The global model's loss on each client's fixed batch.
+        let t_eval = Instant::now();
+        let z = coord.server.global();
+        use covla_fed::LocalTrainer;
+        workers[0].trainer.load(&z).map_err(|e| RuntimeError::Train(e.to_string()))?;
+        let losses = global_losses(&workers[0].trainer.policy, &probes)?;
+        last_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+        round += 1;
+        bytes.0 += outcome.bytes_down;
+        bytes.1 += outcome.bytes_up;
+        let values = round_values(&outcome, &losses, last_loss, t_eval.elapsed().as_secs_f64());
+        let step = (round * local_steps) as u64;
+        let rec = Record {
+            run: label.clone(),
+            round: round as u64,
+            step,
+            wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
+            values: values.clone(),
+        };
+        log.log(&rec).map_err(|e| RuntimeError::Report(e.to_string()))?;
+        let tb_vals: Vec<(&str, f64)> = values
+            .iter()
+            .filter(|(k, _)| !k.starts_with("client_"))
+            .map(|(k, v)| (k.as_str(), *v))
+            .collect();
+        tb.add_scalars(round as u64, &tb_vals).map_err(|e| RuntimeError::Report(e.to_string()))?;
+        tb.flush().map_err(|e| RuntimeError::Report(e.to_string()))?;
+        let every = cfg.runtime.checkpoint_every;
+        if round == rounds || (every > 0 && round.is_multiple_of(every)) {
+            let clients = nodes.iter().map(ClientNode::state).collect::<Result<Vec<_>>>()?;
+            checkpoint::save(
+                &ckpt_dir,
+                &checkpoint::Checkpoint {
+                    label: label.clone(),
+                    round,
+                    server: coord.server.state()?,
+                    clients,
+                    bytes_down: bytes.0,
+                    bytes_up: bytes.1,
+                    wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
+                },
+            )?;
+        }
+        progress(Progress::Round {
+            run: label.clone(),
+            round,
+            rounds,
+            loss: last_loss,
+            seconds: t0.elapsed().as_secs_f64(),
+        });
+    }
+    let train_seconds = wall_offset + t_run.elapsed().as_secs_f64();
+    // The trained policy: the server's global model in a LeRobot folder.
+    let mut worker0 = workers.swap_remove(0);
+    {
+        use covla_fed::LocalTrainer;
+        worker0
+            .trainer
+            .load(&coord.server.global())
+            .map_err(|e| RuntimeError::Train(e.to_string()))?;
+    }
+    let policy = worker0.trainer.policy;
+    let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
+        RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
+    })?;
+    let procs = PolicyProcessors::from_dataset_stats(
+        &policy.config,
+        &stats,
+        Some(covla_policies::processor::TokenizerStep {
+            tokenizer_name: Some(covla_policies::tabletop::VLM_SUBDIR.into()),
+            max_length: policy.config.tokenizer_max_length,
+            padding: PadTo::Longest,
+        }),
+    )?;
+    let policy_dir = run_dir.join("policy");
+    save_policy_dir(&policy_dir, &policy, &prep.tokenizer_json, &procs)?;
+    let finished = round >= rounds;
+    let (success_rate, task_success) =
+        if finished && cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0 {
+            progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
+            let procs = PolicyProcessors::from_dataset_stats(&policy.config, &stats, None)?;
+            let mut p =
+                TabletopSmolVla::new(policy, (*prep.tokenizer).clone())?.with_processors(procs);
+            let rep = closed_loop(cfg, &mut p)?;
+            let json = serde_json::to_string_pretty(&rep)
+                .map_err(|e| RuntimeError::Report(e.to_string()))?;
+            write_atomic(&run_dir.join("closed_loop.json"), json.as_bytes())?;
+            let per: Vec<(String, f64)> = rep
+                .suites
+                .iter()
+                .flat_map(|s| s.tasks.iter().map(|t| (t.task_id.clone(), t.success_rate)))
+                .collect();
+            (Some(rep.success_rate), per)
+        } else {
+            (None, Vec::new())
+        };
+    Ok(RunSummary {
+        label,
+        strategy: crate::config::strategy_name(&run.strategy).into(),
+        rounds: round,
+        final_loss: last_loss,
+        success_rate,
+        task_success,
+        bytes_down: bytes.0,
+        bytes_up: bytes.1,
+        train_seconds,
+        policy_dir,
+    })
+}
+
+/// A client's initial trainer state: a fresh optimiser whose noise stream is the client's own.
+pub fn client_seed_state(client: usize) -> StrategyState {
+    let mut st = StrategyState::default();
+    st.scalars.insert("step".into(), 0.0);
+    st.scalars.insert("noise_stream".into(), client as f64);
+    st
+}
+
+fn round_values(o: &RoundOutcome, losses: &[f64], mean: f64, eval_s: f64) -> BTreeMap<String, f64> {
+    let mut v = BTreeMap::new();
+    v.insert("global_loss".into(), mean);
+    for (i, l) in losses.iter().enumerate() {
+        v.insert(format!("client_{i:02}_global_loss"), *l);
+    }
+    for (k, x) in &o.report.metrics {
+        v.insert(k.clone(), *x);
+    }
+    let local: Vec<f64> =
+        o.client_metrics.values().filter_map(|m| m.get("train_loss").copied()).collect();
+    if !local.is_empty() {
+        v.insert("local_train_loss".into(), local.iter().sum::<f64>() / local.len() as f64);
+    }
+    v.insert("participants".into(), o.report.participants.len() as f64);
+    v.insert("rejected".into(), o.rejected.len() as f64);
+    v.insert("bytes_down".into(), o.bytes_down as f64);
+    v.insert("bytes_up".into(), o.bytes_up as f64);
+    v.insert("time_broadcast_s".into(), o.time_broadcast_s);
+    v.insert("time_local_s".into(), o.time_exchange_s);
+    v.insert("time_aggregate_s".into(), o.time_aggregate_s);
+    v.insert("time_eval_s".into(), eval_s);
+    v
+}
+
+/// Writes through a temporary sibling and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
+    std::fs::write(&tmp, bytes).map_err(|e| RuntimeError::io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| RuntimeError::io(path, e))
+}

@@ -1,0 +1,131 @@
+//! The round messages as they travel, in memory or over gRPC: a strategy's [`Broadcast`] or
+//! [`Upload`] as safetensors bytes with covla metadata. Simulation encodes and decodes them
+//! exactly as a deployment does, so both run the same protocol code and byte counts are real.
+
+use std::collections::BTreeMap;
+
+use covla_fed::{Broadcast, Upload};
+use covla_params::st::{self, Limits, Metadata};
+use covla_params::{ParamSet, ParamSpec};
+
+use crate::{Result, RuntimeError};
+
+/// Version of the payload layout (metadata keys below); checked on decode.
+pub const PAYLOAD_VERSION: &str = "1";
+
+const K_VERSION: &str = "covla.payload";
+const K_KIND: &str = "covla.kind";
+const K_ROUND: &str = "covla.round";
+const K_LOSS_SCALE: &str = "covla.loss_scale";
+const K_SAMPLES: &str = "covla.num_samples";
+const K_CLIENT: &str = "covla.client";
+
+/// One round's work for one client.
+#[derive(Debug, Clone)]
+pub struct TaskMsg {
+    /// Round.
+    pub round: u64,
+    /// Local steps.
+    pub steps: usize,
+    /// The encoded broadcast.
+    pub payload: Vec<u8>,
+}
+
+/// A client's answer.
+#[derive(Debug, Clone)]
+pub struct ResultMsg {
+    /// Round it answers.
+    pub round: u64,
+    /// The encoded upload.
+    pub payload: Vec<u8>,
+    /// Scalars reported beside the upload (losses, residual terms, timings).
+    pub metrics: BTreeMap<String, f64>,
+}
+
+/// Encodes a broadcast to client `client` (its index travels with it, so a deployed client
+/// learns which federation slot it fills).
+pub fn encode_broadcast(b: &Broadcast, client: usize) -> Vec<u8> {
+    let meta = Metadata::from([
+        (K_CLIENT.into(), client.to_string()),
+        (K_VERSION.into(), PAYLOAD_VERSION.into()),
+        (K_KIND.into(), "broadcast".into()),
+        (K_ROUND.into(), b.round.to_string()),
+        (K_LOSS_SCALE.into(), format!("{:e}", b.loss_scale)),
+    ]);
+    st::to_bytes(&b.params, &meta)
+}
+
+fn field<'a>(meta: &'a Metadata, key: &str, what: &str) -> Result<&'a str> {
+    meta.get(key)
+        .map(String::as_str)
+        .ok_or_else(|| RuntimeError::Protocol(format!("{what} lacks metadata `{key}`")))
+}
+
+fn check_header(meta: &Metadata, kind: &str) -> Result<()> {
+    let v = field(meta, K_VERSION, kind)?;
+    if v != PAYLOAD_VERSION {
+        return Err(RuntimeError::Protocol(format!(
+            "{kind} has payload version {v}, this covla speaks {PAYLOAD_VERSION}"
+        )));
+    }
+    let k = field(meta, K_KIND, kind)?;
+    if k != kind {
+        return Err(RuntimeError::Protocol(format!("expected a {kind}, got a {k}")));
+    }
+    Ok(())
+}
+
+fn parse<T: std::str::FromStr>(meta: &Metadata, key: &str, what: &str) -> Result<T> {
+    let s = field(meta, key, what)?;
+    s.parse().map_err(|_| RuntimeError::Protocol(format!("{what}: `{key}` = `{s}` is not valid")))
+}
+
+/// Decodes a broadcast (bytes from the server) and the client index it is addressed to.
+pub fn decode_broadcast(bytes: &[u8], limits: Limits) -> Result<(Broadcast, usize)> {
+    let (params, meta) = st::from_bytes(bytes, limits)?;
+    check_header(&meta, "broadcast")?;
+    let loss_scale: f64 = parse(&meta, K_LOSS_SCALE, "broadcast")?;
+    if !loss_scale.is_finite() || loss_scale <= 0.0 {
+        return Err(RuntimeError::Protocol(format!("broadcast loss scale {loss_scale}")));
+    }
+    let client: usize = parse(&meta, K_CLIENT, "broadcast")?;
+    Ok((Broadcast { round: parse(&meta, K_ROUND, "broadcast")?, params, loss_scale }, client))
+}
+
+/// Encodes an upload (its metrics travel beside it, in [`ResultMsg::metrics`]).
+pub fn encode_upload(u: &Upload) -> Vec<u8> {
+    let meta = Metadata::from([
+        (K_VERSION.into(), PAYLOAD_VERSION.into()),
+        (K_KIND.into(), "upload".into()),
+        (K_ROUND.into(), u.round.to_string()),
+        (K_SAMPLES.into(), u.num_samples.to_string()),
+    ]);
+    st::to_bytes(&u.params, &meta)
+}
+
+/// Decodes an untrusted upload: at most `spec`'s size, its exact layout, put in `spec`'s order.
+/// Finiteness, round and client checks are the strategy's (`check_uploads`), before any state
+/// changes.
+pub fn decode_upload(
+    bytes: &[u8],
+    metrics: BTreeMap<String, f64>,
+    spec: &ParamSpec,
+    context: &str,
+) -> Result<Upload> {
+    // A header larger than the names need, or more data than the layout, is refused before
+    // anything is allocated for it.
+    let limits = Limits {
+        max_header: 64 * 1024 + 256 * spec.tensors.len() as u64,
+        max_data: spec.nbytes() as u64,
+    };
+    let (params, meta): (ParamSet, Metadata) = st::from_bytes(bytes, limits)
+        .map_err(|e| RuntimeError::Protocol(format!("{context}: {e}")))?;
+    check_header(&meta, "upload").map_err(|e| RuntimeError::Protocol(format!("{context}: {e}")))?;
+    let params = params.into_order(spec, context)?;
+    Ok(Upload {
+        round: parse(&meta, K_ROUND, context)?,
+        params,
+        num_samples: parse(&meta, K_SAMPLES, context)?,
+        metrics,
+    })
+}

@@ -1,0 +1,199 @@
+//! The runtime end to end on the seconds-long smoke preset: determinism, bit-exact resumption
+//! after a stop, and bad uploads dropped without touching the strategy's state.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::{Path, PathBuf};
+
+use covla_runtime::coordinator::{Coordinator, InMemory, Transport};
+use covla_runtime::protocol::{ResultMsg, TaskMsg};
+use covla_runtime::{ExperimentConfig, RunOptions, run_experiment};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn smoke(out: &Path, data: &Path) -> ExperimentConfig {
+    let mut c = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    c.out_dir = Some(out.to_path_buf());
+    c.data.path = Some(data.to_path_buf());
+    c.eval.episodes_per_task = 0;
+    c
+}
+
+fn model_bytes(out: &Path, run: &str) -> Vec<u8> {
+    std::fs::read(out.join("runs").join(run).join("policy").join("model.safetensors")).unwrap()
+}
+
+fn metric_rows(out: &Path, run: &str) -> Vec<(u64, Vec<(String, f64)>)> {
+    covla_report::read_jsonl(&out.join("runs").join(run).join("metrics.jsonl"))
+        .unwrap()
+        .into_iter()
+        .map(|r| {
+            let v =
+                r.values.into_iter().filter(|(k, _)| !k.starts_with("time_")).collect::<Vec<_>>();
+            (r.round, v)
+        })
+        .collect()
+}
+
+#[test]
+fn resumed_runs_reproduce_the_uninterrupted_run_bit_exactly() {
+    let data = tmp("sim-data");
+    let a = tmp("sim-a");
+    let b = tmp("sim-b");
+    let mut quiet = |_p: covla_runtime::Progress| {};
+    let cfg_a = smoke(&a, &data);
+    let sa = run_experiment(&cfg_a, &RunOptions::default(), &mut quiet).unwrap();
+    assert_eq!(sa.runs.len(), 3);
+    for r in &sa.runs {
+        assert_eq!(r.rounds, 2, "{}", r.label);
+        assert!(r.final_loss.is_finite() && r.final_loss > 0.0);
+        assert!(r.bytes_up > 0 && r.bytes_down > 0);
+    }
+    // Stop every run after one round, then resume from the checkpoints.
+    let cfg_b = smoke(&b, &data);
+    let stop = RunOptions { stop_after_rounds: Some(1), ..RunOptions::default() };
+    let sb1 = run_experiment(&cfg_b, &stop, &mut quiet).unwrap();
+    assert!(sb1.runs.iter().all(|r| r.rounds == 1));
+    let resume = RunOptions { resume: true, ..RunOptions::default() };
+    let sb = run_experiment(&cfg_b, &resume, &mut quiet).unwrap();
+    for (ra, rb) in sa.runs.iter().zip(&sb.runs) {
+        assert_eq!(rb.rounds, 2);
+        assert_eq!(ra.final_loss.to_bits(), rb.final_loss.to_bits(), "{}", ra.label);
+        assert!(
+            model_bytes(&a, &ra.label) == model_bytes(&b, &rb.label),
+            "{} model differs",
+            ra.label
+        );
+        assert_eq!(metric_rows(&a, &ra.label), metric_rows(&b, &rb.label), "{}", ra.label);
+    }
+    // The saved policy folder loads back as a tabletop policy.
+    covla_policies::tabletop::load_policy_dir(
+        &a.join("runs/co_vla/policy"),
+        covla_policies::nn::Device::Cpu,
+    )
+    .unwrap();
+    // A different seed gives a different model (the comparison above can fail).
+    let c = tmp("sim-c");
+    let mut cfg_c = smoke(&c, &data);
+    cfg_c.seed = 7;
+    cfg_c.runs.truncate(1);
+    let _ = std::fs::remove_dir_all(&c);
+    cfg_c.data.path = Some(c.join("data"));
+    run_experiment(&cfg_c, &RunOptions::default(), &mut quiet).unwrap();
+    assert!(model_bytes(&a, "co_vla") != model_bytes(&c, "co_vla"));
+}
+
+/// Corrupts one client's upload on its way to the server.
+struct Corrupting<'a> {
+    inner: InMemory<'a>,
+    victim: usize,
+    how: fn(&mut ResultMsg),
+}
+
+impl Transport for Corrupting<'_> {
+    fn exchange(
+        &mut self,
+        round: u64,
+        tasks: Vec<(usize, TaskMsg)>,
+    ) -> covla_runtime::Result<Vec<(usize, Result<ResultMsg, String>)>> {
+        let mut out = self.inner.exchange(round, tasks)?;
+        for (c, r) in &mut out {
+            if *c == self.victim
+                && let Ok(m) = r
+            {
+                (self.how)(m);
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[test]
+fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
+    use covla_runtime::experiment::*;
+    let data = tmp("bad-data");
+    let out = tmp("bad-out");
+    let cfg = smoke(&out, &data);
+    let mut quiet = |_p: covla_runtime::Progress| {};
+    let prep = prepare(&cfg, &mut quiet).unwrap();
+    let run = &cfg.runs[0];
+    let (_, steps, n) = run_shape(&cfg, &prep, run);
+    let host = prep.data.host_normalizer(&host_modes(&prep.config).unwrap()).unwrap();
+    let policy = initial_policy(&prep, cfg.seed, covla_policies::nn::Device::Cpu).unwrap();
+    let init = policy.store.to_paramset(|_, p| p.trainable).unwrap();
+    let mut workers = vec![covla_runtime::node::DeviceWorker {
+        device: covla_policies::nn::Device::Cpu,
+        trainer: covla_policies::train::SmolVlaTrainer::new(
+            policy,
+            covla_runtime::node::SourceSlot::default(),
+            train_settings(&cfg, 4, cfg.seed),
+        ),
+    }];
+    let mut nodes: Vec<covla_runtime::node::ClientNode> = (0..n)
+        .map(|i| covla_runtime::node::ClientNode {
+            id: i,
+            strategy: run.strategy.client(i).unwrap(),
+            source: Some(
+                covla_runtime::source::DatasetSource::new(
+                    prep.data.ds.clone(),
+                    prep.data.train_frames(i).unwrap(),
+                    sampler_config(&cfg, &host, i),
+                    prep.tokenizer.clone(),
+                    covla_policies::nn::Device::Cpu,
+                )
+                .unwrap(),
+            ),
+            params: init.clone(),
+            trainer_state: client_seed_state(i),
+            num_samples: 10,
+        })
+        .collect();
+    let infos = vec![covla_fed::ClientInfo { num_samples: 10 }; n];
+    let mut coord = Coordinator {
+        server: run.strategy.server(&init, &infos).unwrap(),
+        local_steps: steps,
+        min_clients: 2,
+    };
+    let all: Vec<usize> = (0..n).collect();
+    let corruptions: [(fn(&mut ResultMsg), &str); 4] = [
+        (|m| m.payload = b"not safetensors at all".to_vec(), "upload of client 1"),
+        (|m| m.payload.truncate(m.payload.len() / 2), "upload of client 1"),
+        (
+            |m| {
+                // A NaN in the first tensor's data (after the 8-byte length and the header).
+                let h = u64::from_le_bytes(m.payload[..8].try_into().unwrap()) as usize;
+                m.payload[8 + h..8 + h + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+            },
+            "",
+        ),
+        (|m| m.payload.extend_from_slice(&[0u8; 4096]), "upload of client 1"),
+    ];
+    for (how, _) in corruptions {
+        let before = coord.server.state().unwrap();
+        let outcome = {
+            let inner = InMemory { nodes: &mut nodes, workers: &mut workers };
+            let mut t = Corrupting { inner, victim: 1, how };
+            coord.round(&all, &mut t).unwrap()
+        };
+        assert_eq!(outcome.rejected.len(), 1, "{:?}", outcome.rejected);
+        assert_eq!(outcome.rejected[0].0, 1);
+        assert!(!outcome.rejected[0].1.is_empty());
+        assert_eq!(outcome.report.participants, vec![0, 2]);
+        assert_ne!(coord.server.state().unwrap(), before);
+        coord.server.global().check_finite().unwrap();
+    }
+    // With every upload needed, a bad one fails the round and changes nothing.
+    coord.min_clients = 3;
+    let before = coord.server.state().unwrap();
+    let err = {
+        let inner = InMemory { nodes: &mut nodes, workers: &mut workers };
+        let mut t = Corrupting { inner, victim: 2, how: |m| m.payload.clear() };
+        coord.round(&all, &mut t).unwrap_err()
+    };
+    assert!(err.to_string().contains("client 2"), "{err}");
+    assert_eq!(coord.server.state().unwrap(), before);
+}
