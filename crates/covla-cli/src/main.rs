@@ -2,10 +2,13 @@
 
 mod bench;
 mod convex;
+mod credentials;
 mod dataset;
 mod eval;
 mod policy;
+mod serve;
 mod sim;
+mod simulate;
 mod util;
 
 use clap::{Parser, Subcommand};
@@ -20,6 +23,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run an experiment: N federated clients in one process, every strategy side by side
+    /// (default: the tabletop main job).
+    Simulate(simulate::Args),
+    /// Centralized training on the pooled data of an experiment's clients.
+    Train(simulate::Args),
     /// Co-VLA against FedAvg, FedProx, DiLoCo and centralized training on convex quadratics.
     Convex(convex::Args),
     /// LeRobot datasets: inspect and export frames.
@@ -37,15 +45,24 @@ enum Command {
     /// Benchmarks that print their ratio against a baseline measured in the same run.
     #[command(subcommand)]
     Bench(bench::Bench),
+    /// Serve a policy folder to a simulator or robot over gRPC (see docs/serving.md).
+    Serve(serve::Args),
+    /// Bearer-token credentials for `covla serve` and the federation.
+    #[command(subcommand)]
+    Credentials(credentials::Credentials),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
+        Command::Simulate(a) => simulate::simulate(&a),
+        Command::Train(a) => simulate::train(&a),
         Command::Convex(a) => convex::run(&a),
         Command::Dataset(d) => dataset::run(&d),
         Command::Eval(e) => eval::run(&e),
         Command::Sim(s) => sim::run(&s),
         Command::Policy(p) => policy::run(&p),
         Command::Bench(b) => bench::run(&b),
+        Command::Serve(a) => serve::run(&a),
+        Command::Credentials(c) => credentials::run(&c),
     }
 }

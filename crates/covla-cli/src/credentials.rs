@@ -1,0 +1,114 @@
+//! `covla credentials`: bearer-token credentials for covla's servers (`covla serve`, the
+//! federation). The token goes to the client's file only; the server's registry keeps its hash.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use covla_net::{RegistryFile, TokenRegistry};
+
+/// `covla credentials ...`.
+#[derive(clap::Subcommand)]
+pub enum Credentials {
+    /// Issues a token for a client: writes its credential file (mode 0600) and appends the
+    /// token's hash to the server's registry (created if missing).
+    Issue {
+        /// The client's id, as the server will log and identify it.
+        #[arg(long)]
+        client_id: String,
+        /// Where the client reaches the server: `https://host:port` (or `http://` on loopback).
+        #[arg(long)]
+        server_url: String,
+        /// PEM of the CA that signed the server certificate, recorded in the credential as
+        /// given (a relative path is resolved from where the client runs).
+        #[arg(long)]
+        ca_cert: Option<PathBuf>,
+        /// The client's credential file to write; never overwritten.
+        #[arg(long)]
+        out: PathBuf,
+        /// The server's registry file (TOML).
+        #[arg(long)]
+        registry: PathBuf,
+    },
+}
+
+/// Runs a `covla credentials` subcommand.
+pub fn run(c: &Credentials) -> anyhow::Result<()> {
+    match c {
+        Credentials::Issue { client_id, server_url, ca_cert, out, registry } => {
+            issue(client_id, server_url, ca_cert.as_deref(), out, registry)
+        }
+    }
+}
+
+fn issue(
+    client_id: &str,
+    server_url: &str,
+    ca_cert: Option<&Path>,
+    out: &Path,
+    registry_path: &Path,
+) -> anyhow::Result<()> {
+    // Checked early for a clear message; the final link below is what makes it race-free.
+    if out.exists() {
+        bail!("{} exists; refusing to overwrite a credential", out.display());
+    }
+    if server_url.starts_with("https://") {
+        if ca_cert.is_none() {
+            bail!("--server-url {server_url}: https needs --ca-cert (system roots are not used)");
+        }
+    } else if !server_url.starts_with("http://") {
+        bail!("--server-url {server_url}: expected https://host:port (or http:// on loopback)");
+    }
+    let mut registry = if registry_path.exists() {
+        RegistryFile::load(registry_path)?
+    } else {
+        RegistryFile::default()
+    };
+    if registry.clients.iter().any(|e| e.id == client_id) {
+        bail!("client {client_id:?} is already in {}", registry_path.display());
+    }
+    let (credential, entry) =
+        covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
+    registry.clients.push(entry);
+    // The whole registry must still be one the server accepts.
+    TokenRegistry::new(&registry).with_context(|| format!("{}", registry_path.display()))?;
+    let text = toml::to_string(&credential).context("serialising the credential")?;
+    write_secret_new(out, text.as_bytes())?;
+    if let Err(e) = registry.save(registry_path) {
+        // A credential the server will never accept is worse than none.
+        let _ = std::fs::remove_file(out);
+        return Err(e.into());
+    }
+    println!(
+        "issued a token for {client_id:?}: credential {} (keep it secret), registry {} ({} client(s))",
+        out.display(),
+        registry_path.display(),
+        registry.clients.len()
+    );
+    Ok(())
+}
+
+/// Writes a new file readable by its owner only: a 0600 temporary sibling, then a hard link
+/// to `path`, which fails if `path` exists (so nothing is overwritten, nor seen half-written).
+fn write_secret_new(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let result = (|| {
+        let mut options = std::fs::OpenOptions::new();
+        options.write(true).create_new(true);
+        #[cfg(unix)]
+        std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+        let mut file = options.open(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        file.write_all(bytes).with_context(|| format!("writing {}", tmp.display()))?;
+        file.sync_all().with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::hard_link(&tmp, path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                anyhow::anyhow!("{} exists; refusing to overwrite a credential", path.display())
+            } else {
+                anyhow::Error::new(e).context(format!("creating {}", path.display()))
+            }
+        })
+    })();
+    let _ = std::fs::remove_file(&tmp);
+    result
+}

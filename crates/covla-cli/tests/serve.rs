@@ -1,0 +1,298 @@
+//! `covla credentials issue` and `covla serve` as binaries: a tiny tabletop policy served over
+//! TLS on loopback, asked through covla-net's client, compared with the same folder in-process.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use covla_data::meta::{StatValue, Stats};
+use covla_net::proto::policy::{Image, InferRequest};
+use covla_net::{ClientCredential, DEFAULT_POLICY_MESSAGE_BYTES, PolicyClient};
+use covla_policies::nn::Device;
+use covla_policies::processor::PolicyProcessors;
+use covla_policies::tabletop::{
+    TOP_IMAGE, WRIST_IMAGE, load_policy_dir, save_policy_dir, tabletop_tokenizer_json,
+    tiny_tabletop_policy,
+};
+use covla_tabletop::{Env, EnvConfig, Policy, PolicyInput, Suite};
+use tonic::Code;
+
+fn tempdir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("covla-cli-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn covla(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_covla")).args(args).output().unwrap()
+}
+
+/// Kills the server however the test ends.
+struct ChildGuard(Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn stat(values: &[f64]) -> StatValue {
+    StatValue { shape: vec![values.len()], values: values.to_vec() }
+}
+
+/// A saved tiny policy whose stats move actions far from the model's raw output, so a server
+/// that skipped the unnormaliser (or the normaliser) could not match the in-process numbers.
+fn policy_dir(dir: &Path) -> PathBuf {
+    let (policy, _) = tiny_tabletop_policy(64, 3, Device::Cpu).unwrap();
+    let mut stats = Stats::new();
+    let feature = |mean: &[f64], std: &[f64]| {
+        BTreeMap::from([("mean".to_owned(), stat(mean)), ("std".to_owned(), stat(std))])
+    };
+    stats
+        .insert("observation.state".into(), feature(&[0.1, -0.2, 0.3, 0.5], &[0.5, 0.7, 0.2, 0.4]));
+    stats.insert("action".into(), feature(&[10.0, -5.0, 2.0], &[3.0, 0.5, 2.0]));
+    let processors = PolicyProcessors::from_dataset_stats(&policy.config, &stats, None).unwrap();
+    let out = dir.join("policy");
+    save_policy_dir(&out, &policy, &tabletop_tokenizer_json().unwrap(), &processors).unwrap();
+    out
+}
+
+/// A throwaway CA and a server certificate for 127.0.0.1 / localhost: (ca, cert, key) paths.
+fn pki(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
+    let ca_key = KeyPair::generate().unwrap();
+    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    ca_params.distinguished_name.push(DnType::CommonName, "covla serve test CA");
+    let ca_cert = ca_params.self_signed(&ca_key).unwrap();
+    let issuer = Issuer::new(ca_params, ca_key);
+    let key = KeyPair::generate().unwrap();
+    let params =
+        CertificateParams::new(vec!["localhost".to_owned(), "127.0.0.1".to_owned()]).unwrap();
+    let cert = params.signed_by(&key, &issuer).unwrap();
+    let paths = (dir.join("ca.pem"), dir.join("cert.pem"), dir.join("key.pem"));
+    std::fs::write(&paths.0, ca_cert.pem()).unwrap();
+    std::fs::write(&paths.1, cert.pem()).unwrap();
+    std::fs::write(&paths.2, key.serialize_pem()).unwrap();
+    paths
+}
+
+/// Starts `covla serve` and waits for its "listening on ADDR" line; returns the port.
+fn start_server(args: &[&str]) -> (ChildGuard, u16) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_covla"))
+        .arg("serve")
+        .args(args)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let guard = ChildGuard(child);
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout).lines() {
+            let Ok(line) = line else { break };
+            println!("server: {line}");
+            let _ = tx.send(line);
+        }
+    });
+    loop {
+        let line = rx
+            .recv_timeout(Duration::from_secs(300))
+            .expect("covla serve did not report listening (exited or too slow)");
+        if let Some(addr) = line.strip_prefix("covla serve: listening on ") {
+            let port = addr.trim().rsplit(':').next().unwrap().parse().unwrap();
+            return (guard, port);
+        }
+    }
+}
+
+fn image(key: &str, img: &covla_tabletop::Image) -> Image {
+    Image {
+        key: key.to_owned(),
+        height: img.height() as u32,
+        width: img.width() as u32,
+        channels: 3,
+        data: img.data().to_vec().into(),
+    }
+}
+
+#[test]
+fn credentials_are_issued_once_with_private_permissions() {
+    let dir = tempdir("cred");
+    let (cred, reg) = (dir.join("a.toml"), dir.join("registry.toml"));
+    let issue = |id: &str, out: &Path| {
+        covla(&[
+            "credentials",
+            "issue",
+            "--client-id",
+            id,
+            "--server-url",
+            "http://127.0.0.1:1",
+            "--out",
+            out.to_str().unwrap(),
+            "--registry",
+            reg.to_str().unwrap(),
+        ])
+    };
+    let out = issue("site-a", &cred);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let c = ClientCredential::load(&cred).unwrap();
+    assert_eq!(c.client_id, "site-a");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains(&c.token), "token printed");
+    let registry = covla_net::RegistryFile::load(&reg).unwrap();
+    let tokens = covla_net::TokenRegistry::new(&registry).unwrap();
+    assert_eq!(tokens.identify(&c.token), Some("site-a"));
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        let mode = std::fs::metadata(&cred).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o600, "credential mode {mode:o}");
+    }
+    // The same file again, or the same id elsewhere: refused, nothing changed.
+    let before = std::fs::read(&cred).unwrap();
+    assert!(!issue("site-b", &cred).status.success());
+    assert_eq!(std::fs::read(&cred).unwrap(), before);
+    assert!(!issue("site-a", &dir.join("b.toml")).status.success());
+    assert!(!dir.join("b.toml").exists());
+    // A second id is appended next to the first.
+    assert!(issue("site-b", &dir.join("b.toml")).status.success());
+    let ids: Vec<String> =
+        covla_net::RegistryFile::load(&reg).unwrap().clients.into_iter().map(|e| e.id).collect();
+    assert_eq!(ids, ["site-a", "site-b"]);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn serve_answers_like_the_policy_in_process() {
+    let dir = tempdir("serve");
+    let policy = policy_dir(&dir);
+    let (ca, cert, key) = pki(&dir);
+    let (cred_path, reg) = (dir.join("sim.toml"), dir.join("registry.toml"));
+    let out = covla(&[
+        "credentials",
+        "issue",
+        "--client-id",
+        "sim",
+        "--server-url",
+        "https://127.0.0.1:1",
+        "--ca-cert",
+        ca.to_str().unwrap(),
+        "--out",
+        cred_path.to_str().unwrap(),
+        "--registry",
+        reg.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (_server, port) = start_server(&[
+        "--policy",
+        policy.to_str().unwrap(),
+        "--port",
+        "0",
+        "--tls-cert",
+        cert.to_str().unwrap(),
+        "--tls-key",
+        key.to_str().unwrap(),
+        "--registry",
+        reg.to_str().unwrap(),
+    ]);
+    let mut cred = ClientCredential::load(&cred_path).unwrap();
+    cred.server_url = format!("https://127.0.0.1:{port}");
+
+    // What the served folder does in-process, through the tabletop `Policy` path.
+    let task = Suite::ALL[0].tasks().remove(0);
+    let info = task.info().clone();
+    let mut env = Env::new(task, &EnvConfig::default(), 11).unwrap();
+    let obs = env.observe();
+    let mut local = load_policy_dir(&policy, Device::Cpu).unwrap();
+    local.reset(0, &info, 7).unwrap();
+    local.reset(1, &info, 8).unwrap();
+    let mut expected = |slot: usize| {
+        let input = PolicyInput {
+            slot,
+            observation: &obs,
+            instruction: &info.instruction,
+            task: &info,
+            step: 0,
+            privileged: env.scene(),
+        };
+        let chunk = local.act(&input).unwrap();
+        chunk.iter().flat_map(|a| a.to_array()).collect::<Vec<f32>>()
+    };
+    let want_a1 = expected(0);
+    let want_b1 = expected(1);
+    let want_a2 = expected(0);
+
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    rt.block_on(async {
+        let mut client = PolicyClient::connect(&cred, DEFAULT_POLICY_MESSAGE_BYTES).await.unwrap();
+        let described = client.info().await.unwrap();
+        let keys: Vec<(&str, u32, u32, u32)> = described
+            .image_keys
+            .iter()
+            .map(|s| (s.key.as_str(), s.height, s.width, s.channels))
+            .collect();
+        assert_eq!(keys, [(TOP_IMAGE, 64, 64, 3), (WRIST_IMAGE, 64, 64, 3)]);
+        assert_eq!((described.state_dim, described.action_dim, described.chunk_size), (4, 3, 10));
+        assert_eq!(described.n_action_steps, 5);
+
+        let request = |session: &str| InferRequest {
+            session: session.to_owned(),
+            // The wrist first: the server must match images by key, not by position.
+            images: vec![image(WRIST_IMAGE, &obs.wrist), image(TOP_IMAGE, &obs.top)],
+            state: obs.state.clone(),
+            instruction: info.instruction.clone(),
+        };
+        let err = client.infer(request("a")).await.unwrap_err();
+        assert_eq!(err.code(), Some(Code::InvalidArgument), "infer before reset: {err}");
+
+        client.reset("a", 7).await.unwrap();
+        client.reset("b", 8).await.unwrap();
+        // Interleaved sessions each follow their own seeded noise, as slots 0 and 1 above.
+        for (session, want) in [("a", &want_a1), ("b", &want_b1), ("a", &want_a2)] {
+            let got = client.infer(request(session)).await.unwrap();
+            assert_eq!((got.steps, got.action_dim), (5, 3));
+            assert_eq!(got.actions.len(), 15);
+            assert!(got.actions.iter().all(|v| v.is_finite()), "{:?}", got.actions);
+            let diff = got
+                .actions
+                .iter()
+                .zip(want.iter())
+                .map(|(g, w)| (g - w).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                diff <= 1e-5,
+                "session {session}: max diff {diff}: {:?} vs {want:?}",
+                got.actions
+            );
+        }
+        assert_ne!(want_a1, want_b1, "different seeds must give different chunks");
+
+        let mut small = request("a");
+        small.images[1] = Image {
+            key: TOP_IMAGE.to_owned(),
+            height: 32,
+            width: 32,
+            channels: 3,
+            data: vec![0u8; 32 * 32 * 3].into(),
+        };
+        let err = client.infer(small).await.unwrap_err();
+        assert_eq!(err.code(), Some(Code::InvalidArgument), "{err}");
+        assert!(err.to_string().contains("32x32x3"), "{err}");
+
+        let mut wrong = cred.clone();
+        wrong.token = "00".repeat(32);
+        let mut intruder =
+            PolicyClient::connect(&wrong, DEFAULT_POLICY_MESSAGE_BYTES).await.unwrap();
+        let err = intruder.info().await.unwrap_err();
+        assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
+        let err = intruder.infer(request("a")).await.unwrap_err();
+        assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
+    });
+    std::fs::remove_dir_all(&dir).unwrap();
+}
