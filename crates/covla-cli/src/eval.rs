@@ -11,6 +11,86 @@ use crate::util::write_atomic;
 pub enum Eval {
     /// Success rate on the built-in tabletop benchmark, per task and per suite.
     ClosedLoop(ClosedLoop),
+    /// Mean absolute action error on held-out episodes of LeRobot datasets.
+    OpenLoop(OpenLoop),
+}
+
+/// Flags of `covla eval open-loop`.
+#[derive(clap::Args)]
+pub struct OpenLoop {
+    /// A trained policy folder.
+    #[arg(long)]
+    policy: PathBuf,
+    /// LeRobot dataset folders (each reported on its own); repeat or comma-separate.
+    #[arg(long, value_delimiter = ',', required = true)]
+    data: Vec<PathBuf>,
+    /// A reference policy folder: errors are also given relative to it, in percent.
+    #[arg(long)]
+    reference: Option<PathBuf>,
+    /// Held-out fraction of each task's episodes (the experiment's `data.heldout_fraction`).
+    #[arg(long, default_value_t = 0.1)]
+    heldout_fraction: f64,
+    /// Seed of the held-out split and of the sampling noise (the experiment's seed).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Evaluate every N-th frame.
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    /// Frames per forward pass.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Device: cpu, cuda or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Also write the results as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+fn open_loop(a: &OpenLoop) -> anyhow::Result<()> {
+    use covla_runtime::openloop::{OpenLoopConfig, evaluate, relative_percent};
+    let device = covla_policies::nn::Device::parse(&a.device)
+        .with_context(|| format!("--device `{}` is not cpu, cuda or cuda:N", a.device))?;
+    let cfg = |policy: &PathBuf| OpenLoopConfig {
+        policy: policy.clone(),
+        data: a.data.clone(),
+        heldout_fraction: a.heldout_fraction,
+        seed: a.seed,
+        stride: a.stride,
+        batch_size: a.batch,
+        device,
+    };
+    let results = evaluate(&cfg(&a.policy))?;
+    let rel = match &a.reference {
+        Some(r) => relative_percent(&results, &evaluate(&cfg(r))?),
+        None => vec![None; results.len()],
+    };
+    let rows: Vec<Vec<String>> = results
+        .iter()
+        .zip(&rel)
+        .map(|(r, p)| {
+            vec![
+                r.dataset.display().to_string(),
+                r.episodes.len().to_string(),
+                r.frames.to_string(),
+                format!("{:.5}", r.mae),
+                p.map_or("-".into(), |p| format!("{p:.1}")),
+            ]
+        })
+        .collect();
+    println!(
+        "{}",
+        covla_report::text_table(
+            &["dataset", "episodes", "frames", "MAE", "% of reference"],
+            &rows
+        )
+    );
+    if let Some(path) = &a.json {
+        let json = serde_json::to_string_pretty(&results).context("serialising the results")?;
+        write_atomic(path, json.as_bytes())?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
 }
 
 /// Flags of `covla eval closed-loop`.
@@ -52,7 +132,10 @@ pub struct ClosedLoop {
 }
 
 pub fn run(e: &Eval) -> anyhow::Result<()> {
-    let Eval::ClosedLoop(a) = e;
+    let a = match e {
+        Eval::ClosedLoop(a) => a,
+        Eval::OpenLoop(o) => return open_loop(o),
+    };
     let suites: Vec<Suite> = if a.suite == "all" {
         Suite::ALL.to_vec()
     } else {

@@ -4,6 +4,7 @@ mod bench;
 mod convex;
 mod credentials;
 mod dataset;
+mod deploy;
 mod eval;
 mod policy;
 mod serve;
@@ -50,6 +51,10 @@ enum Command {
     /// Bearer-token credentials for `covla serve` and the federation.
     #[command(subcommand)]
     Credentials(credentials::Credentials),
+    /// Serve one run of an experiment to federated clients over gRPC.
+    Server(deploy::ServerArgs),
+    /// Join a served run as a federated client, training on local data.
+    Client(deploy::ClientArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -64,5 +69,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(b) => bench::run(&b),
         Command::Serve(a) => serve::run(&a),
         Command::Credentials(c) => credentials::run(&c),
+        Command::Server(a) => deploy::server(&a),
+        Command::Client(a) => deploy::client(&a),
     }
 }

@@ -489,15 +489,24 @@ pub fn save_policy_dir(
 /// [`VLM_SUBDIR`] when present (covla's own folders), otherwise through `vlm_model_name` and the
 /// hub cache as [`crate::pretrained::load_pretrained`] does; processors when saved.
 pub fn load_policy_dir(dir: &std::path::Path, device: Device) -> Result<TabletopSmolVla> {
+    let p = load_policy_parts(dir, device)?;
+    let t = TabletopSmolVla::new(p.policy, p.tokenizer)?;
+    Ok(match p.processors {
+        Some(pr) => t.with_processors(pr),
+        None => t,
+    })
+}
+
+/// Loads any policy folder (covla's, with [`VLM_SUBDIR`], or LeRobot's through the hub cache)
+/// into its parts, whatever its features.
+pub fn load_policy_parts(
+    dir: &std::path::Path,
+    device: Device,
+) -> Result<crate::pretrained::Pretrained> {
     let vlm = dir.join(VLM_SUBDIR);
     if !vlm.join("config.json").is_file() {
         let cache = crate::hub::HubCache::from_env()?;
-        let p = crate::pretrained::load_pretrained(&dir.display().to_string(), &cache, device)?;
-        let t = TabletopSmolVla::new(p.policy, p.tokenizer)?;
-        return Ok(match p.processors {
-            Some(pr) => t.with_processors(pr),
-            None => t,
-        });
+        return crate::pretrained::load_pretrained(&dir.display().to_string(), &cache, device);
     }
     let vlm_config = VlmConfig::from_file(&vlm.join("config.json"))?;
     let policy = SmolVlaPolicy::load(dir, vlm_config, device)?;
@@ -507,5 +516,10 @@ pub fn load_policy_dir(dir: &std::path::Path, device: Device) -> Result<Tabletop
         None => (policy.config.tokenizer_max_length, PadTo::Longest),
     };
     let tokenizer = LanguageTokenizer::from_file(&vlm.join("tokenizer.json"), max_length, padding)?;
-    Ok(TabletopSmolVla::new(policy, tokenizer)?.with_processors(processors))
+    Ok(crate::pretrained::Pretrained {
+        policy,
+        tokenizer,
+        processors: Some(processors),
+        dir: dir.to_path_buf(),
+    })
 }

@@ -47,6 +47,18 @@ struct Moments {
     step: u64,
 }
 
+/// AdamW's state on the host: first and second moments (named as the variables) and the
+/// per-variable step counts.
+#[derive(Debug, Clone)]
+pub struct ExportedMoments {
+    /// First moments.
+    pub exp_avg: ParamSet,
+    /// Second moments.
+    pub exp_avg_sq: ParamSet,
+    /// Steps taken per variable.
+    pub steps: Vec<(String, u64)>,
+}
+
 /// AdamW with per-variable state keyed by name (so state survives re-loading values).
 pub struct AdamW {
     /// Hyper-parameters.
@@ -76,7 +88,7 @@ impl AdamW {
 
     /// The moments as host parameter sets (first and second, same names as the variables)
     /// and the per-variable step counts.
-    pub fn export(&self) -> Result<(ParamSet, ParamSet, Vec<(String, u64)>)> {
+    pub fn export(&self) -> Result<ExportedMoments> {
         let mut names: Vec<&String> = self.state.keys().collect();
         names.sort();
         let (mut avg, mut sq, mut steps) = (ParamSet::new(), ParamSet::new(), Vec::new());
@@ -86,7 +98,7 @@ impl AdamW {
             sq.push(n.clone(), paramset_tensor(n, &m.exp_avg_sq, Role::Frozen)?)?;
             steps.push((n.clone(), m.step));
         }
-        Ok((avg, sq, steps))
+        Ok(ExportedMoments { exp_avg: avg, exp_avg_sq: sq, steps })
     }
 
     /// Replaces the state with [`AdamW::export`] output, tensors moved to `device`.
@@ -365,10 +377,10 @@ impl<S> SmolVlaTrainer<S> {
     /// `noise_stream`, `adam_step/{name}`. Parameters are not included (the strategy exchanges those).
     pub fn trainer_state(&self) -> Result<covla_fed::StrategyState> {
         let mut st = covla_fed::StrategyState::default();
-        let (avg, sq, steps) = self.opt.export()?;
-        st.sets.insert("exp_avg".into(), avg);
-        st.sets.insert("exp_avg_sq".into(), sq);
-        for (n, k) in steps {
+        let m = self.opt.export()?;
+        st.sets.insert("exp_avg".into(), m.exp_avg);
+        st.sets.insert("exp_avg_sq".into(), m.exp_avg_sq);
+        for (n, k) in m.steps {
             st.scalars.insert(format!("adam_step/{n}"), k as f64);
         }
         st.scalars.insert("step".into(), self.step as f64);

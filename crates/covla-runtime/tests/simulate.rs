@@ -159,7 +159,8 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
         min_clients: 2,
     };
     let all: Vec<usize> = (0..n).collect();
-    let corruptions: [(fn(&mut ResultMsg), &str); 4] = [
+    type Corruption = fn(&mut ResultMsg);
+    let corruptions: [(Corruption, &str); 4] = [
         (|m| m.payload = b"not safetensors at all".to_vec(), "upload of client 1"),
         (|m| m.payload.truncate(m.payload.len() / 2), "upload of client 1"),
         (
@@ -196,4 +197,48 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
     };
     assert!(err.to_string().contains("client 2"), "{err}");
     assert_eq!(coord.server.state().unwrap(), before);
+}
+
+#[test]
+fn open_loop_error_is_measured_on_the_held_out_episodes_in_action_units() {
+    let data = tmp("ol-data");
+    let out = tmp("ol-out");
+    let mut cfg = smoke(&out, &data);
+    cfg.data.heldout_fraction = 0.5;
+    cfg.runs.truncate(1);
+    let mut quiet = |_p: covla_runtime::Progress| {};
+    run_experiment(&cfg, &RunOptions::default(), &mut quiet).unwrap();
+    let policy = out.join("runs/co_vla/policy");
+    let ol = covla_runtime::openloop::OpenLoopConfig {
+        policy: policy.clone(),
+        data: vec![data.clone()],
+        heldout_fraction: 0.5,
+        seed: cfg.seed,
+        stride: 1,
+        batch_size: 16,
+        device: covla_policies::nn::Device::Cpu,
+    };
+    let r = covla_runtime::openloop::evaluate(&ol).unwrap();
+    assert_eq!(r.len(), 1);
+    // One held-out episode per task of the 10-task suite (2 recorded per task).
+    assert_eq!(r[0].episodes.len(), 10);
+    let ds = covla_data::LeRobotDataset::open(&data).unwrap();
+    let frames: usize = r[0].episodes.iter().map(|&e| ds.episode_range(e).unwrap().len()).sum();
+    assert_eq!(r[0].frames, frames);
+    assert_eq!(r[0].mae_per_dim.len(), 3);
+    assert!(r[0].mae.is_finite() && r[0].mae > 0.0);
+    let mean = r[0].mae_per_dim.iter().sum::<f64>() / 3.0;
+    assert!((mean - r[0].mae).abs() < 1e-12);
+    let rel = covla_runtime::openloop::relative_percent(&r, &r);
+    assert!((rel[0].unwrap() - 100.0).abs() < 1e-9);
+    // Same seed, same number.
+    let again = covla_runtime::openloop::evaluate(&ol).unwrap();
+    assert_eq!(again[0].mae.to_bits(), r[0].mae.to_bits());
+    // A stride halves the frames (rounded up).
+    let strided = covla_runtime::openloop::evaluate(&covla_runtime::openloop::OpenLoopConfig {
+        stride: 2,
+        ..ol
+    })
+    .unwrap();
+    assert_eq!(strided[0].frames, frames.div_ceil(2));
 }
