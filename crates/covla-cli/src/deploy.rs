@@ -75,6 +75,14 @@ pub struct ClientArgs {
     /// Exit after answering this many rounds (a crash test; resumable with --state).
     #[arg(long)]
     stop_after: Option<usize>,
+    /// Seconds to keep reconnecting while the server is unreachable (down, restarting), per
+    /// outage; 0: exit at the first failure.
+    #[arg(long, default_value_t = 60.0)]
+    reconnect_s: f64,
+    /// Fault injection for tests: on receiving the Nth task, neither train nor upload, and
+    /// block (still heartbeating) until killed.
+    #[arg(long, hide = true)]
+    hang_after_task: Option<usize>,
 }
 
 fn report(p: DeployProgress) {
@@ -143,11 +151,16 @@ pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
 pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
     let cfg = ExperimentConfig::from_file(&a.config)?;
     let credential = ClientCredential::load(&a.credentials)?;
+    if !(a.reconnect_s.is_finite() && a.reconnect_s >= 0.0) {
+        bail!("--reconnect-s must be a non-negative number of seconds");
+    }
     let opts = ClientRunOptions {
         data_dir: a.data.clone(),
         task: a.task,
         state_dir: a.state.clone(),
         stop_after: a.stop_after,
+        reconnect: Duration::from_secs_f64(a.reconnect_s),
+        hang_after_task: a.hang_after_task,
     };
     let s = run_client(&cfg, &a.run, &credential, &opts, &mut report)
         .with_context(|| format!("client {} of run `{}`", credential.client_id, a.run))?;

@@ -57,7 +57,23 @@ enum Command {
     Client(deploy::ClientArgs),
 }
 
+/// Logs of the libraries (covla-net's refusals, joins, rounds) go to stderr; `RUST_LOG`
+/// overrides the default of warnings, plus info lines of every `covla*` target (a directive's
+/// target matches by prefix).
+fn init_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("warn,covla=info"));
+    // Fails only when a subscriber is already set, which then keeps logging.
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .try_init();
+}
+
 fn main() -> anyhow::Result<()> {
+    init_logging();
     match Cli::parse().command {
         Command::Simulate(a) => simulate::simulate(&a),
         Command::Train(a) => simulate::train(&a),

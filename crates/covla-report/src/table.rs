@@ -1,9 +1,11 @@
 //! Aligned tables for reports (Markdown) and terminals (plain text). Cells that parse as numbers
-//! are right-aligned so digits line up; everything else is left-aligned.
+//! are right-aligned so digits line up; everything else is left-aligned. A lone `-` (a value
+//! that does not apply) counts as a number, so it sits in a numeric column's alignment.
 
-/// Whether a cell reads as a number (and so is right-aligned).
+/// Whether a cell reads as a number, or the `-` placeholder (and so is right-aligned).
 fn is_number(cell: &str) -> bool {
-    cell.trim().parse::<f64>().is_ok()
+    let c = cell.trim();
+    c == "-" || c.parse::<f64>().is_ok()
 }
 
 fn width(s: &str) -> usize {

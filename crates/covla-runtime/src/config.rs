@@ -201,24 +201,7 @@ pub struct RunConfig {
 impl RunConfig {
     /// The label, or the strategy's name.
     pub fn label(&self) -> String {
-        self.label.clone().unwrap_or_else(|| strategy_name(&self.strategy).to_owned())
-    }
-}
-
-/// The serde name of a strategy.
-pub fn strategy_name(s: &StrategyConfig) -> &'static str {
-    match s {
-        StrategyConfig::CoVla(_) => "co_vla",
-        StrategyConfig::FedAvg { .. } => "fedavg",
-        StrategyConfig::FedProx { .. } => "fedprox",
-        StrategyConfig::FedAvgM { .. } => "fedavgm",
-        StrategyConfig::FedAdam { .. } => "fedadam",
-        StrategyConfig::FedYogi { .. } => "fedyogi",
-        StrategyConfig::FedAdagrad { .. } => "fedadagrad",
-        StrategyConfig::DiLoCo { .. } => "diloco",
-        StrategyConfig::Flora(_) => "flora",
-        StrategyConfig::FlexLora(_) => "flexlora",
-        StrategyConfig::Centralized => "centralized",
+        self.label.clone().unwrap_or_else(|| self.strategy.name().to_owned())
     }
 }
 

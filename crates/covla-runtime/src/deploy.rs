@@ -21,6 +21,19 @@
 //! and the server aggregates uploads in index order, as the in-process transport does. So a
 //! deployed client `i` that holds the same frames as simulated client `i` (`--task i` on the
 //! same demonstration folder) gives a server model bit-identical to the simulation's on CPU.
+//!
+//! # Faults
+//!
+//! A client that loses the server (refused connections, reset streams, or a restarted hub
+//! that answers "join first") connects and joins again with exponential backoff, for up to
+//! [`ClientRunOptions::reconnect`] per outage. A server restarted with `resume` continues
+//! after its checkpoint, so it may ask again for a round whose uploads it had received but
+//! not checkpointed; each client keeps its states after its last two answered rounds (in
+//! memory and in its state folder) and starts a round from the newest state of an earlier
+//! round, so the repeated round computes what it computed the first time and the result stays
+//! the simulation's. With `checkpoint_every = 1` the server never goes back further than that.
+//! A client that dies mid-round misses that round (the strategy's partial-participation rule
+//! applies); started again on its state folder it rejoins at a later round with its duals.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -39,7 +52,7 @@ use covla_params::st::{self, Limits};
 use covla_policies::nn::{self, Device};
 use covla_policies::processor::{PolicyProcessors, TokenizerStep};
 use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
-use covla_policies::tabletop::{save_policy_dir, tabletop_tokenizer_json, tiny_tabletop_config};
+use covla_policies::tabletop::save_policy_dir;
 use covla_policies::tokenizer::{LanguageTokenizer, PadTo};
 use covla_policies::train::SmolVlaTrainer;
 use covla_report::{MetricsLog, Record};
@@ -177,17 +190,9 @@ impl Transport for GrpcTransport<'_> {
 /// (the server holds none): for tabletop data, the tiny config over the tabletop vocabulary,
 /// as `experiment::prepare` builds it.
 pub fn model_config(cfg: &ExperimentConfig) -> crate::Result<(SmolVlaConfig, VlmConfig, String)> {
-    if cfg.data.source != DataSource::Tabletop {
-        // `experiment::tiny_for_dataset` reads the dataset's meta; it is private for now.
-        return Err(RuntimeError::Config(
-            "a deployment supports data.source = \"tabletop\" only for now".into(),
-        ));
-    }
-    let json = tabletop_tokenizer_json()?;
-    let tok = LanguageTokenizer::from_json(&json, None, 24, PadTo::Longest, "tabletop")?;
-    let (mut config, vlm) = tiny_tabletop_config(cfg.data.resolution, tok.vocab_size());
-    config.scheduler_warmup_steps = cfg.train.warmup_steps;
-    Ok((config, vlm, json))
+    let tabletop = cfg.data.source == DataSource::Tabletop;
+    let root = cfg.data.path.clone().unwrap_or_default();
+    crate::experiment::model_config(cfg, tabletop, &root)
 }
 
 /// The experiment's initial model on `device`, as `experiment::initial_policy` makes it.
@@ -509,6 +514,12 @@ pub struct ClientRunOptions {
     pub state_dir: Option<PathBuf>,
     /// Stop after answering this many tasks (a crash test; the state stays resumable).
     pub stop_after: Option<usize>,
+    /// How long one outage may last (server down, restarting, or restarted and no longer
+    /// knowing this client) before the client gives up; zero: fail at the first error.
+    pub reconnect: Duration,
+    /// Fault injection for tests: on receiving its Nth task the client neither trains nor
+    /// uploads, and blocks (still heartbeating) until it is killed.
+    pub hang_after_task: Option<usize>,
 }
 
 /// What a client did.
@@ -523,40 +534,161 @@ pub struct ClientSummary {
 }
 
 const STATE_FILE: &str = "client_state.safetensors";
+/// The state from before the latest answered round: a server resumed from the checkpoint
+/// before that round asks for it again, and the client must start it from here.
+const PREV_STATE_FILE: &str = "client_state.prev.safetensors";
 const K_INDEX: &str = "deploy.index";
 const K_ROUND: &str = "deploy.hub_round";
+/// First pause between reconnection attempts; it doubles up to [`MAX_BACKOFF`].
+const FIRST_BACKOFF: Duration = Duration::from_millis(250);
+/// Longest pause between reconnection attempts.
+const MAX_BACKOFF: Duration = Duration::from_secs(4);
 
-fn save_client_state(dir: &Path, node: &ClientNode, hub_round: u64) -> crate::Result<()> {
+fn save_client_state(
+    dir: &Path,
+    file: &str,
+    index: usize,
+    state: &StrategyState,
+    hub_round: u64,
+) -> crate::Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| RuntimeError::io(dir, e))?;
-    let mut st = node.state()?;
-    st.scalars.insert(K_INDEX.into(), node.id as f64);
+    let mut st = state.clone();
+    st.scalars.insert(K_INDEX.into(), index as f64);
     st.scalars.insert(K_ROUND.into(), hub_round as f64);
     let (set, meta) = st.flatten()?;
     // covla-params saves through a temporary sibling and a rename: never half-written.
-    st::save(&set, &meta, &dir.join(STATE_FILE))?;
+    st::save(&set, &meta, &dir.join(file))?;
     Ok(())
 }
 
-fn load_client_state(dir: &Path) -> crate::Result<Option<(StrategyState, usize, u64)>> {
-    let path = dir.join(STATE_FILE);
+fn load_client_state(dir: &Path, file: &str) -> crate::Result<Option<(StrategyState, usize, u64)>> {
+    let path = dir.join(file);
     if !path.is_file() {
         return Ok(None);
     }
     let (set, meta) = st::load(&path)
         .map_err(|e| RuntimeError::Checkpoint(format!("{}: {e}", path.display())))?;
-    let st = StrategyState::unflatten(&set, &meta)?;
-    let get = |k: &str| {
+    let mut st = StrategyState::unflatten(&set, &meta)?;
+    let mut take = |k: &str| {
         st.scalars
-            .get(k)
-            .copied()
+            .remove(k)
             .ok_or_else(|| RuntimeError::Checkpoint(format!("{}: lacks `{k}`", path.display())))
     };
-    let (index, round) = (get(K_INDEX)? as usize, get(K_ROUND)? as u64);
+    let (index, round) = (take(K_INDEX)? as usize, take(K_ROUND)? as u64);
     Ok(Some((st, index, round)))
+}
+
+/// Whether a failed call may succeed once the server is back: it is down or restarting
+/// (refused connections, reset streams), or it restarted and no longer knows this client
+/// (its hub answers "join first"). Refused credentials, versions or uploads are final.
+pub fn is_transient(e: &NetError) -> bool {
+    use tonic::Code;
+    match e {
+        NetError::Transport { .. } => true,
+        NetError::Rpc { status, .. } => match status.code() {
+            // Unknown and Internal are what hyper and h2 report for a connection cut
+            // mid-stream; the server's own errors use the other codes.
+            Code::Unavailable
+            | Code::Unknown
+            | Code::Internal
+            | Code::Cancelled
+            | Code::Aborted
+            | Code::DeadlineExceeded => true,
+            Code::FailedPrecondition => status.message() == "join first",
+            _ => false,
+        },
+        _ => false,
+    }
+}
+
+/// The client's states after the rounds it answered last, oldest first, at most two, each
+/// with its hub round (0: the state before any round). A round starts from the newest state
+/// of an earlier round, so a round asked again (by a server resumed from an older checkpoint)
+/// starts from where it started the first time.
+#[derive(Debug, Default)]
+struct History {
+    entries: Vec<(u64, StrategyState)>,
+}
+
+impl History {
+    /// The state round `round` starts from.
+    fn base(&self, round: u64) -> Option<&(u64, StrategyState)> {
+        self.entries.iter().rev().find(|(r, _)| *r < round)
+    }
+
+    /// Records the state after `round`; states of later rounds belong to a timeline the
+    /// server abandoned.
+    fn push(&mut self, round: u64, state: StrategyState) {
+        self.entries.retain(|(r, _)| *r < round);
+        self.entries.push((round, state));
+        let extra = self.entries.len().saturating_sub(2);
+        self.entries.drain(..extra);
+    }
+
+    /// Forgets the state after `round` (the server refused that round's upload).
+    fn forget(&mut self, round: u64) {
+        self.entries.retain(|(r, _)| *r != round);
+    }
+
+    fn oldest(&self) -> u64 {
+        self.entries.first().map_or(0, |e| e.0)
+    }
+
+    fn rounds(&self) -> Vec<u64> {
+        self.entries.iter().map(|e| e.0).collect()
+    }
+
+    /// Writes both states, the older first: a crash between the two writes leaves the
+    /// previous pair's newer state as the older one, which is still a state the server knows.
+    fn save(&self, dir: &Path, index: usize) -> crate::Result<()> {
+        let files = [PREV_STATE_FILE, STATE_FILE];
+        let skip = files.len().saturating_sub(self.entries.len());
+        for (file, (round, state)) in files.iter().skip(skip).zip(&self.entries) {
+            save_client_state(dir, file, index, state, *round)?;
+        }
+        Ok(())
+    }
+}
+
+/// Connects and joins, retrying transient failures with exponential backoff for at most
+/// `budget`.
+fn join_with_retry(
+    credential: &ClientCredential,
+    num_samples: u64,
+    budget: Duration,
+    progress: &mut dyn FnMut(DeployProgress),
+) -> DeployResult<(BlockingFedClient, covla_net::JoinInfo)> {
+    let give_up = Instant::now() + budget;
+    let mut pause = FIRST_BACKOFF;
+    loop {
+        let attempt = BlockingFedClient::connect(credential, ClientOptions::default())
+            .and_then(|mut c| c.join(num_samples, "").map(|info| (c, info)));
+        let e = match attempt {
+            Ok(joined) => return Ok(joined),
+            Err(e) => e,
+        };
+        let left = give_up.saturating_duration_since(Instant::now());
+        if !is_transient(&e) || left.is_zero() {
+            return Err(e.into());
+        }
+        let wait = pause.min(left);
+        progress(DeployProgress::Phase(format!(
+            "server unreachable ({e}); retrying in {:.2} s",
+            wait.as_secs_f64()
+        )));
+        std::thread::sleep(wait);
+        pause = (pause * 2).min(MAX_BACKOFF);
+    }
 }
 
 /// Runs a federated client of run `run_label`: joins the credential's server, answers each
 /// round's task with the run's client strategy on its own data, and returns at STOP.
+///
+/// A transient failure (see [`is_transient`]) makes it reconnect and join again, for up to
+/// `opts.reconnect` per outage. A server resumed from its checkpoint may ask again for a
+/// round this client already answered (it crashed before checkpointing that round); the
+/// client then starts the round again from its state before it, which it keeps (in memory and
+/// in the state folder) for that reason, so no round is lost or applied twice.
 pub fn run_client(
     cfg: &ExperimentConfig,
     run_label: &str,
@@ -598,26 +730,42 @@ pub fn run_client(
         ),
     };
     let init: ParamSet = worker.trainer.policy.store.to_paramset(|_, p| p.trainable)?;
-    let mut saved = match &opts.state_dir {
-        Some(d) => load_client_state(d)?,
-        None => None,
-    };
-    let mut after_round = saved.as_ref().map_or(0, |s| s.2);
-    let mut client = BlockingFedClient::connect(credential, ClientOptions::default())?;
-    let info = client.join(frames.len() as u64, "")?;
+    let mut history = History::default();
+    let mut saved_index = None;
+    if let Some(d) = &opts.state_dir {
+        for file in [PREV_STATE_FILE, STATE_FILE] {
+            if let Some((st, index, round)) = load_client_state(d, file)? {
+                if saved_index.is_some_and(|i| i != index) {
+                    return Err(RuntimeError::Checkpoint(format!(
+                        "{}: the state files are of different clients",
+                        d.display()
+                    ))
+                    .into());
+                }
+                saved_index = Some(index);
+                history.push(round, st);
+            }
+        }
+    }
+    let num_samples = frames.len() as u64;
+    let (mut client, info) = join_with_retry(credential, num_samples, opts.reconnect, progress)?;
     progress(DeployProgress::Phase(format!(
-        "joined run {} as {} with {} samples{}",
+        "joined run {} as {} with {num_samples} samples{}",
         info.run_id,
         info.client_id,
-        frames.len(),
-        if saved.is_some() {
-            format!(", state of round {after_round} restored")
-        } else {
+        if history.entries.is_empty() {
             String::new()
+        } else {
+            format!(", states after rounds {:?} restored", history.rounds())
         }
     )));
     let mut node: Option<ClientNode> = None;
+    // The hub round whose state the node holds (None: fresh, or unknown after a failure).
+    let mut node_round: Option<u64> = None;
+    // A restarted client (or server) may owe the round after its oldest state again.
+    let mut after_round = history.oldest();
     let mut answered = 0usize;
+    let mut received = 0usize;
     let mut frames = Some(frames);
     loop {
         if opts.stop_after.is_some_and(|s| answered >= s) {
@@ -627,17 +775,41 @@ pub fn run_client(
                 stopped: false,
             });
         }
-        let (round, task) = match client.next_task(after_round)? {
-            Assignment::Stop => break,
-            Assignment::Task { round, task } => (round, task),
+        let (round, task) = match client.next_task(after_round) {
+            Ok(Assignment::Stop) => break,
+            Ok(Assignment::Task { round, task }) => (round, task),
+            Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
+                progress(DeployProgress::Phase(format!("lost the server ({e}); reconnecting")));
+                drop(client);
+                client = join_with_retry(credential, num_samples, opts.reconnect, progress)?.0;
+                after_round = after_round.min(history.oldest());
+                continue;
+            }
+            Err(e) => return Err(e.into()),
         };
         if round == 0 {
             return Err(RuntimeError::Protocol("a task for hub round 0".into()).into());
+        }
+        received += 1;
+        if opts.hang_after_task == Some(received) {
+            progress(DeployProgress::Phase(format!(
+                "fault injection: holding the task of round {round} until killed"
+            )));
+            loop {
+                std::thread::sleep(Duration::from_secs(3600));
+            }
         }
         let n = match &mut node {
             Some(n) => n,
             None => {
                 let (_, index) = decode_broadcast(&task.payload, Limits::default())?;
+                if let Some(saved) = saved_index.filter(|s| *s != index) {
+                    return Err(RuntimeError::Checkpoint(format!(
+                        "the saved state is client {saved}'s, the server addresses this \
+                         credential as client {index}"
+                    ))
+                    .into());
+                }
                 let src = DatasetSource::new(
                     data.ds.clone(),
                     frames.take().unwrap_or_default(),
@@ -646,7 +818,7 @@ pub fn run_client(
                     device,
                 )?;
                 let num_samples = covla_policies::train::BatchSource::num_samples(&src);
-                let mut fresh = ClientNode {
+                let fresh = ClientNode {
                     id: index,
                     strategy: run.strategy.client(index)?,
                     source: Some(src),
@@ -654,28 +826,41 @@ pub fn run_client(
                     trainer_state: client_seed_state(index),
                     num_samples,
                 };
-                if let Some((st, saved_index, _)) = saved.take() {
-                    if saved_index != index {
-                        return Err(RuntimeError::Checkpoint(format!(
-                            "the saved state is client {saved_index}'s, the server addresses \
-                             this credential as client {index}"
-                        ))
-                        .into());
-                    }
-                    fresh.restore(&st)?;
+                if history.entries.is_empty() {
+                    history.push(0, fresh.state()?);
+                    node_round = Some(0);
                 }
                 node.insert(fresh)
             }
         };
-        let before = n.state()?;
+        // A round this client has a state after: the server resumed from before it.
+        let again = history.entries.last().is_some_and(|e| e.0 >= round);
+        let (base_round, base) = history.base(round).ok_or_else(|| {
+            RuntimeError::Checkpoint(format!(
+                "the server asks for round {round}, but this client keeps its states after \
+                 rounds {:?} only (was the server resumed from an older checkpoint?)",
+                history.rounds()
+            ))
+        })?;
+        if again {
+            progress(DeployProgress::Phase(format!(
+                "round {round} again (the server resumed from an earlier checkpoint): \
+                 starting from the state after round {base_round}"
+            )));
+        }
+        if node_round != Some(*base_round) {
+            n.restore(base)?;
+        }
         let msg = TaskMsg { round: round - 1, steps: task.steps as usize, payload: task.payload };
         let result = n.handle(&msg, &mut worker)?;
+        history.push(round, n.state()?);
+        node_round = Some(round);
         after_round = round;
         match client.upload(round, &result.payload, &result.metrics) {
             Ok(()) => {
                 answered += 1;
                 if let Some(d) = &opts.state_dir {
-                    save_client_state(d, n, round)?;
+                    history.save(d, n.id)?;
                 }
                 progress(DeployProgress::Phase(format!(
                     "round {round}: uploaded ({:.1} s of local training)",
@@ -683,12 +868,72 @@ pub fn run_client(
                 )));
             }
             Err(NetError::Rejected { reason, .. }) => {
-                // The server did not take this round: back to the state it knows about.
-                n.restore(&before)?;
+                // The server did not take this round: the next starts from the state before.
+                history.forget(round);
                 progress(DeployProgress::Phase(format!("round {round}: upload refused: {reason}")));
+            }
+            Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
+                // The server may or may not have taken it. Keeping the new state is right if it
+                // did (it asks for the next round) and harmless if it did not and restarts
+                // (it asks for this round again, which starts from the state before).
+                progress(DeployProgress::Phase(format!(
+                    "round {round}: upload failed ({e}); reconnecting"
+                )));
+                drop(client);
+                client = join_with_retry(credential, num_samples, opts.reconnect, progress)?.0;
+                after_round = history.oldest();
             }
             Err(e) => return Err(e.into()),
         }
     }
     Ok(ClientSummary { index: node.map(|n| n.id), rounds: answered, stopped: true })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn marked(v: f64) -> StrategyState {
+        let mut st = StrategyState::default();
+        st.scalars.insert("mark".into(), v);
+        st
+    }
+
+    fn base_mark(h: &History, round: u64) -> Option<(u64, f64)> {
+        h.base(round).map(|(r, st)| (*r, st.scalars["mark"]))
+    }
+
+    #[test]
+    fn a_round_asked_again_starts_from_the_state_before_it() {
+        let mut h = History::default();
+        h.push(0, marked(0.0));
+        h.push(1, marked(1.0));
+        h.push(2, marked(2.0));
+        // Two states kept: after rounds 1 and 2.
+        assert_eq!(h.rounds(), vec![1, 2]);
+        assert_eq!(base_mark(&h, 3), Some((2, 2.0)));
+        // A server resumed after round 1 asks for round 2 again.
+        assert_eq!(base_mark(&h, 2), Some((1, 1.0)));
+        assert_eq!(base_mark(&h, 1), None);
+        // Redoing round 2 replaces the abandoned state of round 2.
+        h.push(2, marked(2.5));
+        assert_eq!(h.rounds(), vec![1, 2]);
+        assert_eq!(base_mark(&h, 3), Some((2, 2.5)));
+        // A refused upload: the next round starts from the state before it.
+        h.forget(2);
+        assert_eq!(base_mark(&h, 3), Some((1, 1.0)));
+        // A client that missed rounds starts from its newest state.
+        assert_eq!(base_mark(&h, 7), Some((1, 1.0)));
+    }
+
+    #[test]
+    fn only_outages_are_transient() {
+        let rpc = |status| NetError::Rpc { call: "NextTask", status: Box::new(status) };
+        assert!(is_transient(&rpc(tonic::Status::unavailable("connection refused"))));
+        assert!(is_transient(&rpc(tonic::Status::unknown("transport error"))));
+        assert!(is_transient(&rpc(tonic::Status::failed_precondition("join first"))));
+        assert!(!is_transient(&rpc(tonic::Status::failed_precondition("protocol version 2"))));
+        assert!(!is_transient(&rpc(tonic::Status::unauthenticated("invalid credentials"))));
+        assert!(!is_transient(&NetError::Rejected { round: 1, reason: "late".into() }));
+    }
 }

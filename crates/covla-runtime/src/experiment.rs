@@ -166,15 +166,7 @@ pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Re
             (p, false)
         }
     };
-    let (mut config, vlm, tokenizer_json) = if tabletop {
-        let json = tabletop_tokenizer_json()?;
-        let tok = LanguageTokenizer::from_json(&json, None, 24, PadTo::Longest, "tabletop")?;
-        let (c, v) = tiny_tabletop_config(cfg.data.resolution, tok.vocab_size());
-        (c, v, json)
-    } else {
-        tiny_for_dataset(&root)?
-    };
-    config.scheduler_warmup_steps = cfg.train.warmup_steps;
+    let (config, vlm, tokenizer_json) = model_config(cfg, tabletop, &root)?;
     let data = ClientData::open(
         &root,
         config.chunk_size as usize,
@@ -191,6 +183,26 @@ pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Re
     )?);
     let devices = resolve_devices(&cfg.runtime.devices)?;
     Ok(Prepared { data, config, vlm, tokenizer_json, tokenizer, devices })
+}
+
+/// The model config, VLM config and `tokenizer.json` of an experiment: the tabletop's tiny
+/// SmolVLA, or the same architecture fitted to a LeRobot dataset's features (read from `root`'s
+/// metadata only, so a deployment's server needs no episodes).
+pub fn model_config(
+    cfg: &ExperimentConfig,
+    tabletop: bool,
+    root: &Path,
+) -> Result<(SmolVlaConfig, VlmConfig, String)> {
+    let (mut config, vlm, json) = if tabletop {
+        let json = tabletop_tokenizer_json()?;
+        let tok = LanguageTokenizer::from_json(&json, None, 24, PadTo::Longest, "tabletop")?;
+        let (c, v) = tiny_tabletop_config(cfg.data.resolution, tok.vocab_size());
+        (c, v, json)
+    } else {
+        tiny_for_dataset(root)?
+    };
+    config.scheduler_warmup_steps = cfg.train.warmup_steps;
+    Ok((config, vlm, json))
 }
 
 /// The tiny config with a LeRobot dataset's cameras, state and action, and a word-level
@@ -664,7 +676,7 @@ fn run_one(
         };
     Ok(RunSummary {
         label,
-        strategy: crate::config::strategy_name(&run.strategy).into(),
+        strategy: run.strategy.name().into(),
         rounds: round,
         final_loss: last_loss,
         success_rate,
