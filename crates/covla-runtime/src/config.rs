@@ -7,6 +7,7 @@
 use std::path::PathBuf;
 
 use covla_fed::StrategyConfig;
+use covla_fed::admm::AdmmMode;
 use covla_tabletop::Suite;
 use serde::{Deserialize, Serialize};
 
@@ -113,12 +114,67 @@ pub struct ModelConfig {
     /// `tiny`: the benchmark's tiny SmolVLA (hidden 64, 4 text layers, 2 vision layers),
     /// trained from scratch, its features taken from the dataset.
     pub preset: String,
+    /// A trained policy folder (e.g. `runs/tabletop-spatial/runs/centralized/policy`) whose
+    /// base weights every run starts from; its config must equal this experiment's.
+    pub init: Option<PathBuf>,
+    /// LoRA/SoRA adapters on the (frozen) base: only the adapters train and travel.
+    pub lora: Option<LoraSettings>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        Self { preset: "tiny".into() }
+        Self { preset: "tiny".into(), init: None, lora: None }
     }
+}
+
+/// LoRA adapters (PEFT's semantics: ΔW = alpha/rank · B·A, B starting at zero).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoraSettings {
+    /// Rank r of every adapter.
+    pub rank: i64,
+    /// PEFT's lora_alpha (the scale is alpha / rank).
+    pub alpha: f64,
+    /// Which linear layers get adapters.
+    pub targets: LoraTargetSet,
+    /// Add SoRA gates (f32, starting at 1) between A and B in the runs that soft-threshold
+    /// them (Co-VLA's `sora` mode needs this); the other runs train plain LoRA.
+    pub sora: bool,
+}
+
+impl Default for LoraSettings {
+    fn default() -> Self {
+        Self { rank: 8, alpha: 16.0, targets: LoraTargetSet::AllLinear, sora: false }
+    }
+}
+
+impl LoraSettings {
+    /// The policy crate's adapter config.
+    pub fn to_lora_config(&self) -> covla_policies::lora::LoraConfig {
+        use covla_policies::lora::{LoraConfig, LoraTargets};
+        let targets = match self.targets {
+            LoraTargetSet::AllLinear => LoraTargets::AllLinear,
+            LoraTargetSet::LerobotDefault => LoraTargets::LeRobotDefault,
+            LoraTargetSet::ExpertAndProjections => LoraTargets::ExpertAndProjections,
+        };
+        LoraConfig {
+            lora_alpha: self.alpha,
+            sora: self.sora,
+            ..LoraConfig::new(self.rank, targets)
+        }
+    }
+}
+
+/// The named target sets of [`covla_policies::lora`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LoraTargetSet {
+    /// Every linear layer, the VLM's included (the Co-VLA paper's choice).
+    AllLinear,
+    /// LeRobot's default: the expert's q/v projections and the state/action projections.
+    LerobotDefault,
+    /// Every linear layer of the action expert plus the state/action projections.
+    ExpertAndProjections,
 }
 
 /// Local training (shared by every run; the centralized run uses it on the pooled data).
@@ -203,6 +259,29 @@ impl RunConfig {
     pub fn label(&self) -> String {
         self.label.clone().unwrap_or_else(|| self.strategy.name().to_owned())
     }
+
+    /// The adapters this run trains: `model.lora`, with SoRA gates only where the strategy
+    /// soft-thresholds them (Co-VLA's `sora` mode), so the other runs of one experiment train
+    /// plain LoRA of the same rank and the comparison stays like for like.
+    pub fn lora(&self, model: &ModelConfig) -> Option<LoraSettings> {
+        let mut l = model.lora.clone()?;
+        l.sora &= self.uses_gates();
+        Some(l)
+    }
+
+    /// Whether the strategy soft-thresholds SoRA gates.
+    pub fn uses_gates(&self) -> bool {
+        matches!(&self.strategy, StrategyConfig::CoVla(c) if c.mode == AdmmMode::Sora)
+    }
+
+    /// Whether the strategy works on LoRA factors (Co-VLA lora/sora modes, FLoRA, FlexLoRA).
+    pub fn needs_lora(&self) -> bool {
+        match &self.strategy {
+            StrategyConfig::CoVla(c) => c.mode != AdmmMode::Full,
+            StrategyConfig::Flora(_) | StrategyConfig::FlexLora(_) => true,
+            _ => false,
+        }
+    }
 }
 
 /// Closed-loop evaluation.
@@ -261,6 +340,16 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
         include_str!("../presets/libero-paper.toml"),
         "the paper's LIBERO setting: 10 clients one task each, 100 local steps, rho 1e-4, alpha 1.8, DiLoCo 0.7/0.9",
     ),
+    (
+        "tabletop-lora",
+        include_str!("../presets/tabletop-lora.toml"),
+        "LoRA/SoRA fine-tuning of a trained tabletop policy (model.init) on the object suite, 10 clients: Co-VLA lora and sora, FLoRA, FlexLoRA, FedAvg",
+    ),
+    (
+        "libero-paper-lora",
+        include_str!("../presets/libero-paper-lora.toml"),
+        "libero-paper with the paper's LoRA fine-tuning: rank 64 on all linear layers, lr 1e-3, Co-VLA lora/sora, FLoRA, FlexLoRA, FedAvg, DiLoCo",
+    ),
 ];
 
 impl ExperimentConfig {
@@ -269,23 +358,7 @@ impl ExperimentConfig {
         let value: toml::Table = text
             .parse()
             .map_err(|e: toml::de::Error| RuntimeError::Config(format!("{origin}: {e}")))?;
-        let merged = match value.get("preset").and_then(|p| p.as_str()) {
-            Some(name) => {
-                let (_, base, _) =
-                    PRESETS.iter().find(|(n, _, _)| *n == name).ok_or_else(|| {
-                        RuntimeError::Config(format!(
-                            "{origin}: unknown preset `{name}` (known: {})",
-                            PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", ")
-                        ))
-                    })?;
-                let mut base: toml::Table = base
-                    .parse()
-                    .map_err(|e: toml::de::Error| RuntimeError::Config(format!("preset: {e}")))?;
-                merge(&mut base, value);
-                base
-            }
-            None => value,
-        };
+        let merged = resolve_presets(value, origin, 0)?;
         let cfg: Self = merged
             .try_into()
             .map_err(|e: toml::de::Error| RuntimeError::Config(format!("{origin}: {e}")))?;
@@ -319,6 +392,8 @@ impl ExperimentConfig {
             if let StrategyConfig::CoVla(c) = &r.strategy {
                 c.validate().map_err(|e| RuntimeError::Config(format!("{origin}: {e}")))?;
             }
+            self.validate_lora(r)
+                .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
         }
         if self.federation.rounds == 0 || self.federation.local_steps == 0 {
             return bad("federation.rounds and federation.local_steps must be at least 1".into());
@@ -347,6 +422,49 @@ impl ExperimentConfig {
         Ok(())
     }
 
+    /// The LoRA requirements of one run: its strategy's against its adapters.
+    fn validate_lora(&self, r: &RunConfig) -> std::result::Result<(), String> {
+        let lora = self.model.lora.as_ref();
+        if let Some(l) = lora {
+            if l.rank < 1 {
+                return Err(format!("lora.rank must be at least 1, got {}", l.rank));
+            }
+            if !(l.alpha.is_finite() && l.alpha > 0.0) {
+                return Err(format!("lora.alpha must be positive, got {}", l.alpha));
+            }
+        }
+        let Some(l) = lora else {
+            return if r.needs_lora() {
+                Err(format!(
+                    "strategy `{}`{} trains LoRA factors: set [model.lora]",
+                    r.strategy.name(),
+                    match &r.strategy {
+                        StrategyConfig::CoVla(c) => format!(" in mode {:?}", c.mode),
+                        _ => String::new(),
+                    }
+                ))
+            } else {
+                Ok(())
+            };
+        };
+        match &r.strategy {
+            StrategyConfig::CoVla(c) if c.mode == AdmmMode::Sora && !l.sora => {
+                Err("co_vla mode \"sora\" soft-thresholds SoRA gates: set lora.sora = true".into())
+            }
+            StrategyConfig::Flora(s) | StrategyConfig::FlexLora(s) => {
+                // The server rebuilds s·B·A with its own alpha: it must be the model's.
+                if (s.lora_alpha - l.alpha).abs() > 1e-12 * l.alpha.abs() {
+                    return Err(format!(
+                        "strategy lora_alpha {} differs from lora.alpha {}",
+                        s.lora_alpha, l.alpha
+                    ));
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
     /// The output folder.
     pub fn out_dir(&self) -> PathBuf {
         self.out_dir.clone().unwrap_or_else(|| PathBuf::from("runs").join(&self.name))
@@ -356,6 +474,29 @@ impl ExperimentConfig {
     pub fn to_toml(&self) -> Result<String> {
         toml::to_string_pretty(self).map_err(|e| RuntimeError::Config(e.to_string()))
     }
+}
+
+/// Applies the `preset` a table names, recursively (a preset may start from another, as
+/// `libero-paper-lora` does from `libero-paper`).
+fn resolve_presets(value: toml::Table, origin: &str, depth: usize) -> Result<toml::Table> {
+    let Some(name) = value.get("preset").and_then(|p| p.as_str()).map(str::to_owned) else {
+        return Ok(value);
+    };
+    if depth > PRESETS.len() {
+        return Err(RuntimeError::Config(format!("{origin}: presets name each other in a cycle")));
+    }
+    let (_, base, _) = PRESETS.iter().find(|(n, _, _)| *n == name).ok_or_else(|| {
+        RuntimeError::Config(format!(
+            "{origin}: unknown preset `{name}` (known: {})",
+            PRESETS.iter().map(|p| p.0).collect::<Vec<_>>().join(", ")
+        ))
+    })?;
+    let base: toml::Table = base
+        .parse()
+        .map_err(|e: toml::de::Error| RuntimeError::Config(format!("preset {name}: {e}")))?;
+    let mut base = resolve_presets(base, &format!("preset {name}"), depth + 1)?;
+    merge(&mut base, value);
+    Ok(base)
 }
 
 /// Overlays `top` on `base`: tables merge key by key, everything else (arrays included, so a
@@ -408,6 +549,28 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("participation"), "{e}");
+    }
+
+    #[test]
+    fn lora_presets_inherit_and_carry_the_paper_ranks() {
+        let c = ExperimentConfig::preset("libero-paper-lora").unwrap();
+        let base = ExperimentConfig::preset("libero-paper").unwrap();
+        assert_eq!(c.data, base.data);
+        assert_eq!(c.federation.local_steps, 100);
+        assert_eq!(c.federation.rounds, 2500);
+        let l = c.model.lora.clone().unwrap();
+        assert_eq!(
+            (l.rank, l.targets, c.train.lr, c.train.batch_size),
+            (64, LoraTargetSet::AllLinear, 1e-3, 32)
+        );
+        // Gates only where the strategy soft-thresholds them.
+        let gated: Vec<bool> = c.runs.iter().map(|r| r.lora(&c.model).unwrap().sora).collect();
+        assert_eq!(gated.iter().filter(|g| **g).count(), 1);
+        let t = ExperimentConfig::preset("tabletop-lora").unwrap();
+        assert_eq!(t.data.suite, Suite::Object);
+        assert_eq!(t.runs.len(), 5);
+        let back = ExperimentConfig::from_toml(&t.to_toml().unwrap(), "t").unwrap();
+        assert_eq!(back, t);
     }
 
     #[test]

@@ -31,7 +31,8 @@
 //! not checkpointed; each client keeps its states after its last two answered rounds (in
 //! memory and in its state folder) and starts a round from the newest state of an earlier
 //! round, so the repeated round computes what it computed the first time and the result stays
-//! the simulation's. With `checkpoint_every = 1` the server never goes back further than that.
+//! the simulation's. The server checkpoints after every round (ignoring
+//! `runtime.checkpoint_every`), so it never goes back further than that.
 //! A client that dies mid-round misses that round (the strategy's partial-participation rule
 //! applies); started again on its state folder it rejoins at a later round with its duals.
 
@@ -47,7 +48,6 @@ use covla_net::{
     HubConfig, NetError, RegistryFile, ServerOptions, ServerSecurity, Task, TaskKind,
     TokenRegistry,
 };
-use covla_params::ParamSet;
 use covla_params::st::{self, Limits};
 use covla_policies::nn::{self, Device};
 use covla_policies::processor::{PolicyProcessors, TokenizerStep};
@@ -195,17 +195,16 @@ pub fn model_config(cfg: &ExperimentConfig) -> crate::Result<(SmolVlaConfig, Vlm
     crate::experiment::model_config(cfg, tabletop, &root)
 }
 
-/// The experiment's initial model on `device`, as `experiment::initial_policy` makes it.
+/// The initial model of `run` on `device`: `experiment::initial_policy`, so a deployment starts
+/// from the simulation's weights (and adapters).
 pub fn initial_model(
+    cfg: &ExperimentConfig,
+    run: &RunConfig,
     config: &SmolVlaConfig,
     vlm: &VlmConfig,
-    seed: u64,
     device: Device,
 ) -> crate::Result<SmolVlaPolicy> {
-    nn::manual_seed(seed);
-    let mut p = SmolVlaPolicy::new(config.clone(), vlm.clone(), device)?;
-    p.store.reinit_seeded(seed)?;
-    Ok(p)
+    crate::experiment::initial_policy(cfg, run, config, vlm, device)
 }
 
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
@@ -306,8 +305,8 @@ pub fn serve_experiment(
     let (config, vlm, tokenizer_json) = model_config(cfg)?;
     let seed = cfg.seed;
     // Aggregation runs on host parameter sets; the server's model only carries them to disk.
-    let mut policy = initial_model(&config, &vlm, seed, Device::Cpu)?;
-    let init: ParamSet = policy.store.to_paramset(|_, p| p.trainable)?;
+    let mut policy = initial_model(cfg, run, &config, &vlm, Device::Cpu)?;
+    let (_, server_init) = crate::experiment::federated_init(&policy, run)?;
     let out = opts.out_dir.clone().unwrap_or_else(|| cfg.out_dir().join("deploy"));
     let run_dir = out.join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
@@ -346,8 +345,11 @@ pub fn serve_experiment(
     )));
     let rounds = cfg.federation.rounds;
     let local_steps = cfg.federation.local_steps;
-    let mut coord =
-        Coordinator { server: run.strategy.server(&init, &infos)?, local_steps, min_clients };
+    let mut coord = Coordinator {
+        server: run.strategy.server(&server_init, &infos)?,
+        local_steps,
+        min_clients,
+    };
 
     let ckpt_dir = run_dir.join("checkpoint");
     let metrics_path = run_dir.join("metrics.jsonl");
@@ -397,8 +399,10 @@ pub fn serve_experiment(
             values: round_values(&outcome),
         };
         log.log(&rec).map_err(report)?;
-        let every = cfg.runtime.checkpoint_every;
-        if round == rounds || (every > 0 && round.is_multiple_of(every)) {
+        // Every round, whatever `runtime.checkpoint_every` says: a client can redo only the
+        // one round a restarted server may not have checkpointed (see "Faults" above), and a
+        // deployment's rounds are long next to writing the server state.
+        {
             // Clients checkpoint their own state; the server's holds the strategy's only.
             checkpoint::save(
                 &ckpt_dir,
@@ -425,6 +429,12 @@ pub fn serve_experiment(
     let stopped_at = SystemTime::now();
     server.stop();
     policy.store.assign_paramset(&coord.server.global())?;
+    crate::experiment::finish_lora(
+        &mut policy,
+        &run_dir.join("adapter"),
+        &crate::experiment::init_name(cfg),
+        crate::experiment::saves_adapter(run),
+    )?;
     let policy_dir = run_dir.join("policy");
     let with_processors = match &opts.stats {
         Some(path) => {
@@ -724,12 +734,12 @@ pub fn run_client(
     let mut worker = DeviceWorker {
         device,
         trainer: SmolVlaTrainer::new(
-            initial_model(&config, &vlm, seed, device)?,
+            initial_model(cfg, run, &config, &vlm, device)?,
             SourceSlot::default(),
             train_settings(cfg, total_local, seed),
         ),
     };
-    let init: ParamSet = worker.trainer.policy.store.to_paramset(|_, p| p.trainable)?;
+    let (init, _) = crate::experiment::federated_init(&worker.trainer.policy, run)?;
     let mut history = History::default();
     let mut saved_index = None;
     if let Some(d) = &opts.state_dir {

@@ -86,6 +86,9 @@ pub struct RunSummary {
     pub train_seconds: f64,
     /// The saved policy.
     pub policy_dir: PathBuf,
+    /// Extra results: for SoRA, the ranks kept after pruning (`sora_kept_rank_total` of
+    /// `sora_rank_total`, `sora_kept_fraction`).
+    pub metrics: BTreeMap<String, f64>,
 }
 
 /// The experiment's outcome.
@@ -296,11 +299,236 @@ pub fn sampler_config(
     }
 }
 
-/// The experiment's initial model on `device` (the same weights for every run and client).
-pub fn initial_policy(prep: &Prepared, seed: u64, device: Device) -> Result<SmolVlaPolicy> {
-    let mut p = SmolVlaPolicy::new(prep.config.clone(), prep.vlm.clone(), device)?;
+/// The initial model of `run` on `device`, the same weights for every client of the run (and,
+/// without LoRA, for every run): built, drawn from the seed, the base weights of
+/// `model.init` loaded when given, and `model.lora`'s adapters attached (only they train).
+pub fn initial_policy(
+    cfg: &ExperimentConfig,
+    run: &RunConfig,
+    config: &SmolVlaConfig,
+    vlm: &VlmConfig,
+    device: Device,
+) -> Result<SmolVlaPolicy> {
+    let seed = cfg.seed;
+    nn::manual_seed(seed);
+    let mut p = SmolVlaPolicy::new(config.clone(), vlm.clone(), device)?;
     p.store.reinit_seeded(seed)?;
+    if let Some(dir) = &cfg.model.init {
+        load_init(&mut p, dir)?;
+    }
+    if let Some(l) = run.lora(&cfg.model) {
+        nn::manual_seed(seed);
+        p.add_lora(&l.to_lora_config())?;
+        freeze_prefix_only_adapters(&mut p);
+        seed_adapters(&mut p, seed)?;
+    }
     Ok(p)
+}
+
+/// Leaves frozen the adapters whose output only reaches the prefix's final hidden state,
+/// which the flow-matching loss never reads: the VLM's last text layer feeds the action expert
+/// through its keys and values alone, so adapters on its q/o projections and MLP get no
+/// gradient (PyTorch leaves them at their initial value, B = 0; the proximal step of Co-VLA
+/// and FedProx needs a gradient on every trainable tensor). They stay attached, so the saved
+/// adapter has PEFT's "all linear" layout.
+fn freeze_prefix_only_adapters(p: &mut SmolVlaPolicy) {
+    const TEXT: &str = "model.vlm_with_expert.vlm.model.text_model.layers.";
+    let layer = |n: &str| -> Option<(usize, String)> {
+        let rest = n.strip_prefix(TEXT)?;
+        let (i, tail) = rest.split_once('.')?;
+        Some((i.parse().ok()?, tail.to_owned()))
+    };
+    let last = p.store.iter().filter_map(|(n, _)| layer(n).map(|(i, _)| i)).max();
+    p.store.set_trainable_where(|n, prm| {
+        let dead = covla_policies::smolvla::policy::is_adapter_key(n)
+            && layer(n).is_some_and(|(i, tail)| {
+                Some(i) == last
+                    && !(tail.starts_with("self_attn.k_proj.")
+                        || tail.starts_with("self_attn.v_proj."))
+            });
+        prm.trainable && !dead
+    });
+}
+
+/// Redraws every LoRA A from the seed on the host, with a stream per tensor name (PEFT's
+/// kaiming-uniform, U(−1/√in, 1/√in)): `add_lora` draws from libtorch's global generator,
+/// which other threads (or a second model being built) may advance between a `manual_seed`
+/// and the draw, and a server and its clients in other processes must agree on A. B stays
+/// zero and gates one, so the adapted model starts as the base, as in PEFT.
+fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
+    let adapters = p.adapter_params()?;
+    let mut redrawn = ParamSet::new();
+    for (name, t) in adapters.iter() {
+        if !name.ends_with(covla_fed::lora::A_SUFFIX) {
+            continue;
+        }
+        let &[_, fan_in] = t.shape() else {
+            return Err(RuntimeError::Config(format!("`{name}` is not a matrix: {:?}", t.shape())));
+        };
+        let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
+        let h = name.bytes().fold(0xcbf2_9ce4_8422_2325_u64, |h, b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+        });
+        let mut rng =
+            covla_tabletop::rng::SplitMix64::new(covla_tabletop::rng::derive_seed(seed, &[3, h]));
+        let vals: Vec<f64> =
+            (0..t.numel()).map(|_| (2.0 * f64::from(rng.next_f32()) - 1.0) * bound).collect();
+        redrawn.insert(
+            name,
+            t.shape().to_vec(),
+            t.role(),
+            covla_params::Data::from_f64(t.dtype(), &vals),
+        )?;
+    }
+    p.store.assign_paramset(&redrawn)?;
+    Ok(())
+}
+
+/// Fields of a policy config that describe how it was trained, not the model: a fine-tuning
+/// run may use other values than the run that produced `model.init`.
+fn architecture_only(c: &SmolVlaConfig) -> serde_json::Value {
+    let mut v = serde_json::to_value(c).unwrap_or_default();
+    if let Some(m) = v.as_object_mut() {
+        m.retain(|k, _| {
+            !(k.starts_with("optimizer_")
+                || k.starts_with("scheduler_")
+                || k == "use_peft"
+                || k == "pretrained_path")
+        });
+    }
+    v
+}
+
+/// The names of the top-level fields in which two JSON objects differ.
+fn differing_fields(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
+    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else { return vec!["*".into()] };
+    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
+    keys.sort();
+    keys.dedup();
+    keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
+}
+
+/// Loads the base weights of the policy folder `dir` into `p`, whose model config it must share.
+fn load_init(p: &mut SmolVlaPolicy, dir: &Path) -> Result<()> {
+    let where_ = || format!("model.init `{}`", dir.display());
+    if !dir.join("config.json").is_file() {
+        return Err(RuntimeError::Config(format!(
+            "{}: not a policy folder (no config.json); train one first, e.g. the centralized run \
+             of `covla simulate --preset tabletop-spatial` (runs/tabletop-spatial/runs/centralized/policy)",
+            where_()
+        )));
+    }
+    let parts = covla_policies::tabletop::load_policy_parts(dir, Device::Cpu)
+        .map_err(|e| RuntimeError::Config(format!("{}: {e}", where_())))?;
+    let (theirs, ours) = (architecture_only(&parts.policy.config), architecture_only(&p.config));
+    if theirs != ours {
+        return Err(RuntimeError::Config(format!(
+            "{}: its model config differs from this experiment's in {}",
+            where_(),
+            differing_fields(&theirs, &ours).join(", ")
+        )));
+    }
+    if parts.policy.vlm_config != p.vlm_config {
+        let (a, b) = (
+            serde_json::to_value(&parts.policy.vlm_config).unwrap_or_default(),
+            serde_json::to_value(&p.vlm_config).unwrap_or_default(),
+        );
+        return Err(RuntimeError::Config(format!(
+            "{}: its VLM config differs from this experiment's in {}",
+            where_(),
+            differing_fields(&a, &b).join(", ")
+        )));
+    }
+    let base = parts.policy.state_dict()?;
+    let missing: Vec<&str> =
+        p.store.iter().map(|(n, _)| n).filter(|n| base.get(n).is_none()).collect();
+    if !missing.is_empty() {
+        return Err(RuntimeError::Config(format!(
+            "{}: lacks {} weight(s) of the model, e.g. `{}`",
+            where_(),
+            missing.len(),
+            missing[0]
+        )));
+    }
+    p.store.assign_paramset(&base)?;
+    Ok(())
+}
+
+/// What a run exchanges and what its server starts from: the trainable variables (x^0 of
+/// every client; LoRA A/B and SoRA gates when adapters are on), and for FLoRA, which merges
+/// the clients' stacked adapters into the base every round, also the frozen base weights of
+/// the adapted layers.
+pub fn federated_init(policy: &SmolVlaPolicy, run: &RunConfig) -> Result<(ParamSet, ParamSet)> {
+    let params = policy.store.to_paramset(|_, p| p.trainable)?;
+    let server = if matches!(run.strategy, StrategyConfig::Flora(_)) {
+        let bases: std::collections::BTreeSet<String> = covla_fed::lora::modules(&params)?
+            .iter()
+            .map(covla_fed::lora::LoraModule::base)
+            .collect();
+        policy.store.to_paramset(|n, p| p.trainable || bases.contains(n))?
+    } else {
+        params.clone()
+    };
+    Ok((params, server))
+}
+
+/// Turns a trained policy whose adapters hold the run's result into the folder's form: the
+/// PEFT adapter saved into `adapter_dir` (SoRA: zero-gated ranks pruned), then the adapters
+/// merged into the base so the policy folder is a plain SmolVLA. Returns metrics for the
+/// summary (SoRA: the kept ranks); does nothing without adapters.
+pub fn finish_lora(
+    policy: &mut SmolVlaPolicy,
+    adapter_dir: &Path,
+    base_name: &str,
+    save_adapter: bool,
+) -> Result<BTreeMap<String, f64>> {
+    let mut metrics = BTreeMap::new();
+    let adapters = policy.adapter_params()?;
+    if adapters.is_empty() {
+        return Ok(metrics);
+    }
+    // Gates that trained (the frozen prefix-only adapters keep theirs at 1 and B at 0).
+    let trained = policy
+        .store
+        .to_paramset(|n, p| p.trainable && covla_policies::smolvla::policy::is_adapter_key(n))?;
+    let ranks = covla_policies::lora::gate_ranks(&trained);
+    if !ranks.is_empty() {
+        let full: usize = trained
+            .iter()
+            .filter(|(n, _)| n.ends_with(covla_fed::lora::GATE_SUFFIX))
+            .map(|(_, t)| t.numel())
+            .sum();
+        let kept: usize = ranks.values().sum();
+        metrics.insert("sora_rank_total".into(), full as f64);
+        metrics.insert("sora_kept_rank_total".into(), kept as f64);
+        metrics.insert("sora_kept_fraction".into(), kept as f64 / full.max(1) as f64);
+        metrics.insert(
+            "sora_modules_pruned_away".into(),
+            ranks.values().filter(|r| **r == 0).count() as f64,
+        );
+    }
+    if save_adapter && (ranks.is_empty() || ranks.values().any(|r| *r > 0)) {
+        save_adapter_atomic(policy, adapter_dir, base_name)?;
+    }
+    // Zero gates contribute nothing to B·diag(g)·A, so merging the unpruned adapter equals
+    // merging the pruned one.
+    policy.merge_lora()?;
+    Ok(metrics)
+}
+
+/// `save_peft_adapter` into a temporary sibling, renamed into place.
+fn save_adapter_atomic(policy: &mut SmolVlaPolicy, dir: &Path, base_name: &str) -> Result<()> {
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let name = dir.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
+    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| RuntimeError::io(&tmp, e))?;
+    }
+    policy.save_peft_adapter(&tmp, base_name)?;
+    if dir.exists() {
+        std::fs::remove_dir_all(dir).map_err(|e| RuntimeError::io(dir, e))?;
+    }
+    std::fs::rename(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))
 }
 
 /// Deterministic evaluation inputs of one client: a fixed batch with fixed noise and time.
@@ -460,7 +688,7 @@ fn run_one(
     let seed = cfg.seed;
     // The initial model: the same for every run of the experiment.
     nn::manual_seed(seed);
-    let make_policy = |device: Device| initial_policy(prep, seed, device);
+    let make_policy = |device: Device| initial_policy(cfg, run, &prep.config, &prep.vlm, device);
     let host_norm = prep.data.host_normalizer(&host_modes(&prep.config)?)?;
     let sampler = |client: usize| sampler_config(cfg, &host_norm, client);
     let device0 = prep.devices.first().copied().unwrap_or_default();
@@ -474,7 +702,7 @@ fn run_one(
             trainer: SmolVlaTrainer::new(make_policy(d)?, SourceSlot::default(), settings),
         });
     }
-    let init: ParamSet = workers[0].trainer.policy.store.to_paramset(|_, p| p.trainable)?;
+    let (init, server_init) = federated_init(&workers[0].trainer.policy, run)?;
     // Clients' data: one per task, or everything pooled for the centralized run.
     let mut nodes = Vec::new();
     let mut probes = Vec::new();
@@ -508,7 +736,7 @@ fn run_one(
             num_samples: covla_policies::train::BatchSource::num_samples(s),
         })
         .collect();
-    let server = run.strategy.server(&init, &infos)?;
+    let server = run.strategy.server(&server_init, &infos)?;
     let mut nodes: Vec<ClientNode> = nodes
         .into_iter()
         .enumerate()
@@ -639,7 +867,9 @@ fn run_one(
             .load(&coord.server.global())
             .map_err(|e| RuntimeError::Train(e.to_string()))?;
     }
-    let policy = worker0.trainer.policy;
+    let mut policy = worker0.trainer.policy;
+    let metrics =
+        finish_lora(&mut policy, &run_dir.join("adapter"), &init_name(cfg), saves_adapter(run))?;
     let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
         RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
     })?;
@@ -685,7 +915,22 @@ fn run_one(
         bytes_up: bytes.1,
         train_seconds,
         policy_dir,
+        metrics,
     })
+}
+
+/// What a saved adapter names as its base model: `model.init`, or covla's tiny preset.
+pub fn init_name(cfg: &ExperimentConfig) -> String {
+    match &cfg.model.init {
+        Some(p) => p.display().to_string(),
+        None => format!("covla/{}", cfg.model.preset),
+    }
+}
+
+/// Whether the trained adapters carry the run's result: not for FLoRA, whose global model is
+/// the merged base with a zero adapter.
+pub fn saves_adapter(run: &RunConfig) -> bool {
+    !matches!(run.strategy, StrategyConfig::Flora(_))
 }
 
 /// A client's initial trainer state: a fresh optimiser whose noise stream is the client's own.
