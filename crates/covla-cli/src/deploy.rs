@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::{Context, bail};
-use covla_net::{ClientCredential, ServerSecurity};
+use covla_net::ClientCredential;
 use covla_runtime::ExperimentConfig;
 use covla_runtime::deploy::{
     ClientRunOptions, DeployProgress, ServerRunOptions, run_client, serve_experiment,
@@ -25,15 +25,8 @@ pub struct ServerArgs {
     /// Address to listen on (port 0: any free port; the first stdout line names it).
     #[arg(long)]
     bind: SocketAddr,
-    /// PEM certificate chain of the server.
-    #[arg(long, requires = "tls_key", conflicts_with = "plaintext_loopback")]
-    tls_cert: Option<PathBuf>,
-    /// PEM private key of the server.
-    #[arg(long, requires = "tls_cert")]
-    tls_key: Option<PathBuf>,
-    /// No TLS: for tests on a loopback address only.
-    #[arg(long)]
-    plaintext_loopback: bool,
+    #[command(flatten)]
+    tls: crate::util::TlsArgs,
     /// Registry of client token hashes; a client's position in it is its federation index.
     #[arg(long)]
     registry: PathBuf,
@@ -115,11 +108,7 @@ fn report(p: DeployProgress) {
 /// Runs `covla server`.
 pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
     let cfg = ExperimentConfig::from_file(&a.config)?;
-    let security = match (&a.tls_cert, &a.tls_key, a.plaintext_loopback) {
-        (Some(cert), Some(key), false) => ServerSecurity::tls_from_files(cert, key)?,
-        (None, None, true) => ServerSecurity::PlaintextLoopbackOnly,
-        _ => bail!("give --tls-cert and --tls-key, or --plaintext-loopback"),
-    };
+    let security = a.tls.security(a.bind.ip())?;
     if !(a.join_timeout_s.is_finite() && a.join_timeout_s >= 0.0) {
         bail!("--join-timeout-s must be a non-negative number of seconds");
     }

@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, bail};
 use covla_net::{
     ActionProvider, Actions, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec, Observation,
-    PolicyDescription, ProviderError, RegistryFile, ServerOptions, ServerSecurity, TokenRegistry,
+    PolicyDescription, ProviderError, RegistryFile, ServerOptions, TokenRegistry,
 };
 use covla_policies::PolicyError;
 use covla_policies::nn::Device;
@@ -36,15 +36,8 @@ pub struct Args {
     /// Address to listen on; the default keeps the server on this machine.
     #[arg(long, default_value = "127.0.0.1")]
     bind: IpAddr,
-    /// Server certificate chain, PEM (with `--tls-key`).
-    #[arg(long, requires = "tls_key", conflicts_with = "plaintext_loopback")]
-    tls_cert: Option<PathBuf>,
-    /// Server private key, PEM (with `--tls-cert`).
-    #[arg(long, requires = "tls_cert")]
-    tls_key: Option<PathBuf>,
-    /// Unencrypted HTTP/2 instead of TLS; refused unless `--bind` is a loopback address.
-    #[arg(long)]
-    plaintext_loopback: bool,
+    #[command(flatten)]
+    tls: crate::util::TlsArgs,
     /// Registry of accepted tokens (TOML, from `covla credentials issue`).
     #[arg(long)]
     registry: PathBuf,
@@ -61,15 +54,7 @@ pub struct Args {
 pub fn run(args: &Args) -> anyhow::Result<()> {
     let device = Device::parse(&args.device)
         .with_context(|| format!("--device {:?}: expected cpu, cuda or cuda:N", args.device))?;
-    let security = match (&args.tls_cert, &args.tls_key, args.plaintext_loopback) {
-        (Some(cert), Some(key), false) => ServerSecurity::tls_from_files(cert, key)?,
-        // covla-net refuses this too, but only after the (slow) policy load.
-        (None, None, true) if !args.bind.is_loopback() => {
-            bail!("--plaintext-loopback needs a loopback --bind, not {}", args.bind)
-        }
-        (None, None, true) => ServerSecurity::PlaintextLoopbackOnly,
-        _ => bail!("give either --tls-cert and --tls-key, or --plaintext-loopback"),
-    };
+    let security = args.tls.security(args.bind)?;
     let registry_file = RegistryFile::load(&args.registry)?;
     let registry = TokenRegistry::new(&registry_file)
         .with_context(|| format!("registry {}", args.registry.display()))?;

@@ -9,3 +9,32 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("replacing {}", path.display()))
 }
+
+/// The transport-security flags of `covla serve` and `covla server`.
+#[derive(clap::Args)]
+pub struct TlsArgs {
+    /// Server certificate chain, PEM (with `--tls-key`).
+    #[arg(long, requires = "tls_key", conflicts_with = "plaintext_loopback")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// Server private key, PEM (with `--tls-cert`).
+    #[arg(long, requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
+    /// Unencrypted HTTP/2 instead of TLS; refused unless the bind address is loopback.
+    #[arg(long)]
+    pub plaintext_loopback: bool,
+}
+
+impl TlsArgs {
+    /// The security a server bound to `bind` runs with. Plain text on a non-loopback address
+    /// is refused here, before any slow start-up work (covla-net refuses it too).
+    pub fn security(&self, bind: std::net::IpAddr) -> anyhow::Result<covla_net::ServerSecurity> {
+        Ok(match (&self.tls_cert, &self.tls_key, self.plaintext_loopback) {
+            (Some(cert), Some(key), false) => covla_net::ServerSecurity::tls_from_files(cert, key)?,
+            (None, None, true) if !bind.is_loopback() => {
+                anyhow::bail!("--plaintext-loopback needs a loopback bind address, not {bind}")
+            }
+            (None, None, true) => covla_net::ServerSecurity::PlaintextLoopbackOnly,
+            _ => anyhow::bail!("give either --tls-cert and --tls-key, or --plaintext-loopback"),
+        })
+    }
+}

@@ -2,6 +2,8 @@
 //! TLS on loopback, asked through covla-net's client, compared with the same folder in-process.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::collections::BTreeMap;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -60,26 +62,6 @@ fn policy_dir(dir: &Path) -> PathBuf {
     let out = dir.join("policy");
     save_policy_dir(&out, &policy, &tabletop_tokenizer_json().unwrap(), &processors).unwrap();
     out
-}
-
-/// A throwaway CA and a server certificate for 127.0.0.1 / localhost: (ca, cert, key) paths.
-fn pki(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
-    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
-    let ca_key = KeyPair::generate().unwrap();
-    let mut ca_params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca_params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca_params.distinguished_name.push(DnType::CommonName, "covla serve test CA");
-    let ca_cert = ca_params.self_signed(&ca_key).unwrap();
-    let issuer = Issuer::new(ca_params, ca_key);
-    let key = KeyPair::generate().unwrap();
-    let params =
-        CertificateParams::new(vec!["localhost".to_owned(), "127.0.0.1".to_owned()]).unwrap();
-    let cert = params.signed_by(&key, &issuer).unwrap();
-    let paths = (dir.join("ca.pem"), dir.join("cert.pem"), dir.join("key.pem"));
-    std::fs::write(&paths.0, ca_cert.pem()).unwrap();
-    std::fs::write(&paths.1, cert.pem()).unwrap();
-    std::fs::write(&paths.2, key.serialize_pem()).unwrap();
-    paths
 }
 
 /// Starts `covla serve` and waits for its "listening on ADDR" line; returns the port.
@@ -172,7 +154,7 @@ fn credentials_are_issued_once_with_private_permissions() {
 fn serve_answers_like_the_policy_in_process() {
     let dir = tempdir("serve");
     let policy = policy_dir(&dir);
-    let (ca, cert, key) = pki(&dir);
+    let (ca, cert, key) = common::pki(&dir);
     let (cred_path, reg) = (dir.join("sim.toml"), dir.join("registry.toml"));
     let out = covla(&[
         "credentials",
