@@ -20,3 +20,4 @@ pub mod train;
 mod util;
 
 pub use error::{PolicyError, Result};
+pub use util::write_atomic;

@@ -115,6 +115,27 @@ pub struct RoundOutcome {
     pub time_aggregate_s: f64,
 }
 
+impl RoundOutcome {
+    /// The round's scalars as logged: the strategy's report, the clients' mean local loss,
+    /// participation, bytes and phase times.
+    pub fn values(&self) -> BTreeMap<String, f64> {
+        let mut v: BTreeMap<String, f64> = self.report.metrics.clone();
+        let local: Vec<f64> =
+            self.client_metrics.values().filter_map(|m| m.get("train_loss").copied()).collect();
+        if !local.is_empty() {
+            v.insert("local_train_loss".into(), local.iter().sum::<f64>() / local.len() as f64);
+        }
+        v.insert("participants".into(), self.report.participants.len() as f64);
+        v.insert("rejected".into(), self.rejected.len() as f64);
+        v.insert("bytes_down".into(), self.bytes_down as f64);
+        v.insert("bytes_up".into(), self.bytes_up as f64);
+        v.insert("time_broadcast_s".into(), self.time_broadcast_s);
+        v.insert("time_local_s".into(), self.time_exchange_s);
+        v.insert("time_aggregate_s".into(), self.time_aggregate_s);
+        v
+    }
+}
+
 /// Drives rounds of a server strategy.
 pub struct Coordinator {
     /// The server half.

@@ -481,34 +481,18 @@ pub fn serve_experiment(
 }
 
 fn read_stats(path: &Path) -> crate::Result<covla_data::meta::Stats> {
-    let text = std::fs::read_to_string(path).map_err(|e| RuntimeError::io(path, e))?;
-    let value: serde_json::Value = serde_json::from_str(&text)
-        .map_err(|e| RuntimeError::Config(format!("{}: {e}", path.display())))?;
+    let value = covla_data::meta::read_json(path)?;
     Ok(covla_data::meta::stats_from_json(path, &value)?)
 }
 
 fn round_values(o: &RoundOutcome) -> BTreeMap<String, f64> {
-    let mut v = BTreeMap::new();
-    for (k, x) in &o.report.metrics {
-        v.insert(k.clone(), *x);
-    }
-    let local: Vec<f64> =
-        o.client_metrics.values().filter_map(|m| m.get("train_loss").copied()).collect();
-    if !local.is_empty() {
-        v.insert("local_train_loss".into(), local.iter().sum::<f64>() / local.len() as f64);
-    }
+    // The server has no data, so instead of the global model's loss it logs each client's own.
+    let mut v = o.values();
     for (i, m) in &o.client_metrics {
         if let Some(l) = m.get("train_loss") {
             v.insert(format!("client_{i:02}_train_loss"), *l);
         }
     }
-    v.insert("participants".into(), o.report.participants.len() as f64);
-    v.insert("rejected".into(), o.rejected.len() as f64);
-    v.insert("bytes_down".into(), o.bytes_down as f64);
-    v.insert("bytes_up".into(), o.bytes_up as f64);
-    v.insert("time_broadcast_s".into(), o.time_broadcast_s);
-    v.insert("time_local_s".into(), o.time_exchange_s);
-    v.insert("time_aggregate_s".into(), o.time_aggregate_s);
     v
 }
 

@@ -24,6 +24,8 @@ use covla_report::{EventWriter, MetricsLog, Record};
 use covla_tabletop::{EvalReport, RandomPolicy};
 use serde::Serialize;
 
+use covla_policies::write_atomic;
+
 use crate::checkpoint;
 use crate::config::{DataSource, ExperimentConfig, RunConfig};
 use crate::coordinator::{Coordinator, InMemory, RoundOutcome};
@@ -942,35 +944,11 @@ pub fn client_seed_state(client: usize) -> StrategyState {
 }
 
 fn round_values(o: &RoundOutcome, losses: &[f64], mean: f64, eval_s: f64) -> BTreeMap<String, f64> {
-    let mut v = BTreeMap::new();
+    let mut v = o.values();
     v.insert("global_loss".into(), mean);
     for (i, l) in losses.iter().enumerate() {
         v.insert(format!("client_{i:02}_global_loss"), *l);
     }
-    for (k, x) in &o.report.metrics {
-        v.insert(k.clone(), *x);
-    }
-    let local: Vec<f64> =
-        o.client_metrics.values().filter_map(|m| m.get("train_loss").copied()).collect();
-    if !local.is_empty() {
-        v.insert("local_train_loss".into(), local.iter().sum::<f64>() / local.len() as f64);
-    }
-    v.insert("participants".into(), o.report.participants.len() as f64);
-    v.insert("rejected".into(), o.rejected.len() as f64);
-    v.insert("bytes_down".into(), o.bytes_down as f64);
-    v.insert("bytes_up".into(), o.bytes_up as f64);
-    v.insert("time_broadcast_s".into(), o.time_broadcast_s);
-    v.insert("time_local_s".into(), o.time_exchange_s);
-    v.insert("time_aggregate_s".into(), o.time_aggregate_s);
     v.insert("time_eval_s".into(), eval_s);
     v
-}
-
-/// Writes through a temporary sibling and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| RuntimeError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| RuntimeError::io(path, e))
 }

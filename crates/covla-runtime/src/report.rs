@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use covla_report::{markdown_table, plot_metric, read_jsonl};
 
 use crate::config::ExperimentConfig;
-use crate::experiment::{RunSummary, write_atomic};
+use covla_policies::write_atomic;
+
+use crate::experiment::RunSummary;
 use crate::{Result, RuntimeError};
 
 /// Rows of the results table (shared by the report and the terminal).
