@@ -64,6 +64,8 @@ pub trait Float:
     fn sqrt(self) -> Self;
     /// Absolute value.
     fn abs(self) -> Self;
+    /// Neither NaN nor infinite.
+    fn is_finite(self) -> bool;
     #[doc(hidden)]
     fn native(d: DataRef<'_>) -> Option<&[Self]>;
     #[doc(hidden)]
@@ -88,6 +90,9 @@ impl Float for f32 {
     }
     fn abs(self) -> Self {
         f32::abs(self)
+    }
+    fn is_finite(self) -> bool {
+        f32::is_finite(self)
     }
     fn native(d: DataRef<'_>) -> Option<&[Self]> {
         match d {
@@ -141,6 +146,9 @@ impl Float for f64 {
     }
     fn abs(self) -> Self {
         f64::abs(self)
+    }
+    fn is_finite(self) -> bool {
+        f64::is_finite(self)
     }
     fn native(d: DataRef<'_>) -> Option<&[Self]> {
         match d {
@@ -427,44 +435,132 @@ fn run_jobs<T: Float, K: Kernel>(
     sums
 }
 
+/// Elements per sub-block of [`accumulate`]: short enough that the accumulator stays in L1,
+/// long enough that each input is read in runs the hardware prefetchers follow.
+const SUB: usize = 128;
+
+/// `out[k] = Σ_i w_i · inputs[i][k]`, every slice `out.len()` long.
+///
+/// The building block of every mean in a fused kernel. Short sub-blocks interleave the input
+/// streams finely while the accumulator stays in L1, and inputs are folded in four at a time to
+/// cut the accumulator's traffic; the loops vectorise. The summation order is fixed, so results
+/// are deterministic. (Non-temporal stores for `out`, software prefetching and longer
+/// sub-blocks were each measured on the 2-core VM and were no faster.)
+///
+/// # Panics
+/// When a slice is shorter than `out` or `weights` is shorter than `inputs`.
+pub fn accumulate<T: Float>(out: &mut [T], inputs: &[&[T]], weights: &[T]) {
+    let len = out.len();
+    let w = &weights[..inputs.len()];
+    let mut acc = [T::ZERO; SUB];
+    let mut off = 0;
+    while off < len {
+        let n = SUB.min(len - off);
+        let acc = &mut acc[..n];
+        acc.fill(T::ZERO);
+        let mut i = 0;
+        while i + 4 <= inputs.len() {
+            let (x0, x1, x2, x3) = (
+                &inputs[i][off..off + n],
+                &inputs[i + 1][off..off + n],
+                &inputs[i + 2][off..off + n],
+                &inputs[i + 3][off..off + n],
+            );
+            let (w0, w1, w2, w3) = (w[i], w[i + 1], w[i + 2], w[i + 3]);
+            for k in 0..n {
+                acc[k] += w0 * x0[k] + w1 * x1[k] + w2 * x2[k] + w3 * x3[k];
+            }
+            i += 4;
+        }
+        for (x, &wi) in inputs[i..].iter().zip(&w[i..]) {
+            for (a, &v) in acc.iter_mut().zip(&x[off..off + n]) {
+                *a += wi * v;
+            }
+        }
+        out[off..off + n].copy_from_slice(acc);
+        off += n;
+    }
+}
+
+/// Lanes of the reductions below: enough independent chains to hide add latency and fill a
+/// vector register.
+const LANES: usize = 8;
+
+/// `Σ_k (a_k − b_k)²` in f64 over slices of one length, in a fixed order (deterministic).
+///
+/// Eight independent f64 accumulators instead of one chain: a single f64 chain costs one add
+/// latency per element, which made kernels with a norm compute-bound.
+pub fn sum_sq_diff<T: Float>(a: &[T], b: &[T]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut lanes = [0f64; LANES];
+    let (ac, bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        for j in 0..LANES {
+            let d = (x[j] - y[j]).f64();
+            lanes[j] += d * d;
+        }
+    }
+    for (j, (&x, &y)) in ar.iter().zip(br).enumerate() {
+        let d = (x - y).f64();
+        lanes[j] += d * d;
+    }
+    lanes.iter().sum()
+}
+
+/// True when no value is NaN or infinite; one vectorised pass (no early exit).
+pub fn all_finite<T: Float>(v: &[T]) -> bool {
+    // 0·x is ±0 for finite x and NaN for NaN or ±∞, so the lanes stay finite iff every x is.
+    let mut lanes = [T::ZERO; LANES];
+    let c = v.chunks_exact(LANES);
+    let r = c.remainder();
+    for x in c {
+        for j in 0..LANES {
+            lanes[j] += x[j] * T::ZERO;
+        }
+    }
+    for (j, &x) in r.iter().enumerate() {
+        lanes[j] += x * T::ZERO;
+    }
+    lanes.iter().all(|l| l.is_finite())
+}
+
+struct Finite;
+
+impl Kernel for Finite {
+    fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        // Sub-blocks of every operand in turn: several streams in flight read faster than one.
+        let mut ok = true;
+        let mut off = 0;
+        while off < b.len {
+            let n = SUB.min(b.len - off);
+            for r in &b.reads {
+                ok &= all_finite(&r[off..off + n]);
+            }
+            off += n;
+        }
+        if ok { 0.0 } else { 1.0 }
+    }
+}
+
+/// Whether every value in `p` is finite: one parallel, vectorised pass.
+pub fn is_finite(p: &ParamSet) -> bool {
+    fused("is_finite", &[p], &mut [], &mut [], &Finite).is_ok_and(|bad| bad == 0.0)
+}
+
+/// Whether every value in every set is finite: one parallel pass reading all sets side by
+/// side (they must share a layout; dtypes may differ).
+pub fn all_sets_finite(sets: &[&ParamSet]) -> Result<bool, ParamError> {
+    Ok(fused("all_sets_finite", sets, &mut [], &mut [], &Finite)? == 0.0)
+}
+
 struct WeightedSum<'a>(&'a [f64]);
 
 impl Kernel for WeightedSum<'_> {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        // Short sub-blocks interleave all input streams finely (what the prefetchers like) while
-        // the accumulator stays in L1; inputs are folded in four at a time to cut its traffic.
-        // (Non-temporal stores for the output were tried and measured slower on this machine.)
-        const SUB: usize = 128;
-        let out = &mut *b.writes[0];
         let w: Vec<T> = self.0.iter().map(|&w| T::of(w)).collect();
-        let mut acc = [T::ZERO; SUB];
-        let mut off = 0;
-        while off < b.len {
-            let n = SUB.min(b.len - off);
-            let acc = &mut acc[..n];
-            acc.fill(T::ZERO);
-            let mut i = 0;
-            while i + 4 <= b.reads.len() {
-                let (x0, x1, x2, x3) = (
-                    &b.reads[i][off..off + n],
-                    &b.reads[i + 1][off..off + n],
-                    &b.reads[i + 2][off..off + n],
-                    &b.reads[i + 3][off..off + n],
-                );
-                let (w0, w1, w2, w3) = (w[i], w[i + 1], w[i + 2], w[i + 3]);
-                for k in 0..n {
-                    acc[k] += w0 * x0[k] + w1 * x1[k] + w2 * x2[k] + w3 * x3[k];
-                }
-                i += 4;
-            }
-            for (x, &wi) in b.reads[i..].iter().zip(&w[i..]) {
-                for (a, &v) in acc.iter_mut().zip(&x[off..off + n]) {
-                    *a += wi * v;
-                }
-            }
-            out[off..off + n].copy_from_slice(acc);
-            off += n;
-        }
+        accumulate(&mut *b.writes[0], &b.reads, &w);
         0.0
     }
 }
@@ -489,7 +585,7 @@ struct SquaredDistance;
 
 impl Kernel for SquaredDistance {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        b.reads[0].iter().zip(b.reads[1].iter()).map(|(&x, &y)| ((x - y) * (x - y)).f64()).sum()
+        sum_sq_diff(b.reads[0], b.reads[1])
     }
 }
 
@@ -578,6 +674,78 @@ mod tests {
             );
             assert_eq!(u.get("a").unwrap().dtype(), dt);
         }
+    }
+
+    #[test]
+    fn accumulate_matches_a_scalar_loop_for_every_input_count_and_length() {
+        // Input counts on both sides of the four-at-a-time fold, lengths across sub-blocks.
+        for inputs in 1..=9usize {
+            for len in [1usize, 7, SUB - 1, SUB, SUB + 1, 3 * SUB + 5] {
+                let xs: Vec<Vec<f64>> = (0..inputs)
+                    .map(|i| (0..len).map(|k| ((k * 7 + i * 13) % 29) as f64 - 14.0).collect())
+                    .collect();
+                let w: Vec<f64> = (0..inputs).map(|i| 0.25 * (i as f64 + 1.0)).collect();
+                let refs: Vec<&[f64]> = xs.iter().map(Vec::as_slice).collect();
+                let mut out = vec![f64::NAN; len];
+                accumulate(&mut out, &refs, &w);
+                for k in 0..len {
+                    let want: f64 = (0..inputs).map(|i| w[i] * xs[i][k]).sum();
+                    assert!((out[k] - want).abs() < 1e-12, "{inputs} inputs, len {len}, [{k}]");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reductions_see_every_element_including_the_tail() {
+        for len in [0usize, 1, LANES - 1, LANES, LANES + 1, 1000] {
+            let a: Vec<f32> = (0..len).map(|k| k as f32 * 0.5).collect();
+            let b: Vec<f32> = (0..len).map(|k| (k % 3) as f32).collect();
+            let want: f64 =
+                a.iter().zip(&b).map(|(x, y)| (f64::from(*x) - f64::from(*y)).powi(2)).sum();
+            assert!((sum_sq_diff(&a, &b) - want).abs() <= 1e-9 * want.max(1.0), "len {len}");
+            assert!(all_finite(&a), "len {len}");
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                for at in [0, len / 2, len.saturating_sub(1)] {
+                    if len == 0 {
+                        continue;
+                    }
+                    let mut c = a.clone();
+                    c[at] = bad;
+                    assert!(!all_finite(&c), "len {len}: {bad} at {at} missed");
+                }
+            }
+        }
+        // Huge but finite values do not overflow the check (0·x is exact).
+        assert!(all_finite(&[f32::MAX; 17]));
+    }
+
+    #[test]
+    fn parallel_finite_check_finds_one_bad_value_in_any_dtype() {
+        for dt in [DType::BF16, DType::F32, DType::F64] {
+            let n = 300_001;
+            let good = filled(n, dt, |k| (k % 11) as f64);
+            assert!(is_finite(&good), "{dt}");
+            assert!(good.check_finite().is_ok());
+            for at in [0, 123_456, n - 1] {
+                let mut v: Vec<f64> = (0..n).map(|k| (k % 11) as f64).collect();
+                v[at] = f64::NAN;
+                let bad = filled(n, dt, |k| v[k]);
+                assert!(!is_finite(&bad), "{dt}: NaN at {at} missed");
+                let err = bad.check_finite().unwrap_err().to_string();
+                let (name, index) =
+                    if at < n / 3 { ("a", at) } else { ("b.lora_gate", at - n / 3) };
+                assert!(err.contains(name) && err.contains(&index.to_string()), "{dt}: {err}");
+                // Side by side with good sets of another dtype, in any position.
+                let other = filled(n, DType::F32, |k| k as f64);
+                assert!(all_sets_finite(&[&good, &other]).unwrap());
+                assert!(!all_sets_finite(&[&other, &good, &bad]).unwrap(), "{dt}: at {at}");
+            }
+        }
+        let short = filled(10, DType::F32, |k| k as f64);
+        let long = filled(11, DType::F32, |k| k as f64);
+        assert!(!short.same_layout(&long));
+        assert!(all_sets_finite(&[&short, &long]).is_err());
     }
 
     #[test]

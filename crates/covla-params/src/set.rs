@@ -348,6 +348,10 @@ impl ParamSet {
 
     /// Fails on the first NaN or infinity, naming the tensor and index.
     pub fn check_finite(&self) -> Result<(), ParamError> {
+        // The parallel pass answers the common case; the scan below only names the culprit.
+        if crate::ops::is_finite(self) {
+            return Ok(());
+        }
         for (name, t) in self.iter() {
             let bad = match t.data() {
                 Data::F32(v) => v.iter().position(|x| !x.is_finite()),
@@ -424,6 +428,17 @@ impl ParamSet {
             acc += a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>();
         }
         Ok(acc.sqrt())
+    }
+
+    /// The same tensor names in the same order with the same element counts (what a fused
+    /// pass needs of its operands; dtypes and shapes may differ).
+    pub fn same_layout(&self, other: &Self) -> bool {
+        self.entries.len() == other.entries.len()
+            && self
+                .entries
+                .iter()
+                .zip(&other.entries)
+                .all(|((a, x), (b, y))| a == b && x.numel() == y.numel())
     }
 
     pub(crate) fn entries_mut(&mut self) -> &mut [(String, Tensor)] {
