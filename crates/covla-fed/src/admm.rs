@@ -22,13 +22,14 @@
 
 use std::collections::BTreeMap;
 
-use covla_params::ops::{Block, Float, Kernel, fused};
+use covla_params::ops::{Block, Float, Kernel, accumulate, all_finite, fused, sum_sq_diff};
 use covla_params::{DType, ParamSet, ParamSpec, Role};
 use serde::{Deserialize, Serialize};
 
 use crate::{
     AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer, Prox,
-    ServerStrategy, StrategyState, Upload, check_uploads, known_client,
+    ServerStrategy, StrategyState, Upload, check_upload_headers, first_nonfinite_upload,
+    known_client,
 };
 
 /// What the consensus variables are.
@@ -139,7 +140,11 @@ pub fn soft_threshold<T: Float>(v: T, tau: T) -> T {
 }
 
 /// Server mean over all N contributions: reads `[z, s_1..s_m, (x^0)]`, writes `[z_new]`;
-/// returns ‖z_new − z‖².
+/// returns ‖z_new − z‖², or NaN when some mean (before the gate threshold) is not finite.
+///
+/// Every input carries weight 1/N (x^0 weighs `missing`/N), so no partial sum can overflow
+/// when the inputs are finite: a non-finite mean means a non-finite input. That lets the
+/// server validate uploads inside this one pass instead of a separate read of every upload.
 struct ServerMean {
     fresh: usize,
     missing: usize,
@@ -149,34 +154,34 @@ struct ServerMean {
 
 impl Kernel for ServerMean {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        let out = &mut *b.writes[0];
-        out.fill(T::ZERO);
-        for s in &b.reads[1..=self.fresh] {
-            for (o, &v) in out.iter_mut().zip(s.iter()) {
-                *o += v;
-            }
-        }
+        let mut w = vec![T::of(self.inv_n); self.fresh];
         if self.missing > 0 {
-            let w0 = T::of(self.missing as f64);
-            for (o, &v) in out.iter_mut().zip(b.reads[self.fresh + 1].iter()) {
-                *o += w0 * v;
-            }
+            w.push(T::of(self.missing as f64 * self.inv_n));
         }
-        let gate = b.role == Role::SoraGate && self.tau > 0.0;
-        let (inv_n, tau) = (T::of(self.inv_n), T::of(self.tau));
-        let mut d2 = 0.0;
-        for (o, &zo) in out.iter_mut().zip(b.reads[0].iter()) {
-            *o *= inv_n;
-            if gate {
-                *o = soft_threshold(*o, tau);
-            }
-            d2 += ((*o - zo) * (*o - zo)).f64();
-        }
-        d2
+        let out = &mut *b.writes[0];
+        accumulate(out, &b.reads[1..], &w);
+        finish_server_block(out, b.reads[0], b.role, self.tau)
     }
 }
 
-/// FedADMM server step: reads `[θ, Δ_1..Δ_m]`, writes `[θ_new]`; returns ‖θ_new − θ‖².
+/// Shared tail of the server kernels: checks the new values, soft-thresholds SoRA gates and
+/// returns ‖new − old‖² (NaN when a value before the threshold is not finite).
+fn finish_server_block<T: Float>(out: &mut [T], old: &[T], role: Role, tau: f64) -> f64 {
+    // Checked before the threshold, which maps NaN to 0 and would hide it.
+    if !all_finite(out) {
+        return f64::NAN;
+    }
+    if role == Role::SoraGate && tau > 0.0 {
+        let tau = T::of(tau);
+        for o in out.iter_mut() {
+            *o = soft_threshold(*o, tau);
+        }
+    }
+    sum_sq_diff(out, old)
+}
+
+/// FedADMM server step: reads `[θ, Δ_1..Δ_m]`, writes `[θ_new]`; returns ‖θ_new − θ‖², or
+/// NaN when a value before the gate threshold is not finite.
 struct FedAdmmServer {
     step: f64,
     tau: f64,
@@ -184,45 +189,36 @@ struct FedAdmmServer {
 
 impl Kernel for FedAdmmServer {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
+        let mut w = vec![T::of(self.step); b.reads.len()];
+        w[0] = T::ONE;
         let out = &mut *b.writes[0];
-        out.copy_from_slice(b.reads[0]);
-        let step = T::of(self.step);
-        for d in &b.reads[1..] {
-            for (o, &v) in out.iter_mut().zip(d.iter()) {
-                *o += step * v;
-            }
-        }
-        let gate = b.role == Role::SoraGate && self.tau > 0.0;
-        let tau = T::of(self.tau);
-        let mut d2 = 0.0;
-        for (o, &zo) in out.iter_mut().zip(b.reads[0].iter()) {
-            if gate {
-                *o = soft_threshold(*o, tau);
-            }
-            d2 += ((*o - zo) * (*o - zo)).f64();
-        }
-        d2
+        accumulate(out, &b.reads, &w);
+        finish_server_block(out, b.reads[0], b.role, self.tau)
     }
 }
+
+// The client kernels bind every operand to a local slice of the block's length first: indexing
+// `b.reads[o][k]` inside the loop makes the compiler reload the slice from the `Vec` each
+// iteration (the writes might alias it), which keeps the loop scalar.
 
 /// Client dual update: reads `[x̂, z]`, updates `[u]`, writes `[z − u]`; returns ‖x̂ − z‖².
 struct Dual;
 
 impl Kernel for Dual {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        let mut acc = 0.0;
-        for k in 0..b.len {
-            let d = b.reads[0][k] - b.reads[1][k];
-            acc += (d * d).f64();
-            b.updates[0][k] += d;
-            b.writes[0][k] = b.reads[1][k] - b.updates[0][k];
+        let n = b.len;
+        let (xh, z) = (&b.reads[0][..n], &b.reads[1][..n]);
+        let (u, c) = (&mut b.updates[0][..n], &mut b.writes[0][..n]);
+        for k in 0..n {
+            u[k] += xh[k] - z[k];
+            c[k] = z[k] - u[k];
         }
-        acc
+        sum_sq_diff(xh, z)
     }
 }
 
-/// Relaxation and upload: reads `[x, z, u]`, updates `[x̂ = αx + (1 − α)z]`, writes
-/// `[s = x̂ + u]`; returns ‖x − z‖².
+/// Relaxation and upload: reads `[x, z, u]`, writes `[x̂ = αx + (1 − α)z, s = x̂ + u]`; returns
+/// ‖x − z‖².
 pub(crate) struct Relax {
     pub(crate) alpha: f64,
 }
@@ -230,15 +226,16 @@ pub(crate) struct Relax {
 impl Kernel for Relax {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
         let (a, c) = (T::of(self.alpha), T::of(1.0 - self.alpha));
-        let mut acc = 0.0;
-        for k in 0..b.len {
-            let (xv, zv) = (b.reads[0][k], b.reads[1][k]);
-            let xh = a * xv + c * zv;
-            b.updates[0][k] = xh;
-            b.writes[0][k] = xh + b.reads[2][k];
-            acc += ((xv - zv) * (xv - zv)).f64();
+        let n = b.len;
+        let (x, z, u) = (&b.reads[0][..n], &b.reads[1][..n], &b.reads[2][..n]);
+        let (first, rest) = b.writes.split_at_mut(1);
+        let (xh, s) = (&mut first[0][..n], &mut rest[0][..n]);
+        for k in 0..n {
+            let h = a * x[k] + c * z[k];
+            xh[k] = h;
+            s[k] = h + u[k];
         }
-        acc
+        sum_sq_diff(x, z)
     }
 }
 
@@ -250,8 +247,11 @@ struct FedAdmmCenter {
 impl Kernel for FedAdmmCenter {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
         let inv = T::of(1.0 / self.rho);
-        for k in 0..b.len {
-            b.writes[0][k] = b.reads[0][k] - b.reads[1][k] * inv;
+        let n = b.len;
+        let (theta, alpha) = (&b.reads[0][..n], &b.reads[1][..n]);
+        let out = &mut b.writes[0][..n];
+        for k in 0..n {
+            out[k] = theta[k] - alpha[k] * inv;
         }
         0.0
     }
@@ -266,16 +266,17 @@ struct FedAdmmDual {
 impl Kernel for FedAdmmDual {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
         let rho = T::of(self.rho);
-        let mut acc = 0.0;
-        for k in 0..b.len {
-            let d = b.reads[0][k] - b.reads[1][k];
-            let old = b.updates[0][k];
+        let n = b.len;
+        let (w, theta) = (&b.reads[0][..n], &b.reads[1][..n]);
+        let (alpha, delta) = (&mut b.updates[0][..n], &mut b.writes[0][..n]);
+        for k in 0..n {
+            let d = w[k] - theta[k];
+            let old = alpha[k];
             let new = old + rho * d;
-            b.updates[0][k] = new;
-            b.writes[0][k] = d + (new - old) / rho;
-            acc += (d * d).f64();
+            alpha[k] = new;
+            delta[k] = d + (new - old) / rho;
         }
-        acc
+        sum_sq_diff(w, theta)
     }
 }
 
@@ -307,6 +308,8 @@ pub struct CoVlaServer {
     z0: ParamSet,
     /// Each client's last `x̂_i + u_i` (stale rule only).
     contrib: Vec<Option<ParamSet>>,
+    /// The previous z, reused as the next round's output buffer (not state).
+    spare: Option<ParamSet>,
     round: u64,
 }
 
@@ -322,11 +325,21 @@ impl CoVlaServer {
         if clients.is_empty() {
             return Err(FedError::Config("co_vla needs at least one client".into()));
         }
+        // The server mean reads x^0 and z without re-checking them (see `ServerMean`).
+        init.check_finite().map_err(|e| FedError::Config(format!("co_vla initial model: {e}")))?;
         if cfg.sample_weighted && clients.iter().all(|c| c.num_samples == 0) {
             return Err(FedError::Config("sample_weighted needs client sample counts".into()));
         }
         let n = clients.len();
-        Ok(Self { cfg, clients, z0: init.clone(), z: init, contrib: vec![None; n], round: 0 })
+        Ok(Self {
+            cfg,
+            clients,
+            z0: init.clone(),
+            z: init,
+            contrib: vec![None; n],
+            spare: None,
+            round: 0,
+        })
     }
 
     fn threshold(&self) -> f64 {
@@ -373,46 +386,49 @@ impl ServerStrategy for CoVlaServer {
     }
 
     fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
-        check_uploads(self, &uploads)?;
+        // Values are checked inside the aggregation pass (a non-finite mean can only come from
+        // a non-finite upload), so each upload is read once. Nothing is committed before the
+        // pass succeeds: a rejected round leaves the server as it was.
+        check_upload_headers(self, &uploads)?;
         let spec = self.z.spec();
         let n = self.clients.len();
         let tau = self.threshold();
         let mut report = AggregateReport { round: self.round, ..Default::default() };
         report.metrics = client_metrics(&uploads);
-        let mut z_new = self.z.zeros_like(None);
+        let mut incoming: Vec<Option<ParamSet>> = vec![None; n];
+        for (i, up) in uploads {
+            report.participants.push(i);
+            incoming[i] = Some(up.params.into_order(&spec, "")?);
+        }
+        // The previous round's z is this round's output buffer: no fresh allocation to fault in.
+        let mut z_new = self.spare.take().unwrap_or_else(|| self.z.zeros_like(None));
         let change_sq = match self.cfg.participation {
             Participation::Stale => {
-                for (i, up) in uploads {
-                    report.participants.push(i);
-                    self.contrib[i] = Some(up.params.into_order(&spec, "")?);
-                }
-                let fresh: Vec<&ParamSet> = self.contrib.iter().flatten().collect();
-                let missing = n - fresh.len();
-                // reads: z, the stored contributions, then x^0 standing in for never-seen clients.
+                let current: Vec<&ParamSet> = incoming
+                    .iter()
+                    .zip(&self.contrib)
+                    .filter_map(|(new, old)| new.as_ref().or(old.as_ref()))
+                    .collect();
+                let missing = n - current.len();
+                // reads: z, the current contributions, then x^0 standing in for never-seen clients.
                 let mut reads: Vec<&ParamSet> = vec![&self.z];
-                reads.extend(fresh.iter().copied());
+                reads.extend(current.iter().copied());
                 if missing > 0 {
                     reads.push(&self.z0);
                 }
                 let inv_n = 1.0 / n as f64;
-                let m = fresh.len();
                 fused(
                     "co_vla.server_mean",
                     &reads,
                     &mut [],
                     &mut [&mut z_new],
-                    &ServerMean { fresh: m, missing, inv_n, tau },
+                    &ServerMean { fresh: current.len(), missing, inv_n, tau },
                 )?
             }
             Participation::Fedadmm => {
-                let mut deltas = Vec::with_capacity(uploads.len());
-                for (i, up) in uploads {
-                    report.participants.push(i);
-                    deltas.push(up.params.into_order(&spec, "")?);
-                }
                 let mut reads: Vec<&ParamSet> = vec![&self.z];
-                reads.extend(deltas.iter());
-                let step = self.cfg.server_lr / deltas.len() as f64;
+                reads.extend(incoming.iter().flatten());
+                let step = self.cfg.server_lr / (reads.len() - 1) as f64;
                 fused(
                     "co_vla.fedadmm_server",
                     &reads,
@@ -422,7 +438,25 @@ impl ServerStrategy for CoVlaServer {
                 )?
             }
         };
-        self.z = z_new;
+        if !change_sq.is_finite() {
+            self.spare = Some(z_new);
+            let culprit = first_nonfinite_upload(
+                incoming.iter().enumerate().filter_map(|(i, p)| Some((i, p.as_ref()?))),
+            );
+            return Err(culprit.unwrap_or_else(|| {
+                FedError::Protocol(
+                    "the server mean is not finite although every upload is (overflow)".into(),
+                )
+            }));
+        }
+        if self.cfg.participation == Participation::Stale {
+            for (slot, new) in self.contrib.iter_mut().zip(incoming) {
+                if new.is_some() {
+                    *slot = new;
+                }
+            }
+        }
+        self.spare = Some(std::mem::replace(&mut self.z, z_new));
         self.round += 1;
         report
             .metrics
@@ -462,10 +496,18 @@ impl ServerStrategy for CoVlaServer {
                 *c = Some(s.clone().into_order(&spec, " in a restored contribution")?);
             }
         }
+        for (what, set) in [("z", &z), ("z0", &z0)]
+            .into_iter()
+            .chain(contrib.iter().flatten().map(|c| ("a contribution", c)))
+        {
+            set.check_finite()
+                .map_err(|e| FedError::Protocol(format!("restored co_vla state, {what}: {e}")))?;
+        }
         self.round = st.scalar("round")? as u64;
         self.z = z;
         self.z0 = z0;
         self.contrib = contrib;
+        self.spare = None;
         Ok(())
     }
 }
@@ -576,8 +618,13 @@ impl CoVlaClient {
         let alpha = self.cfg.alpha;
         let mut s = z.zeros_like(None);
         // x̂ = αx + (1 − α)z; s = x̂ + u; ‖x − z‖² is the consensus gap.
-        let gap_sq =
-            fused("co_vla.relax", &[&x, z, &u], &mut [&mut xhat], &mut [&mut s], &Relax { alpha })?;
+        let gap_sq = fused(
+            "co_vla.relax",
+            &[&x, z, &u],
+            &mut [],
+            &mut [&mut xhat, &mut s],
+            &Relax { alpha },
+        )?;
         self.dual = Some(u);
         self.xhat = Some(xhat);
         Ok(Upload {

@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use covla_params::{DType, Data, ParamSet, Role, ops};
+use covla_params::{DType, Data, DataMut, ParamSet, Role, ops};
 
 use crate::admm::{CoVlaConfig, CoVlaServer};
 use crate::{ClientInfo, FedError, ServerStrategy, Upload};
@@ -17,6 +17,9 @@ pub struct Measurement {
     pub bytes: u64,
     /// Median wall time over the repeats, seconds.
     pub seconds: f64,
+    /// Median over the repeats of this pass's bandwidth divided by the baseline's in the same
+    /// repeat (1 for the baseline itself).
+    pub ratio: f64,
 }
 
 impl Measurement {
@@ -35,6 +38,8 @@ pub struct Report {
     pub clients: usize,
     /// Threads.
     pub threads: usize,
+    /// Repeats timed.
+    pub repeats: usize,
     /// Baseline first, then the federated passes.
     pub rows: Vec<Measurement>,
 }
@@ -61,17 +66,29 @@ fn median(v: &[f64]) -> f64 {
     if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
 }
 
-fn parallel_copy(dst: &mut [f32], src: &[f32], threads: usize) {
-    let chunk = src.len().div_ceil(threads.max(1)).max(1);
-    std::thread::scope(|s| {
-        for (d, c) in dst.chunks_mut(chunk).zip(src.chunks(chunk)) {
-            s.spawn(move || d.copy_from_slice(c));
+/// `dst ← src` tensor by tensor, each split over `threads` (plain `copy_from_slice`, i.e.
+/// memcpy).
+fn parallel_copy(dst: &mut ParamSet, src: &ParamSet, threads: usize) {
+    for ((_, d), (_, s)) in dst.iter_mut().zip(src.iter()) {
+        if let (DataMut::F32(d), Data::F32(s)) = (d.data_mut(), s.data()) {
+            let chunk = s.len().div_ceil(threads.max(1)).max(1);
+            std::thread::scope(|sc| {
+                for (d, c) in d.chunks_mut(chunk).zip(s.chunks(chunk)) {
+                    sc.spawn(move || d.copy_from_slice(c));
+                }
+            });
         }
-    });
+    }
 }
 
 /// Aggregates `clients` sets of `params` f32 parameters (split into 64 tensors), compared with a
-/// parallel copy of one set. `threads` 0 means one per core.
+/// parallel memcpy of every client's set into the same output. `threads` 0 means one per core.
+///
+/// The baseline copies the very buffers the mean reads and writes, so both see the same
+/// physical pages: on a VM, copies between two other buffers were measured anywhere between
+/// 10 and 26 GB/s from one process to the next. Each repeat times the baseline and every pass
+/// back to back, and ratios are taken within a repeat before the median, so drift in the
+/// machine's bandwidth between repeats cancels.
 pub fn aggregate(
     params: usize,
     clients: usize,
@@ -80,97 +97,102 @@ pub fn aggregate(
 ) -> Result<Report, FedError> {
     ops::set_threads(threads);
     let threads = ops::threads();
+    let repeats = repeats.max(1);
     let bytes = 4 * params as u64;
     let inputs: Vec<ParamSet> =
-        (0..clients).map(|i| make_set(params, 64, i as f32)).collect::<Result<_, _>>()?;
-    let mut rows = Vec::new();
-
-    // Memory bandwidth on a shared machine drifts from second to second, so the baseline and
-    // the passes are timed back to back within each repeat and the medians are compared.
-    let src: Vec<f32> = (0..params).map(|k| (k % 1021) as f32).collect();
-    let mut dst = vec![0f32; params];
+        (0..clients).map(|i| make_set(params, 1, i as f32)).collect::<Result<_, _>>()?;
     let mut out = inputs[0].zeros_like(Some(DType::F32));
     let refs: Vec<&ParamSet> = inputs.iter().collect();
     let w = vec![1.0 / clients as f64; clients];
     let relax_ops = (clients >= 3).then(|| (&inputs[0], &inputs[1], &inputs[2]));
     let mut xhat = inputs[0].zeros_like(Some(DType::F32));
     let mut s = inputs[0].zeros_like(Some(DType::F32));
-    let mut times: [Vec<f64>; 3] = [Vec::new(), Vec::new(), Vec::new()];
-    // One untimed round first: it faults in the output pages.
-    for rep in 0..=repeats.max(1) {
-        let t0 = Instant::now();
-        parallel_copy(&mut dst, &src, threads);
-        let t1 = Instant::now();
+    let infos = vec![ClientInfo { num_samples: 1 }; clients];
+    let mut server = CoVlaServer::new(CoVlaConfig::default(), inputs[0].clone(), infos)?;
+
+    let mut passes: Vec<(String, u64)> = vec![
+        ("memcpy of every client's set into the output (baseline)".into(), 2 * clients as u64),
+        (format!("mean of {clients} clients (fused kernel)"), clients as u64 + 1),
+        (format!("finiteness check of {clients} uploads, one pass (reads only)"), clients as u64),
+    ];
+    if relax_ops.is_some() {
+        passes.push(("co_vla client relax + upload (fused)".into(), 5));
+    }
+    passes.push((
+        format!("co_vla server round, {clients} uploads (validate + mean)"),
+        clients as u64 + 1,
+    ));
+    let mut times: Vec<Vec<f64>> = vec![Vec::new(); passes.len()];
+    // One untimed round first: it faults in the output pages and warms the server's buffers.
+    for rep in 0..=repeats {
+        let mut t = Vec::with_capacity(passes.len());
+        let start = Instant::now();
+        for input in &inputs {
+            parallel_copy(&mut out, input, threads);
+        }
+        t.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
         ops::weighted_sum(&mut out, &refs, &w)?;
-        let t2 = Instant::now();
+        t.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
+        let finite = ops::all_sets_finite(&refs)?;
+        t.push(start.elapsed().as_secs_f64());
+        if !finite {
+            return Err(FedError::Protocol("benchmark inputs are not finite".into()));
+        }
         if let Some((x, z, u)) = relax_ops {
+            let start = Instant::now();
             ops::fused(
                 "co_vla.relax",
                 &[x, z, u],
-                &mut [&mut xhat],
-                &mut [&mut s],
+                &mut [],
+                &mut [&mut xhat, &mut s],
                 &crate::admm::Relax { alpha: 1.8 },
             )?;
+            t.push(start.elapsed().as_secs_f64());
         }
-        let t3 = Instant::now();
+        // Cloning the uploads stands in for receiving them (on every core: faulting in fresh
+        // pages is slow); only the aggregation is timed.
+        let round = server.round();
+        let copies: Vec<ParamSet> = std::thread::scope(|sc| {
+            let per = inputs.len().div_ceil(threads.max(1)).max(1);
+            let handles: Vec<_> =
+                inputs.chunks(per).map(|c| sc.spawn(move || c.to_vec())).collect();
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+                .collect()
+        });
+        let ups: Vec<(usize, Upload)> = copies
+            .into_iter()
+            .enumerate()
+            .map(|(i, params)| {
+                (i, Upload { round, params, num_samples: 1, metrics: Default::default() })
+            })
+            .collect();
+        let start = Instant::now();
+        server.aggregate(ups)?;
+        t.push(start.elapsed().as_secs_f64());
         if rep > 0 {
-            times[0].push((t1 - t0).as_secs_f64());
-            times[1].push((t2 - t1).as_secs_f64());
-            times[2].push((t3 - t2).as_secs_f64());
+            for (all, one) in times.iter_mut().zip(t) {
+                all.push(one);
+            }
         }
-    }
-    rows.push(Measurement {
-        name: "memcpy (baseline)".into(),
-        bytes: 2 * bytes,
-        seconds: median(&times[0]),
-    });
-    rows.push(Measurement {
-        name: format!("mean of {clients} clients (fused kernel)"),
-        bytes: (clients as u64 + 1) * bytes,
-        seconds: median(&times[1]),
-    });
-    if relax_ops.is_some() {
-        rows.push(Measurement {
-            name: "co_vla client relax + upload (fused)".into(),
-            bytes: 6 * bytes,
-            seconds: median(&times[2]),
-        });
-    }
-
-    // The whole server round: validation (layout, finiteness) plus the stale-rule mean.
-    {
-        let infos = vec![ClientInfo { num_samples: 1 }; clients];
-        let cfg = CoVlaConfig::default();
-        let mut server = CoVlaServer::new(cfg, inputs[0].clone(), infos)?;
-        // Cloning the uploads stands in for receiving them; only the aggregation is timed.
-        let mut agg = Vec::new();
-        for _ in 0..repeats.max(1) {
-            let round = server.round();
-            let ups: Vec<(usize, Upload)> = inputs
-                .iter()
-                .enumerate()
-                .map(|(i, p)| {
-                    (
-                        i,
-                        Upload {
-                            round,
-                            params: p.clone(),
-                            num_samples: 1,
-                            metrics: Default::default(),
-                        },
-                    )
-                })
-                .collect();
-            let start = Instant::now();
-            server.aggregate(ups)?;
-            agg.push(start.elapsed().as_secs_f64());
-        }
-        rows.push(Measurement {
-            name: format!("co_vla server round, {clients} uploads (validate + mean)"),
-            bytes: (clients as u64 + 1) * bytes,
-            seconds: median(&agg),
-        });
     }
     ops::set_threads(0);
-    Ok(Report { params, clients, threads, rows })
+    let base_bytes = passes[0].1 as f64;
+    let rows = passes
+        .into_iter()
+        .zip(&times)
+        .map(|((name, units), ts)| {
+            // Bandwidth ratio within one repeat: (units / t) / (base_units / t_base).
+            let ratios: Vec<f64> = ts
+                .iter()
+                .zip(&times[0])
+                .map(|(t, tb)| units as f64 / t / (base_bytes / tb))
+                .collect();
+            Measurement { name, bytes: units * bytes, seconds: median(ts), ratio: median(&ratios) }
+        })
+        .collect();
+    Ok(Report { params, clients, threads, repeats, rows })
 }

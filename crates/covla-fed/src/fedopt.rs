@@ -12,7 +12,7 @@
 
 use std::collections::BTreeMap;
 
-use covla_params::ops::{Block, Float, Kernel, fused};
+use covla_params::ops::{Block, Float, Kernel, accumulate, fused, sum_sq_diff};
 use covla_params::{DType, ParamSet, ParamSpec};
 use serde::{Deserialize, Serialize};
 
@@ -283,6 +283,17 @@ fn sign<T: Float>(v: T) -> T {
     }
 }
 
+/// The second-moment update of the adaptive server optimisers.
+#[derive(Clone, Copy)]
+enum SecondMoment<T> {
+    /// v = β2·v + (1 − β2)·d² (coefficients β2, 1 − β2).
+    Adam(T, T),
+    /// v = v − (1 − β2)·d²·sign(v − d²) (coefficient 1 − β2).
+    Yogi(T),
+    /// v = v + d².
+    Adagrad,
+}
+
 /// Weighted mean of the client models and the server step: reads `[x_1..x_m]`, updates
 /// `[z, (m), (v)]`; returns ‖z_new − z‖².
 struct Aggregate<'a> {
@@ -293,61 +304,62 @@ struct Aggregate<'a> {
 
 impl Kernel for Aggregate<'_> {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
-        let mut xbar = vec![T::ZERO; b.len];
-        for (x, &w) in b.reads.iter().zip(self.weights) {
-            let w = T::of(w);
-            for (a, &v) in xbar.iter_mut().zip(x.iter()) {
-                *a += w * v;
+        let n = b.len;
+        let w: Vec<T> = self.weights.iter().map(|&w| T::of(w)).collect();
+        // x̄ first (one blocked pass over the inputs), then the server step overwrites it with
+        // the new z in place; the state slices are bound once so the loops vectorise.
+        let mut next = vec![T::ZERO; n];
+        accumulate(&mut next, &b.reads, &w);
+        let (zs, state) = b.updates.split_at_mut(1);
+        let z = &mut zs[0][..n];
+        match self.server {
+            ServerOpt::Average => {}
+            ServerOpt::Momentum { lr, momentum } => {
+                let (lr, mu, m) = (T::of(lr), T::of(momentum), &mut state[0][..n]);
+                for k in 0..n {
+                    m[k] = mu * m[k] + (z[k] - next[k]);
+                    next[k] = z[k] - lr * m[k];
+                }
+            }
+            ServerOpt::Nesterov { lr, momentum } => {
+                let (lr, mu, m) = (T::of(lr), T::of(momentum), &mut state[0][..n]);
+                for k in 0..n {
+                    let g = z[k] - next[k];
+                    m[k] = mu * m[k] + g;
+                    next[k] = z[k] - lr * (g + mu * m[k]);
+                }
+            }
+            ServerOpt::Adam { lr, beta1, tau, .. }
+            | ServerOpt::Yogi { lr, beta1, tau, .. }
+            | ServerOpt::Adagrad { lr, beta1, tau } => {
+                // The three adaptive rules share m and the step; only v's update differs.
+                let (b1, c1) = (T::of(beta1), T::of(1.0 - beta1));
+                let (rule, step) = match self.server {
+                    ServerOpt::Adam { beta2, .. } => {
+                        let t = self.t;
+                        let bc = (1.0 - beta2.powi(t + 1)).sqrt() / (1.0 - beta1.powi(t + 1));
+                        (SecondMoment::Adam(T::of(beta2), T::of(1.0 - beta2)), lr * bc)
+                    }
+                    ServerOpt::Yogi { beta2, .. } => (SecondMoment::Yogi(T::of(1.0 - beta2)), lr),
+                    _ => (SecondMoment::Adagrad, lr),
+                };
+                let (step, tau) = (T::of(step), T::of(tau));
+                let (ms, vs) = state.split_at_mut(1);
+                let (m, v) = (&mut ms[0][..n], &mut vs[0][..n]);
+                for k in 0..n {
+                    let d = next[k] - z[k];
+                    m[k] = b1 * m[k] + c1 * d;
+                    v[k] = match rule {
+                        SecondMoment::Adam(b2, c2) => b2 * v[k] + c2 * d * d,
+                        SecondMoment::Yogi(c2) => v[k] - c2 * d * d * sign(v[k] - d * d),
+                        SecondMoment::Adagrad => v[k] + d * d,
+                    };
+                    next[k] = z[k] + step * m[k] / (v[k].sqrt() + tau);
+                }
             }
         }
-        let t = self.t;
-        let mut d2 = 0.0;
-        for (k, &xb) in xbar.iter().enumerate() {
-            let z = b.updates[0][k];
-            let new = match self.server {
-                ServerOpt::Average => xb,
-                ServerOpt::Momentum { lr, momentum } => {
-                    let m = T::of(momentum) * b.updates[1][k] + (z - xb);
-                    b.updates[1][k] = m;
-                    z - T::of(lr) * m
-                }
-                ServerOpt::Nesterov { lr, momentum } => {
-                    let g = z - xb;
-                    let mu = T::of(momentum);
-                    let m = mu * b.updates[1][k] + g;
-                    b.updates[1][k] = m;
-                    z - T::of(lr) * (g + mu * m)
-                }
-                ServerOpt::Adam { lr, beta1, beta2, tau } => {
-                    let d = xb - z;
-                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
-                    let v = T::of(beta2) * b.updates[2][k] + T::of(1.0 - beta2) * d * d;
-                    b.updates[1][k] = m;
-                    b.updates[2][k] = v;
-                    let eta = lr * (1.0 - beta2.powi(t + 1)).sqrt() / (1.0 - beta1.powi(t + 1));
-                    z + T::of(eta) * m / (v.sqrt() + T::of(tau))
-                }
-                ServerOpt::Yogi { lr, beta1, beta2, tau } => {
-                    let d = xb - z;
-                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
-                    let v0 = b.updates[2][k];
-                    let v = v0 - T::of(1.0 - beta2) * d * d * sign(v0 - d * d);
-                    b.updates[1][k] = m;
-                    b.updates[2][k] = v;
-                    z + T::of(lr) * m / (v.sqrt() + T::of(tau))
-                }
-                ServerOpt::Adagrad { lr, beta1, tau } => {
-                    let d = xb - z;
-                    let m = T::of(beta1) * b.updates[1][k] + T::of(1.0 - beta1) * d;
-                    let v = b.updates[2][k] + d * d;
-                    b.updates[1][k] = m;
-                    b.updates[2][k] = v;
-                    z + T::of(lr) * m / (v.sqrt() + T::of(tau))
-                }
-            };
-            d2 += ((new - z) * (new - z)).f64();
-            b.updates[0][k] = new;
-        }
+        let d2 = sum_sq_diff(&next, z);
+        z.copy_from_slice(&next);
         d2
     }
 }

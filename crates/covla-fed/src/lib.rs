@@ -33,5 +33,8 @@ pub use covla_params::{DType, Data, ParamSet, ParamSpec, Role};
 pub use error::{FedError, TrainError};
 pub use message::{AggregateReport, Broadcast, ClientInfo, Upload};
 pub use state::StrategyState;
-pub use strategy::{ClientStrategy, ServerStrategy, check_uploads, known_client};
+pub use strategy::{
+    ClientStrategy, ServerStrategy, check_upload_headers, check_uploads, first_nonfinite_upload,
+    known_client,
+};
 pub use trainer::{LocalJob, LocalReport, LocalTrainer, Prox};

@@ -54,6 +54,27 @@ pub fn check_uploads(
     server: &dyn ServerStrategy,
     uploads: &[(usize, Upload)],
 ) -> Result<(), FedError> {
+    check_upload_headers(server, uploads)?;
+    // Uploads of one layout (every full-model strategy) are scanned side by side in one pass;
+    // the per-upload scan runs when layouts differ or to name the culprit.
+    let sets: Vec<&covla_params::ParamSet> = uploads.iter().map(|(_, up)| &up.params).collect();
+    let one_layout = sets.windows(2).all(|w| w[0].same_layout(w[1]));
+    if one_layout && covla_params::ops::all_sets_finite(&sets).unwrap_or(false) {
+        return Ok(());
+    }
+    match first_nonfinite_upload(uploads.iter().map(|(i, up)| (*i, &up.params))) {
+        Some(e) => Err(e),
+        None => Ok(()),
+    }
+}
+
+/// [`check_uploads`] without the scan of every value for NaN and infinity, for servers that
+/// check finiteness inside their aggregation pass (and fall back to
+/// [`first_nonfinite_upload`] to name the culprit).
+pub fn check_upload_headers(
+    server: &dyn ServerStrategy,
+    uploads: &[(usize, Upload)],
+) -> Result<(), FedError> {
     let n = server.num_clients();
     let mut seen = vec![false; n];
     for (client, up) in uploads {
@@ -74,7 +95,6 @@ pub fn check_uploads(
         }
         let spec = server.upload_spec(client)?;
         up.params.check_layout(&spec, "").map_err(|e| reject(e.to_string()))?;
-        up.params.check_finite().map_err(|e| reject(e.to_string()))?;
         if let Some((k, v)) = up.metrics.iter().find(|(_, v)| !v.is_finite()) {
             return Err(reject(format!("metric `{k}` is not finite ({v})")));
         }
@@ -83,4 +103,13 @@ pub fn check_uploads(
         return Err(FedError::Protocol("a round needs at least one upload".into()));
     }
     Ok(())
+}
+
+/// The rejection of the first upload holding a NaN or infinity, if any.
+pub fn first_nonfinite_upload<'a>(
+    uploads: impl IntoIterator<Item = (usize, &'a covla_params::ParamSet)>,
+) -> Option<FedError> {
+    uploads.into_iter().find_map(|(client, p)| {
+        p.check_finite().err().map(|e| FedError::Rejected { client, reason: e.to_string() })
+    })
 }

@@ -175,3 +175,87 @@ proptest! {
         prop_assert!(dist < 1e-6, "distance {:e}", dist);
     }
 }
+
+/// The Co-VLA server checks values inside its aggregation pass: every variant must still name
+/// the client with a NaN or infinity, leave its state untouched, and aggregate exactly next.
+#[test]
+fn co_vla_finds_nonfinite_uploads_inside_the_mean_in_every_variant() {
+    use covla_fed::admm::{AdmmMode, CoVlaServer, Participation};
+    use covla_fed::{ClientInfo, ServerStrategy};
+    let set = |dt: DType, a: [f64; 3], g: [f64; 2]| {
+        let mut p = ParamSet::new();
+        p.insert("l.lora_A", vec![3], Role::LoraA, Data::from_f64(dt, &a)).unwrap();
+        p.insert("l.lora_B", vec![3], Role::LoraB, Data::from_f64(dt, &a)).unwrap();
+        p.insert("l.lora_gate", vec![2], Role::SoraGate, Data::from_f64(dt, &g)).unwrap();
+        p
+    };
+    for dt in [DType::F32, DType::F64] {
+        for participation in [Participation::Stale, Participation::Fedadmm] {
+            for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+                // A NaN gate would be soft-thresholded to 0 if the check came after the threshold.
+                for in_gate in [false, true] {
+                    let cfg = CoVlaConfig {
+                        rho: 1.0,
+                        mode: AdmmMode::Sora,
+                        gate_lambda: 0.5,
+                        participation,
+                        ..Default::default()
+                    };
+                    let init = set(dt, [0.0; 3], [1.0, 1.0]);
+                    let infos = vec![ClientInfo { num_samples: 1 }; 3];
+                    let mut server = CoVlaServer::new(cfg, init, infos).unwrap();
+                    let good = || set(dt, [1.0, 2.0, 3.0], [2.0, 0.1]);
+                    let poisoned = if in_gate {
+                        set(dt, [1.0, 2.0, 3.0], [2.0, bad])
+                    } else {
+                        set(dt, [1.0, bad, 3.0], [2.0, 0.1])
+                    };
+                    let before = server.state().unwrap();
+                    let err = server
+                        .aggregate(vec![(0, up(good(), 0)), (2, up(poisoned, 0))])
+                        .unwrap_err();
+                    let what = format!("{dt} {participation:?} {bad} gate={in_gate}");
+                    match &err {
+                        FedError::Rejected { client: 2, reason } => {
+                            let tensor = if in_gate { "l.lora_gate" } else { "l.lora_A" };
+                            assert!(reason.contains(tensor), "{what}: {reason}");
+                        }
+                        e => panic!("{what}: expected client 2 rejected, got {e}"),
+                    }
+                    assert_eq!(server.state().unwrap(), before, "{what}: state changed");
+                    // The same round then succeeds without the poisoned upload.
+                    server.aggregate(vec![(0, up(good(), 0)), (1, up(good(), 0))]).unwrap();
+                    let z = server.global();
+                    let a = z.get("l.lora_A").unwrap().to_f64_vec();
+                    let g = z.get("l.lora_gate").unwrap().to_f64_vec();
+                    // Stale: (2·good + x⁰)/3. FedADMM: z + mean of the two increments.
+                    let (want_a, gate_mean) = match participation {
+                        Participation::Stale => (2.0 / 3.0, [5.0 / 3.0, 1.2 / 3.0]),
+                        Participation::Fedadmm => (1.0, [3.0, 1.1]),
+                    };
+                    // τ = λ/(Nρ) = 1/6 shrinks the gates towards 0.
+                    let tau = 0.5 / 3.0;
+                    for (k, &v) in a.iter().enumerate() {
+                        let want = want_a * (k + 1) as f64;
+                        assert!((v - want).abs() < 1e-6, "{what}: A[{k}] = {v}, want {want}");
+                    }
+                    for (k, &v) in g.iter().enumerate() {
+                        let want = f64::max(gate_mean[k] - tau, 0.0);
+                        assert!((v - want).abs() < 1e-6, "{what}: gate[{k}] = {v}, want {want}");
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn co_vla_refuses_a_nonfinite_initial_model() {
+    use covla_fed::ClientInfo;
+    use covla_fed::admm::CoVlaServer;
+    let init = x(vec![0.0, f64::INFINITY]);
+    let err = CoVlaServer::new(CoVlaConfig::default(), init, vec![ClientInfo { num_samples: 1 }])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("initial model") && err.contains("`x`"), "{err}");
+}
