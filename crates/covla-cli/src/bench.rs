@@ -13,7 +13,7 @@ pub enum Bench {
         #[arg(long, default_value_t = 0)]
         threads: usize,
         /// Repeats (baseline and passes interleaved; medians reported).
-        #[arg(long, default_value_t = 7)]
+        #[arg(long, default_value_t = 9)]
         repeats: usize,
     },
     /// Data pipeline (decode + SmolVLA transform + batch) frames/s, against LeRobot's own
@@ -48,18 +48,18 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
         &Bench::Aggregate { params, clients, threads, repeats } => {
             let r = covla_fed::bench::aggregate(params, clients, threads, repeats)?;
             println!(
-                "{} clients x {} f32 parameters, {} threads, median of {repeats} interleaved repeats",
-                r.clients, r.params, r.threads
+                "{} clients x {} f32 parameters, {} threads, {} repeats (each times the baseline \
+                 and every pass back to back; medians of times and of per-repeat ratios)",
+                r.clients, r.params, r.threads, r.repeats
             );
-            println!("{:<52} {:>10} {:>9} {:>8}", "pass", "GB moved", "GB/s", "vs copy");
-            let base = r.rows.first().map(|m| m.gbps()).unwrap_or(f64::NAN);
+            println!("{:<62} {:>9} {:>8} {:>8}", "pass", "GB moved", "GB/s", "vs copy");
             for m in &r.rows {
                 println!(
-                    "{:<52} {:>10.2} {:>9.2} {:>8.2}",
+                    "{:<62} {:>9.2} {:>8.2} {:>8.2}",
                     m.name,
                     m.bytes as f64 / 1e9,
                     m.gbps(),
-                    m.gbps() / base
+                    m.ratio
                 );
             }
             Ok(())
