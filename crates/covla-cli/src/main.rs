@@ -1,6 +1,5 @@
 //! `covla`: the command line. Each subcommand parses its flags and calls into the libraries.
 
-mod alloc;
 mod bench;
 mod convex;
 mod credentials;
@@ -14,9 +13,6 @@ mod simulate;
 mod util;
 
 use clap::{Parser, Subcommand};
-
-#[global_allocator]
-static ALLOC: alloc::HugePages = alloc::HugePages;
 
 /// Federated training of vision-language-action policies (Co-VLA and baselines).
 #[derive(Parser)]
