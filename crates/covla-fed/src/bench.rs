@@ -44,19 +44,14 @@ pub struct Report {
     pub rows: Vec<Measurement>,
 }
 
-fn make_set(numel: usize, tensors: usize, fill: f32) -> Result<ParamSet, FedError> {
+/// One tensor of `numel` f32 values: each memcpy of the baseline is then one large call, which
+/// takes glibc's non-temporal path (copies of many small tensors are slower and would flatter
+/// the ratio).
+fn make_set(numel: usize, fill: f32) -> Result<ParamSet, FedError> {
     let mut p = ParamSet::new();
-    let per = numel.div_ceil(tensors.max(1));
-    let mut left = numel;
-    let mut i = 0;
-    while left > 0 {
-        let n = per.min(left);
-        // Distinct values per element so nothing is trivially compressible or zero pages.
-        let v: Vec<f32> = (0..n).map(|k| fill + (k % 1021) as f32 * 1e-3).collect();
-        p.insert(format!("layer{i:04}.weight"), vec![n], Role::Full, Data::F32(v))?;
-        left -= n;
-        i += 1;
-    }
+    // Distinct values per element so nothing is trivially compressible or zero pages.
+    let v: Vec<f32> = (0..numel).map(|k| fill + (k % 1021) as f32 * 1e-3).collect();
+    p.insert("layer.weight", vec![numel], Role::Full, Data::F32(v))?;
     Ok(p)
 }
 
@@ -81,7 +76,7 @@ fn parallel_copy(dst: &mut ParamSet, src: &ParamSet, threads: usize) {
     }
 }
 
-/// Aggregates `clients` sets of `params` f32 parameters (split into 64 tensors), compared with a
+/// Aggregates `clients` sets of `params` f32 parameters (one tensor each), compared with a
 /// parallel memcpy of every client's set into the same output. `threads` 0 means one per core.
 ///
 /// The baseline copies the very buffers the mean reads and writes, so both see the same
@@ -100,7 +95,7 @@ pub fn aggregate(
     let repeats = repeats.max(1);
     let bytes = 4 * params as u64;
     let inputs: Vec<ParamSet> =
-        (0..clients).map(|i| make_set(params, 1, i as f32)).collect::<Result<_, _>>()?;
+        (0..clients).map(|i| make_set(params, i as f32)).collect::<Result<_, _>>()?;
     let mut out = inputs[0].zeros_like(Some(DType::F32));
     let refs: Vec<&ParamSet> = inputs.iter().collect();
     let w = vec![1.0 / clients as f64; clients];

@@ -238,10 +238,6 @@ pub fn fused<K: Kernel>(
     };
     let layout: Vec<(String, Role, usize)> =
         reference.iter().map(|(n, t)| (n.to_string(), t.role(), t.numel())).collect();
-    let same = |p: &ParamSet| {
-        p.len() == layout.len()
-            && p.iter().zip(&layout).all(|((n, t), (ln, _, le))| n == ln && t.numel() == *le)
-    };
     let mut wide = false;
     for (kind, p) in reads
         .iter()
@@ -249,7 +245,7 @@ pub fn fused<K: Kernel>(
         .chain(updates.iter().map(|p| ("update", &**p)))
         .chain(writes.iter().map(|p| ("write", &**p)))
     {
-        if !same(p) {
+        if !reference.same_layout(p) {
             return Err(ParamError::Operands {
                 op,
                 details: format!(
@@ -546,7 +542,8 @@ impl Kernel for Finite {
 
 /// Whether every value in `p` is finite: one parallel, vectorised pass.
 pub fn is_finite(p: &ParamSet) -> bool {
-    fused("is_finite", &[p], &mut [], &mut [], &Finite).is_ok_and(|bad| bad == 0.0)
+    // A single set always matches its own layout, so the error arm cannot occur.
+    all_sets_finite(&[p]).unwrap_or(false)
 }
 
 /// Whether every value in every set is finite: one parallel pass reading all sets side by
