@@ -14,6 +14,8 @@ Subcommands:
   datasets OUT_DIR                rebuild the tiny v3.0 datasets (video and image) with LeRobot
   check-dataset DATASET_DIR       LeRobot opens a dataset folder [--frames F.safetensors from
                                   `covla dataset frames`] and compares its items with covla's
+  check-folder POLICY_DIR         LeRobot opens a covla-written policy folder with no patch;
+                                  its loss and action chunk equal `covla policy forward`'s
 
 Everything runs on CPU in float32 and is deterministic (the seeds are those the fixture READMEs
 document).
@@ -909,6 +911,80 @@ def cmd_check_dataset(args) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# check-folder
+# --------------------------------------------------------------------------------------------
+
+
+def cmd_check_folder(args) -> int:
+    """LeRobot opens a policy folder covla wrote with no patch at all (config, weights, VLM
+    config and processor from the folder's own vlm/, the saved pre/post-processors), and its
+    loss and action chunk on a seeded batch equal `covla policy forward`'s."""
+    require_lerobot()
+    import subprocess
+    import tempfile
+
+    import torch
+    from safetensors.torch import load_file, save_file
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from lerobot.processor import PolicyProcessorPipeline
+
+    d = Path(args.policy_dir)
+    policy = SmolVLAPolicy.from_pretrained(str(d), strict=True)
+    policy.eval()
+    pre = PolicyProcessorPipeline.from_pretrained(str(d), config_filename="policy_preprocessor.json")
+    PolicyProcessorPipeline.from_pretrained(str(d), config_filename="policy_postprocessor.json")
+    cfg = policy.config
+    print(f"SmolVLAPolicy.from_pretrained({str(d)!r}): "
+          f"{sum(p.numel() for p in policy.parameters())} parameters; processors "
+          f"{[type(s).__name__ for s in pre.steps]}")
+    g = torch.Generator().manual_seed(args.seed)
+    b = args.batch
+    obs = {}
+    for k, f in cfg.input_features.items():
+        if k.startswith("observation.images.empty_camera_"):
+            continue
+        if f.type.name == "VISUAL":
+            obs[k] = torch.rand((b, *f.shape), generator=g)
+        elif k == "observation.state":
+            obs[k] = torch.randn((b, *f.shape), generator=g)
+    obs["task"] = ["pick up the black bowl and place it on the plate"] * b
+    batch = pre(obs)
+    inputs = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+    ad = cfg.output_features["action"].shape[0]
+    inputs["action"] = torch.randn((b, cfg.chunk_size, ad), generator=g)
+    inputs["action_is_pad"] = torch.zeros((b, cfg.chunk_size), dtype=torch.bool)
+    inputs["action_is_pad"][0, -3:] = True
+    inputs["noise_train"] = torch.randn((b, cfg.chunk_size, cfg.max_action_dim), generator=g)
+    inputs["time_train"] = torch.rand((b,), generator=g) * 0.9 + 0.05
+    inputs["noise_sample"] = torch.randn((b, cfg.chunk_size, cfg.max_action_dim), generator=g)
+    with torch.no_grad():
+        loss, _ = policy.forward(dict(inputs), noise=inputs["noise_train"], time=inputs["time_train"])
+        chunk = policy.predict_action_chunk(dict(inputs), noise=inputs["noise_sample"])
+    work = Path(tempfile.mkdtemp(prefix="covla-check-folder-"))
+    stored = {k: (v.to(torch.uint8) if v.dtype == torch.bool else v).contiguous() for k, v in inputs.items()}
+    save_file(stored, str(work / "inputs.safetensors"))
+    r = subprocess.run([args.covla, "policy", "forward", "--policy", str(d), "--inputs",
+                        str(work / "inputs.safetensors"), "--out", str(work / "out.safetensors")],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        raise GoldenError(f"covla policy forward failed: {r.stderr.strip()}")
+    mine = load_file(str(work / "out.safetensors"))
+    failures = []
+    for name, got in (("loss", loss.reshape(1)), ("predict_action_chunk", chunk)):
+        d_ = max_diff(got, mine[name])
+        ident = tensor_bytes(got.contiguous()) == tensor_bytes(mine[name].contiguous())
+        ok = ident or d_ <= args.atol
+        print(f"  {name:<22} LeRobot vs covla max|diff| {d_:.3e}  "
+              f"{'identical' if ident else ('ok (atol %g)' % args.atol if ok else 'FAIL')}")
+        if not ok:
+            failures.append(name)
+    if failures:
+        raise GoldenError(f"check-folder failed: {', '.join(failures)}")
+    print("check-folder: OK (LeRobot opens the folder unpatched and agrees with covla)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 
 
 def main(argv=None) -> int:
@@ -952,6 +1028,15 @@ def main(argv=None) -> int:
     p.add_argument("--video-backend", default=None, help="torchcodec or pyav (lerobot's default)")
     p.add_argument("--video-tol", type=float, default=3.0, help="in 1/255 units (default 3)")
     p.set_defaults(fn=cmd_check_dataset)
+
+    p = sub.add_parser("check-folder",
+                       help="LeRobot opens a covla-written policy folder unpatched; same numbers")
+    p.add_argument("policy_dir")
+    p.add_argument("--covla", default="target/release/covla", help="the covla binary")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--atol", type=float, default=1e-5)
+    p.set_defaults(fn=cmd_check_folder)
 
     args = ap.parse_args(argv)
     try:

@@ -42,6 +42,8 @@ pub struct ServerArgs {
     /// Seconds to wait for every registered client before round 1 (then `min_clients` do).
     #[arg(long, default_value_t = 600.0)]
     join_timeout_s: f64,
+    #[command(flatten)]
+    model: crate::util::ModelArgs,
 }
 
 /// `covla client` flags.
@@ -56,6 +58,8 @@ pub struct ClientArgs {
     /// The run (label) being served.
     #[arg(long)]
     run: String,
+    #[command(flatten)]
+    model: crate::util::ModelArgs,
     /// The LeRobot dataset this site trains on.
     #[arg(long)]
     data: PathBuf,
@@ -107,7 +111,8 @@ fn report(p: DeployProgress) {
 
 /// Runs `covla server`.
 pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
-    let cfg = ExperimentConfig::from_file(&a.config)?;
+    let mut cfg = ExperimentConfig::from_file(&a.config)?;
+    a.model.apply(&mut cfg)?;
     let security = a.tls.security(a.bind.ip())?;
     if !(a.join_timeout_s.is_finite() && a.join_timeout_s >= 0.0) {
         bail!("--join-timeout-s must be a non-negative number of seconds");
@@ -138,7 +143,8 @@ pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
 
 /// Runs `covla client`.
 pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
-    let cfg = ExperimentConfig::from_file(&a.config)?;
+    let mut cfg = ExperimentConfig::from_file(&a.config)?;
+    a.model.apply(&mut cfg)?;
     let credential = ClientCredential::load(&a.credentials)?;
     if !(a.reconnect_s.is_finite() && a.reconnect_s >= 0.0) {
         bail!("--reconnect-s must be a non-negative number of seconds");

@@ -49,12 +49,49 @@ pub enum Policy {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Writes a random-weight policy folder of a published architecture, openable offline by
+    /// covla and LeRobot: config.json, model.safetensors, processors without stats, and the
+    /// VLM's config with a byte-level stand-in tokenizer under `vlm/`.
+    Init {
+        /// The architecture: `smolvla_base` (SmolVLM2-500M cut to 16 layers plus the action
+        /// expert, 450,046,176 parameters).
+        #[arg(long, default_value = "smolvla_base")]
+        like: String,
+        /// Output folder (replaced atomically when it exists and `--force` is given).
+        #[arg(long)]
+        out: PathBuf,
+        /// Cut the VLM text model, the expert and the vision tower to N layers each, every
+        /// width kept (small full-width models for tests).
+        #[arg(long)]
+        layers: Option<i64>,
+        /// Features: `smolvla_base` (three 256x256 cameras observation.images.camera{1,2,3},
+        /// state 6, action 6) or `libero` (observation.images.image and .image2 at 256x256,
+        /// state 8, action 7); `--camera`, `--state-dim` and `--action-dim` override them.
+        #[arg(long, default_value = "smolvla_base")]
+        features: String,
+        /// Camera `KEY[:HxW]` (repeat for several; default size 256x256).
+        #[arg(long = "camera")]
+        cameras: Vec<String>,
+        /// `observation.state` width.
+        #[arg(long)]
+        state_dim: Option<usize>,
+        /// `action` width.
+        #[arg(long)]
+        action_dim: Option<usize>,
+        /// Seed of the random weights.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Replace an existing folder.
+        #[arg(long)]
+        force: bool,
+    },
     /// Training-step time (forward + backward + clipping + AdamW, LeRobot's default
     /// expert-only mode) and peak RSS on the CPU, against LeRobot on the same batch when a
     /// Python with lerobot 0.6.1 is given.
     Bench {
-        /// Configs: `tiny` (the test fixture's) and `mid` (VLM hidden 256, 4 layers, expert
-        /// 192, two 128x128 cameras, chunk 50).
+        /// Configs: `tiny` (the test fixture's), `mid` (VLM hidden 256, 4 layers, expert
+        /// 192, two 128x128 cameras, chunk 50), `base` (smolvla_base, LIBERO-shaped: two
+        /// 256x256 cameras, state 8, action 7) and `base-lN` (the same cut to N layers).
         #[arg(long, value_delimiter = ',', default_values_t = vec!["tiny".to_string(), "mid".to_string()])]
         config: Vec<String>,
         /// Batch size.
@@ -78,17 +115,22 @@ pub enum Policy {
     },
 }
 
-fn vlm_config_path(dir: &Path, given: Option<&PathBuf>) -> anyhow::Result<PathBuf> {
+/// The VLM config: `--vlm-config`, else a `vlm_config.json` beside the folder (the golden
+/// fixtures' layout), else what [`covla_policies::pretrained::resolve_policy`] finds (the
+/// folder's own `vlm/`, or `vlm_model_name` in the hub cache).
+fn vlm_config_of(dir: &Path, given: Option<&PathBuf>) -> anyhow::Result<VlmConfig> {
     if let Some(p) = given {
-        return Ok(p.clone());
+        return Ok(VlmConfig::from_file(p)?);
     }
-    let candidates = [dir.join("vlm_config.json"), dir.join("../vlm_config.json")];
-    candidates.iter().find(|p| p.is_file()).cloned().with_context(|| {
-        format!(
-            "no vlm_config.json in {} or its parent; pass --vlm-config (the VLM's config.json)",
-            dir.display()
-        )
-    })
+    let beside = [dir.join("vlm_config.json"), dir.join("../vlm_config.json")];
+    if let Some(p) = beside.iter().find(|p| p.is_file()) {
+        return Ok(VlmConfig::from_file(p)?);
+    }
+    let files = covla_policies::pretrained::resolve_policy(&dir.display().to_string(), None)
+        .with_context(|| {
+            format!("finding the VLM config of {} (or pass --vlm-config)", dir.display())
+        })?;
+    Ok(files.vlm_config)
 }
 
 fn load(
@@ -96,8 +138,7 @@ fn load(
     adapter: Option<&PathBuf>,
     vlm: Option<&PathBuf>,
 ) -> anyhow::Result<SmolVlaPolicy> {
-    let vlm_path = vlm_config_path(dir, vlm)?;
-    let vlm_config = VlmConfig::from_file(&vlm_path)?;
+    let vlm_config = vlm_config_of(dir, vlm)?;
     let mut p = SmolVlaPolicy::load(dir, vlm_config, Device::Cpu)
         .with_context(|| format!("loading the policy in {}", dir.display()))?;
     if let Some(a) = adapter {
@@ -130,6 +171,45 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             tch::Tensor::write_safetensors(&outs, out)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} tensors to {}", outs.len(), out.display());
+        }
+        Policy::Init {
+            like,
+            out,
+            layers,
+            features,
+            cameras,
+            state_dim,
+            action_dim,
+            seed,
+            force,
+        } => {
+            use covla_policies::smolvla::presets::{PresetFeatures, parse_cameras, smolvla_base};
+            if like != "smolvla_base" {
+                anyhow::bail!("--like `{like}`: known architectures: smolvla_base");
+            }
+            let mut f = match features.as_str() {
+                "smolvla_base" => PresetFeatures::smolvla_base(),
+                "libero" => PresetFeatures::libero(),
+                o => anyhow::bail!("--features `{o}`: known: smolvla_base, libero"),
+            };
+            if !cameras.is_empty() {
+                f.cameras = parse_cameras(cameras)?;
+            }
+            f.state_dim = state_dim.unwrap_or(f.state_dim);
+            f.action_dim = action_dim.unwrap_or(f.action_dim);
+            if out.exists() && !force {
+                anyhow::bail!("{} exists; pass --force to replace it", out.display());
+            }
+            let (config, vlm) = smolvla_base(&f, *layers)?;
+            let t0 = std::time::Instant::now();
+            let info = covla_policies::pretrained::init_random_folder(out, config, vlm, *seed)?;
+            println!(
+                "wrote {} ({} parameters, {} trainable by default, {:.1} s)",
+                out.display(),
+                info.0,
+                info.1,
+                t0.elapsed().as_secs_f64()
+            );
         }
         Policy::Bench { config, batch, steps, warmup, threads, lerobot_python, work_dir } => {
             let work = work_dir.clone().unwrap_or_else(|| {
@@ -190,6 +270,19 @@ fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
 /// the tiny fixture's.
 fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
     use serde_json::json;
+    if let Some(rest) = name.strip_prefix("base") {
+        use covla_policies::smolvla::presets::{PresetFeatures, smolvla_base};
+        let layers = match rest.strip_prefix("-l") {
+            Some(n) => Some(n.parse::<i64>().with_context(|| format!("bench config `{name}`"))?),
+            None if rest.is_empty() => None,
+            None => anyhow::bail!("unknown bench config `{name}` (base, base-lN)"),
+        };
+        let (c, v) = smolvla_base(&PresetFeatures::libero(), layers)?;
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.json"), c.to_json()?)?;
+        std::fs::write(dir.join("vlm_config.json"), v.to_hf_json()?)?;
+        return Ok(());
+    }
     let f = fixture_dir();
     let mut cfg = read_json(&f.join("policy/config.json"))?;
     let mut vlm = read_json(&f.join("vlm_config.json"))?;
@@ -218,7 +311,7 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
             v["num_hidden_layers"] = json!(2);
             v["image_size"] = json!(128);
         }
-        other => anyhow::bail!("unknown bench config `{other}` (tiny, mid)"),
+        other => anyhow::bail!("unknown bench config `{other}` (tiny, mid, base, base-lN)"),
     }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&cfg)?)?;

@@ -14,8 +14,7 @@ use covla_net::{
 };
 use covla_policies::PolicyError;
 use covla_policies::nn::Device;
-use covla_policies::tabletop::{RawImage, RawQuery, TabletopSmolVla};
-use covla_tabletop::{ACTION_DIM, STATE_DIM};
+use covla_policies::runner::{PolicyRunner, RawImage, RawQuery};
 
 /// Sessions kept at once; a Reset beyond this reuses the least recently used session's slot,
 /// so a client that never reuses session names cannot grow the server without bound.
@@ -64,8 +63,12 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             args.registry.display()
         );
     }
-    let policy = covla_policies::tabletop::load_policy_dir(&args.policy, device)
+    let loaded = covla_policies::pretrained::load_policy_dir(&args.policy, device)
         .with_context(|| format!("loading policy {}", args.policy.display()))?;
+    let mut policy = PolicyRunner::new(loaded.policy, loaded.tokenizer)?;
+    if let Some(p) = loaded.processors {
+        policy = policy.with_processors(p);
+    }
     let name = args
         .policy
         .file_name()
@@ -118,14 +121,14 @@ struct Served {
 }
 
 struct State {
-    policy: TabletopSmolVla,
+    policy: PolicyRunner,
     /// Session name -> (slot, last use); slots are dense, `0..sessions.len()`.
     sessions: HashMap<String, (usize, u64)>,
     clock: u64,
 }
 
 impl Served {
-    fn new(policy: TabletopSmolVla, name: &str) -> anyhow::Result<Self> {
+    fn new(policy: PolicyRunner, name: &str) -> anyhow::Result<Self> {
         let info = describe(&policy, name)?;
         Ok(Self { info, state: Mutex::new(State { policy, sessions: HashMap::new(), clock: 0 }) })
     }
@@ -140,8 +143,8 @@ impl Served {
 }
 
 /// The service description from the policy's config: every camera with its HWC shape, the
-/// tabletop's state and action sizes, the chunk and the actions returned per call.
-fn describe(policy: &TabletopSmolVla, name: &str) -> anyhow::Result<PolicyDescription> {
+/// state and action widths, the chunk and the actions returned per call.
+fn describe(policy: &PolicyRunner, name: &str) -> anyhow::Result<PolicyDescription> {
     let config = &policy.policy.config;
     let mut images = Vec::new();
     for key in config.image_features() {
@@ -161,8 +164,8 @@ fn describe(policy: &TabletopSmolVla, name: &str) -> anyhow::Result<PolicyDescri
     Ok(PolicyDescription {
         name: name.to_owned(),
         images,
-        state_dim: u32::try_from(STATE_DIM)?,
-        action_dim: u32::try_from(ACTION_DIM)?,
+        state_dim: u32::try_from(policy.state_dim())?,
+        action_dim: u32::try_from(policy.action_dim())?,
         chunk_size: chunk,
         n_action_steps: steps,
     })

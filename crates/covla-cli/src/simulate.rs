@@ -32,6 +32,11 @@ pub struct Args {
     /// Override the master seed.
     #[arg(long)]
     seed: Option<u64>,
+    /// Train on this LeRobot dataset folder (`data.source = "lerobot"`, `data.path`).
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[command(flatten)]
+    model: crate::util::ModelArgs,
 }
 
 fn load(a: &Args) -> anyhow::Result<Option<ExperimentConfig>> {
@@ -51,6 +56,13 @@ fn load(a: &Args) -> anyhow::Result<Option<ExperimentConfig>> {
     if let Some(s) = a.seed {
         cfg.seed = s;
     }
+    if let Some(d) = &a.data {
+        cfg.data.source = covla_runtime::config::DataSource::Lerobot;
+        cfg.data.path = Some(d.clone());
+        cfg.eval.episodes_per_task = 0;
+    }
+    a.model.apply(&mut cfg)?;
+    cfg.validate("the command line")?;
     Ok(Some(cfg))
 }
 

@@ -33,3 +33,33 @@ impl TlsArgs {
         })
     }
 }
+
+/// Model flags every training command shares; they override the experiment file's `[model]`.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct ModelArgs {
+    /// Start from this SmolVLA policy folder or hub id in the Hugging Face cache
+    /// (`lerobot/smolvla_base`; `model.init`).
+    #[arg(long)]
+    pub init: Option<std::path::PathBuf>,
+    /// Map a dataset camera onto the policy's: `DATASET_KEY=POLICY_KEY` (repeatable;
+    /// `model.rename_map`).
+    #[arg(long = "rename", value_name = "FROM=TO")]
+    pub rename: Vec<String>,
+}
+
+impl ModelArgs {
+    /// Applies the flags to `cfg`.
+    pub fn apply(&self, cfg: &mut covla_runtime::ExperimentConfig) -> anyhow::Result<()> {
+        if let Some(i) = &self.init {
+            cfg.model.init = Some(i.clone());
+        }
+        for r in &self.rename {
+            let (from, to) =
+                r.split_once('=').filter(|(a, b)| !a.is_empty() && !b.is_empty()).ok_or_else(
+                    || anyhow::anyhow!("--rename {r:?}: expected DATASET_KEY=POLICY_KEY"),
+                )?;
+            cfg.model.rename_map.insert(from.to_owned(), to.to_owned());
+        }
+        Ok(())
+    }
+}

@@ -60,7 +60,9 @@ fn policy_dir(dir: &Path) -> PathBuf {
     stats.insert("action".into(), feature(&[10.0, -5.0, 2.0], &[3.0, 0.5, 2.0]));
     let processors = PolicyProcessors::from_dataset_stats(&policy.config, &stats, None).unwrap();
     let out = dir.join("policy");
-    save_policy_dir(&out, &policy, &tabletop_tokenizer_json().unwrap(), &processors).unwrap();
+    let tok =
+        covla_policies::tokenizer::TokenizerFiles::from_json(tabletop_tokenizer_json().unwrap());
+    save_policy_dir(&out, &policy, &tok, &processors).unwrap();
     out
 }
 

@@ -201,17 +201,21 @@ impl Kernel for FedAdmmServer {
 // `b.reads[o][k]` inside the loop makes the compiler reload the slice from the `Vec` each
 // iteration (the writes might alias it), which keeps the loop scalar.
 
-/// Client dual update: reads `[x̂, z]`, updates `[u]`, writes `[z − u]`; returns ‖x̂ − z‖².
+/// Client dual update: reads `[u, x̂, z]`, writes `[u + x̂ − z, z − (u + x̂ − z)]` (the new dual
+/// and the prox centre) into fresh buffers, so the old state survives a failed round; returns
+/// ‖x̂ − z‖².
 struct Dual;
 
 impl Kernel for Dual {
     fn apply<T: Float>(&self, b: &mut Block<'_, T>) -> f64 {
         let n = b.len;
-        let (xh, z) = (&b.reads[0][..n], &b.reads[1][..n]);
-        let (u, c) = (&mut b.updates[0][..n], &mut b.writes[0][..n]);
+        let (u0, xh, z) = (&b.reads[0][..n], &b.reads[1][..n], &b.reads[2][..n]);
+        let (first, rest) = b.writes.split_at_mut(1);
+        let (u, c) = (&mut first[0][..n], &mut rest[0][..n]);
         for k in 0..n {
-            u[k] += xh[k] - z[k];
-            c[k] = z[k] - u[k];
+            let v = u0[k] + (xh[k] - z[k]);
+            u[k] = v;
+            c[k] = z[k] - v;
         }
         sum_sq_diff(xh, z)
     }
@@ -596,20 +600,29 @@ impl CoVlaClient {
         let spec = z.spec();
         let sdt = state_dtype(z);
         let first = self.dual.is_none();
-        let mut u = self.dual.take().unwrap_or_else(|| z.zeros_like(Some(sdt)));
-        let mut xhat = self.xhat.take().unwrap_or_else(|| z.cast(sdt));
-        // u ← u + x̂ − z; centre v = z − u; ‖x̂ − z‖² is the previous round's primal residual.
-        let mut center = z.zeros_like(Some(sdt));
-        let primal_sq = fused("co_vla.dual", &[&xhat, z], &mut [&mut u], &mut [&mut center], &Dual);
-        let primal_sq = match primal_sq {
-            Ok(v) => v,
-            Err(e) => {
-                // Keep the state intact when the broadcast does not fit it.
-                self.dual = Some(u);
-                self.xhat = Some(xhat);
-                return Err(e.into());
+        // The round's new state goes into fresh buffers and replaces (u, x̂) only when it
+        // completes: a client whose training fails keeps its duals and relaxed iterate, so the
+        // next round continues the ADMM iteration instead of restarting it from u = 0.
+        let zeros = z.zeros_like(Some(sdt));
+        let first_xhat;
+        let (u_old, xhat_old) = match (&self.dual, &self.xhat) {
+            (Some(u), Some(x)) => (u, x),
+            _ => {
+                first_xhat = z.cast(sdt);
+                (&zeros, &first_xhat)
             }
         };
+        // u ← u + x̂ − z; centre v = z − u; ‖x̂ − z‖² is the previous round's primal residual.
+        let mut u = z.zeros_like(Some(sdt));
+        let mut center = z.zeros_like(Some(sdt));
+        let primal_sq = fused(
+            "co_vla.dual",
+            &[u_old, xhat_old, z],
+            &mut [],
+            &mut [&mut u, &mut center],
+            &Dual,
+        )?;
+        drop(zeros);
         if first || self.cfg.warm_start == WarmStart::Consensus {
             trainer.load(z).map_err(FedError::Train)?;
         }
@@ -617,7 +630,9 @@ impl CoVlaClient {
         let x = Self::local_params(trainer, &spec)?;
         let alpha = self.cfg.alpha;
         let mut s = z.zeros_like(None);
-        // x̂ = αx + (1 − α)z; s = x̂ + u; ‖x − z‖² is the consensus gap.
+        // x̂ = αx + (1 − α)z into the centre's buffer (no longer needed); s = x̂ + u; ‖x − z‖²
+        // is the consensus gap.
+        let mut xhat = center;
         let gap_sq = fused(
             "co_vla.relax",
             &[&x, z, &u],

@@ -259,3 +259,74 @@ fn co_vla_refuses_a_nonfinite_initial_model() {
         .to_string();
     assert!(err.contains("initial model") && err.contains("`x`"), "{err}");
 }
+
+/// A trainer whose `train` fails while `fail` is set, touching nothing.
+struct Flaky {
+    inner: Box<dyn covla_fed::LocalTrainer>,
+    fail: bool,
+}
+
+impl covla_fed::LocalTrainer for Flaky {
+    fn load(&mut self, p: &ParamSet) -> Result<(), covla_fed::TrainError> {
+        self.inner.load(p)
+    }
+    fn params(&self) -> Result<ParamSet, covla_fed::TrainError> {
+        self.inner.params()
+    }
+    fn train(
+        &mut self,
+        job: &covla_fed::LocalJob<'_>,
+    ) -> Result<covla_fed::LocalReport, covla_fed::TrainError> {
+        if self.fail {
+            return Err("the data loader died".into());
+        }
+        self.inner.train(job)
+    }
+    fn reset_optimizer(&mut self) {
+        self.inner.reset_optimizer();
+    }
+    fn num_samples(&self) -> u64 {
+        self.inner.num_samples()
+    }
+}
+
+#[test]
+fn a_co_vla_client_whose_training_fails_keeps_its_duals_and_relaxed_iterate() {
+    let p = QuadraticProblem::random(2, 3, 7, true);
+    let cfg = StrategyConfig::CoVla(CoVlaConfig { rho: 1.0, alpha: 1.6, ..Default::default() });
+    let bc = |round: u64, v: f64| covla_fed::Broadcast {
+        round,
+        params: x(vec![v; p.dim()]),
+        loss_scale: 1.0,
+    };
+    let trainer =
+        || Flaky { inner: p.trainers(LocalSolver::Exact, DType::F64).remove(0), fail: false };
+    let (mut a, mut ta) = (cfg.client(0).unwrap(), trainer());
+    a.run_round(&bc(0, 0.0), &mut ta, 1).unwrap();
+    let saved = a.state().unwrap();
+    assert!(saved.sets.contains_key("dual") && saved.sets.contains_key("xhat"));
+    // Round 1 fails on a; its state is exactly what it was after round 0.
+    ta.fail = true;
+    let e = a.run_round(&bc(1, 0.5), &mut ta, 1).unwrap_err();
+    assert!(e.to_string().contains("loader"), "{e}");
+    assert_eq!(a.state().unwrap(), saved);
+    // Retried, it uploads what a client restored from that state uploads.
+    ta.fail = false;
+    let ua = a.run_round(&bc(1, 0.5), &mut ta, 1).unwrap();
+    let mut b = cfg.client(0).unwrap();
+    b.restore(&saved).unwrap();
+    let mut tb_ref = trainer();
+    tb_ref
+        .inner
+        .load(&{
+            // b's local iterate is a's after round 0 (warm start from the local iterate).
+            let mut t0 = trainer();
+            let mut c = cfg.client(0).unwrap();
+            c.run_round(&bc(0, 0.0), &mut t0, 1).unwrap();
+            t0.inner.params().unwrap()
+        })
+        .unwrap();
+    let ub = b.run_round(&bc(1, 0.5), &mut tb_ref, 1).unwrap();
+    assert_eq!(ua.params, ub.params);
+    assert_eq!(a.state().unwrap(), b.state().unwrap());
+}

@@ -60,11 +60,11 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     })?;
     // The model call alone, on a prepared batch (no image conversion or tokenisation).
     let batch16 = p.batch(&inputs)?;
-    let c = &p.policy.config;
+    let c = &p.runner.policy.config;
     let noise =
         Tensor::randn([16, c.chunk_size, c.max_action_dim], (Kind::Float, tch::Device::Cpu));
     let model_only = median_ms(reps, || {
-        let _ = p.policy.predict_action_chunk(&batch16, Some(&noise))?;
+        let _ = p.runner.policy.predict_action_chunk(&batch16, Some(&noise))?;
         Ok(())
     })?;
     let prep = median_ms(reps, || {
@@ -74,7 +74,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
 
     // Training at batch 8.
     let mut batch = p.batch(&inputs[..8])?;
-    let c = &p.policy.config;
+    let c = &p.runner.policy.config;
     batch.insert(
         ACTION.into(),
         Tensor::randn([8, c.chunk_size, 3], (Kind::Float, tch::Device::Cpu)),
@@ -85,7 +85,8 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     );
     let mut settings = TrainSettings::smolvla(c, 1000);
     settings.schedule = None;
-    let mut tr = SmolVlaTrainer::new(p.policy, InMemoryBatches::new(vec![batch], 8), settings);
+    let mut tr =
+        SmolVlaTrainer::new(p.runner.policy, InMemoryBatches::new(vec![batch], 8), settings);
     for _ in 0..2 {
         tr.train_step(1.0, None)?;
     }

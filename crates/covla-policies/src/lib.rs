@@ -5,6 +5,7 @@
 //! LeRobot's state-dict keys. CPU and CUDA run the same code, selected by [`nn::Device`].
 
 mod error;
+pub mod features;
 pub mod forward;
 pub mod hub;
 pub mod info;
@@ -12,6 +13,7 @@ pub mod lora;
 pub mod nn;
 pub mod pretrained;
 pub mod processor;
+pub mod runner;
 pub mod smolvla;
 pub mod st_torch;
 pub mod tabletop;

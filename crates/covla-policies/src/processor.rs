@@ -420,6 +420,13 @@ impl PolicyProcessors {
     /// Writes `policy_preprocessor.json` and `policy_postprocessor.json` with their state files
     /// into `dir`, in LeRobot 0.6.1's step order for SmolVLA (so LeRobot loads them too).
     pub fn save(&self, dir: &Path) -> Result<()> {
+        self.save_naming_tokenizer(dir, None)
+    }
+
+    /// [`Self::save`] with the tokenizer step's `tokenizer_name` replaced by `tokenizer_name`
+    /// (a policy folder names its own tokenizer by absolute path, which LeRobot resolves from
+    /// any working directory).
+    pub fn save_naming_tokenizer(&self, dir: &Path, tokenizer_name: Option<&str>) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
         let device = serde_json::json!({"registry_name": "device_processor",
             "config": {"device": "cpu", "float_dtype": null}});
@@ -437,8 +444,8 @@ impl PolicyProcessors {
                 "padding": match t.padding { PadTo::Longest => "longest", PadTo::MaxLength => "max_length" },
                 "truncation": true,
             });
-            if let Some(n) = &t.tokenizer_name {
-                cfg["tokenizer_name"] = serde_json::Value::from(n.as_str());
+            if let Some(n) = tokenizer_name.or(t.tokenizer_name.as_deref()) {
+                cfg["tokenizer_name"] = serde_json::Value::from(n);
             }
             pre.push(serde_json::json!({"registry_name": "tokenizer_processor", "config": cfg}));
         }

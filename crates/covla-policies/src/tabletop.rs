@@ -7,13 +7,13 @@
 //! values), instruction -> newline rule + tokenizer; then the normaliser, `predict_action_chunk`
 //! with per-episode seeded noise, the unnormaliser, and the first `n_action_steps` actions.
 
-use covla_tabletop::rng::SplitMix64;
 use covla_tabletop::{ACTION_DIM, Action, Policy, PolicyInput, STATE_DIM, Suite, TaskInfo};
 
-use crate::nn::{Device, Kind, Tensor};
-use crate::processor::{Normalizer, PolicyProcessors};
+use crate::nn::Device;
+use crate::processor::PolicyProcessors;
+pub use crate::runner::{PolicyRunner, RawImage, RawQuery};
 use crate::smolvla::config::{Feature, Ordered, TextConfig, VisionConfig};
-use crate::smolvla::policy::{OBS_STATE, OBS_TOKEN_MASK, OBS_TOKENS};
+use crate::smolvla::policy::OBS_STATE;
 use crate::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 use crate::tokenizer::{LanguageTokenizer, PadTo, word_level_json};
 use crate::{PolicyError, Result};
@@ -160,29 +160,38 @@ pub fn tiny_tabletop_policy(
     Ok((policy, tokenizer))
 }
 
-/// SmolVLA as a tabletop [`Policy`]: one `predict_action_chunk` per `act_batch` call.
+/// SmolVLA as a tabletop [`Policy`]: one `predict_action_chunk` per `act_batch` call, through
+/// the same [`PolicyRunner`] that serves a remote simulator.
 #[derive(Debug)]
 pub struct TabletopSmolVla {
-    /// The model.
-    pub policy: SmolVlaPolicy,
-    /// The language tokenizer.
-    pub tokenizer: LanguageTokenizer,
-    /// Input normaliser (state); `None` leaves inputs as they are.
-    pub normalizer: Option<Normalizer>,
-    /// Output unnormaliser (actions); `None` leaves actions as predicted.
-    pub unnormalizer: Option<Normalizer>,
-    noise: Vec<SplitMix64>,
+    /// The model with its tokenizer, processors and per-slot noise.
+    pub runner: PolicyRunner,
+    /// Policy camera keys of the tabletop's top and wrist cameras.
+    cameras: [String; 2],
 }
 
 impl TabletopSmolVla {
     /// Wraps a policy whose features are the tabletop's (two cameras under [`TOP_IMAGE`] and
     /// [`WRIST_IMAGE`], a [`STATE_DIM`] state, an [`ACTION_DIM`] action).
     pub fn new(policy: SmolVlaPolicy, tokenizer: LanguageTokenizer) -> Result<Self> {
+        Self::renamed(policy, tokenizer, &Default::default())
+    }
+
+    /// [`Self::new`] for a policy whose cameras have other names: `rename` maps the tabletop's
+    /// keys ([`TOP_IMAGE`], [`WRIST_IMAGE`]) onto the policy's, as in training.
+    pub fn renamed(
+        policy: SmolVlaPolicy,
+        tokenizer: LanguageTokenizer,
+        rename: &crate::features::RenameMap,
+    ) -> Result<Self> {
         let c = &policy.config;
         let cams = c.image_features();
-        if !cams.iter().any(|k| k == TOP_IMAGE || k == WRIST_IMAGE) {
+        let key = |k: &str| rename.get(k).cloned().unwrap_or_else(|| k.to_owned());
+        let cameras = [key(TOP_IMAGE), key(WRIST_IMAGE)];
+        if !cams.iter().any(|k| cameras.contains(k)) {
             return Err(PolicyError::Config(format!(
-                "the policy's cameras {cams:?} include neither {TOP_IMAGE} nor {WRIST_IMAGE}"
+                "the policy's cameras {cams:?} include neither {} nor {}",
+                cameras[0], cameras[1]
             )));
         }
         let state = c.input_features.get(OBS_STATE).and_then(|f| f.shape.first().copied());
@@ -197,138 +206,24 @@ impl TabletopSmolVla {
                 c.action_dim()?
             )));
         }
-        if c.n_action_steps == 0 {
-            return Err(PolicyError::Config("n_action_steps is 0".into()));
-        }
-        Ok(Self { policy, tokenizer, normalizer: None, unnormalizer: None, noise: Vec::new() })
+        Ok(Self { runner: PolicyRunner::new(policy, tokenizer)?, cameras })
     }
 
     /// Uses a policy folder's saved normaliser and unnormaliser.
     pub fn with_processors(mut self, p: PolicyProcessors) -> Self {
-        self.normalizer = Some(p.normalizer);
-        self.unnormalizer = Some(p.unnormalizer);
+        self.runner = self.runner.with_processors(p);
         self
     }
 
-    /// The model batch for some queries: images (B, 3, H, W) f32 in [0, 1], state (B, 4),
-    /// tokens (B, T) int64 and mask (B, T) bool, normalised when a normaliser is set; on the
-    /// policy's device.
+    /// The model batch for some tabletop inputs (see [`PolicyRunner::batch_raw`]).
     pub fn batch(&self, inputs: &[PolicyInput<'_>]) -> Result<Batch> {
-        let images = tabletop_images(inputs);
-        self.batch_raw(&raw_queries(inputs, &images))
+        let images = tabletop_images(&self.cameras, inputs);
+        self.runner.batch_raw(&raw_queries(inputs, &images))
     }
 
-    /// [`Self::batch`] for queries that come without a tabletop scene (a remote simulator):
-    /// every camera of the policy that the queries carry, HWC u8 -> CHW f32 / 255; cameras no
-    /// query carries are left out (the model pads them as `empty_cameras` says).
-    pub fn batch_raw(&self, queries: &[RawQuery<'_>]) -> Result<Batch> {
-        let dev = self.policy.store.device().tch();
-        let mut batch = Batch::new();
-        for key in self.policy.config.image_features() {
-            let found: Vec<Option<&RawImage<'_>>> =
-                queries.iter().map(|q| q.images.iter().find(|i| i.key == key)).collect();
-            if found.iter().all(Option::is_none) {
-                continue;
-            }
-            let mut planes = Vec::with_capacity(queries.len());
-            for (q, img) in queries.iter().zip(found) {
-                let img = img.ok_or_else(|| {
-                    PolicyError::Input(format!("slot {}: image {key} is missing", q.slot))
-                })?;
-                if img.height.checked_mul(img.width).and_then(|n| n.checked_mul(3))
-                    != Some(img.data.len())
-                {
-                    return Err(PolicyError::Input(format!(
-                        "slot {}: image {key} has {} bytes, {}x{}x3 needs {}",
-                        q.slot,
-                        img.data.len(),
-                        img.height,
-                        img.width,
-                        img.height.saturating_mul(img.width).saturating_mul(3)
-                    )));
-                }
-                let (h, w) = (img.height as i64, img.width as i64);
-                planes.push(Tensor::f_from_slice(img.data)?.f_reshape([h, w, 3])?);
-            }
-            // LeRobot's env preprocessing: HWC u8 -> CHW float32 / 255.
-            let t = Tensor::f_stack(&planes, 0)?
-                .f_permute([0, 3, 1, 2])?
-                .f_contiguous()?
-                .f_to_kind(Kind::Float)?
-                .f_div_scalar(255.0)?;
-            batch.insert(key, t.f_to_device(dev)?);
-        }
-        let mut state = Vec::with_capacity(queries.len() * STATE_DIM);
-        for q in queries {
-            if q.state.len() != STATE_DIM {
-                return Err(PolicyError::Input(format!(
-                    "slot {}: state has {} values, expected {STATE_DIM}",
-                    q.slot,
-                    q.state.len()
-                )));
-            }
-            state.extend_from_slice(q.state);
-        }
-        let state =
-            Tensor::f_from_slice(&state)?.f_reshape([queries.len() as i64, STATE_DIM as i64])?;
-        batch.insert(OBS_STATE.into(), state.f_to_device(dev)?);
-        let tasks: Vec<&str> = queries.iter().map(|q| q.instruction).collect();
-        let (ids, mask) = self.tokenizer.tokenize(&tasks)?;
-        batch.insert(OBS_TOKENS.into(), ids.f_to_device(dev)?);
-        batch.insert(OBS_TOKEN_MASK.into(), mask.f_to_device(dev)?);
-        if let Some(n) = &self.normalizer {
-            n.normalize(&mut batch)?;
-        }
-        Ok(batch)
-    }
-
-    /// Noise (B, chunk, max_action_dim) ~ N(0, 1) from each slot's episode generator, so a
-    /// slot's rollout depends on its episode seed only.
-    fn noise(&mut self, queries: &[RawQuery<'_>]) -> Result<Tensor> {
-        let c = &self.policy.config;
-        let per = (c.chunk_size * c.max_action_dim) as usize;
-        let mut v = Vec::with_capacity(per * queries.len());
-        for q in queries {
-            let rng = self
-                .noise
-                .get_mut(q.slot)
-                .ok_or_else(|| PolicyError::Input(format!("slot {} was never reset", q.slot)))?;
-            v.extend((0..per).map(|_| rng.normal()));
-        }
-        let t = Tensor::f_from_slice(&v)?.f_reshape([
-            queries.len() as i64,
-            c.chunk_size,
-            c.max_action_dim,
-        ])?;
-        Ok(t.f_to_device(self.policy.store.device().tch())?)
-    }
-
-    /// Starts a new episode on `slot`: its sampling noise restarts from `episode_seed`.
+    /// Starts a new episode on `slot` (see [`PolicyRunner::reset_slot`]).
     pub fn reset_slot(&mut self, slot: usize, episode_seed: u64) {
-        if self.noise.len() <= slot {
-            self.noise.resize(slot + 1, SplitMix64::new(0));
-        }
-        self.noise[slot] = SplitMix64::new(episode_seed);
-    }
-
-    /// The unnormalised actions, row-major (B, steps, [`ACTION_DIM`]), and `steps` (the first
-    /// `n_action_steps` of each predicted chunk).
-    fn chunks_raw(&mut self, queries: &[RawQuery<'_>]) -> Result<(Vec<f32>, usize)> {
-        let batch = self.batch_raw(queries)?;
-        let noise = self.noise(queries)?;
-        let chunk = self.policy.predict_action_chunk(&batch, Some(&noise))?;
-        let chunk = match &self.unnormalizer {
-            Some(u) => u.unnormalize_action(&chunk)?,
-            None => chunk,
-        };
-        let steps = (self.policy.config.n_action_steps as i64).min(chunk.size()[1]);
-        let chunk = chunk
-            .f_narrow(1, 0, steps)?
-            .f_to_kind(Kind::Float)?
-            .f_to_device(tch::Device::Cpu)?
-            .f_contiguous()?;
-        let flat: Vec<f32> = Vec::<f32>::try_from(chunk.f_flatten(0, -1)?)?;
-        Ok((flat, steps as usize))
+        self.runner.reset_slot(slot, episode_seed);
     }
 
     /// One action chunk (first `n_action_steps` of the predicted chunk) per input.
@@ -336,53 +231,22 @@ impl TabletopSmolVla {
         if inputs.is_empty() {
             return Ok(Vec::new());
         }
-        let images = tabletop_images(inputs);
-        let (flat, steps) = self.chunks_raw(&raw_queries(inputs, &images))?;
-        let per = steps * ACTION_DIM;
-        Ok(flat
-            .chunks(per)
-            .map(|c| c.chunks(ACTION_DIM).map(|a| Action::new(a[0], a[1], a[2])).collect())
+        let cameras = self.cameras.clone();
+        let images = tabletop_images(&cameras, inputs);
+        let chunks = self.runner.infer_batch(&raw_queries(inputs, &images))?;
+        Ok(chunks
+            .into_iter()
+            .map(|c| c.iter().map(|a| Action::new(a[0], a[1], a[2])).collect())
             .collect())
     }
-
-    /// One action chunk for a query without a tabletop scene (`covla serve`): `steps` actions
-    /// of [`ACTION_DIM`] unnormalised values, drawn with `query.slot`'s noise (see
-    /// [`Self::reset_slot`]). Same preprocessing and numbers as [`Self::act_chunks`].
-    pub fn infer_raw(&mut self, query: &RawQuery<'_>) -> Result<Vec<Vec<f32>>> {
-        let (flat, _) = self.chunks_raw(std::slice::from_ref(query))?;
-        Ok(flat.chunks(ACTION_DIM).map(<[f32]>::to_vec).collect())
-    }
 }
 
-/// A camera image of a [`RawQuery`]: u8 RGB, row-major HWC.
-#[derive(Clone, Copy, Debug)]
-pub struct RawImage<'a> {
-    /// Policy input key, e.g. [`TOP_IMAGE`].
-    pub key: &'a str,
-    /// Rows.
-    pub height: usize,
-    /// Columns.
-    pub width: usize,
-    /// `height * width * 3` bytes.
-    pub data: &'a [u8],
-}
-
-/// One observation without a tabletop scene: what a remote simulator or robot sends.
-#[derive(Clone, Copy, Debug)]
-pub struct RawQuery<'a> {
-    /// The episode slot whose noise is drawn (see [`TabletopSmolVla::reset_slot`]).
-    pub slot: usize,
-    /// Camera images; the policy's cameras are looked up by key, others are ignored.
-    pub images: &'a [RawImage<'a>],
-    /// Raw state, [`STATE_DIM`] values.
-    pub state: &'a [f32],
-    /// Task instruction.
-    pub instruction: &'a str,
-}
-
-/// The two tabletop cameras of each input, as raw images.
-fn tabletop_images<'a>(inputs: &[PolicyInput<'a>]) -> Vec<[RawImage<'a>; 2]> {
-    let raw = |key, img: &'a covla_tabletop::render::Image| RawImage {
+/// The two tabletop cameras of each input, as raw images under the policy's keys `cameras`.
+fn tabletop_images<'a>(
+    cameras: &'a [String; 2],
+    inputs: &[PolicyInput<'a>],
+) -> Vec<[RawImage<'a>; 2]> {
+    let raw = |key: &'a str, img: &'a covla_tabletop::render::Image| RawImage {
         key,
         height: img.height(),
         width: img.width(),
@@ -390,11 +254,11 @@ fn tabletop_images<'a>(inputs: &[PolicyInput<'a>]) -> Vec<[RawImage<'a>; 2]> {
     };
     inputs
         .iter()
-        .map(|i| [raw(TOP_IMAGE, &i.observation.top), raw(WRIST_IMAGE, &i.observation.wrist)])
+        .map(|i| [raw(&cameras[0], &i.observation.top), raw(&cameras[1], &i.observation.wrist)])
         .collect()
 }
 
-/// Tabletop inputs as raw queries over `images` (from [`tabletop_images`]).
+/// Tabletop inputs as raw queries over `images` (one top and one wrist image per input).
 fn raw_queries<'a>(
     inputs: &[PolicyInput<'a>],
     images: &'a [[RawImage<'a>; 2]],
@@ -443,83 +307,15 @@ impl Policy for TabletopSmolVla {
     }
 }
 
-/// Sub-folder of a saved tabletop policy holding the VLM's `config.json` and `tokenizer.json`
-/// (the tiny VLM exists nowhere on the hub, so the folder carries it).
-pub const VLM_SUBDIR: &str = "vlm";
+pub use crate::pretrained::{VLM_SUBDIR, save_policy_dir};
 
-/// Writes a complete policy folder: LeRobot's `config.json`, `model.safetensors`,
-/// `policy_preprocessor.json` / `policy_postprocessor.json` with their stats, and
-/// [`VLM_SUBDIR`]`/{config.json, tokenizer.json}`. Everything is written into a temporary
-/// sibling folder that replaces `dir` only when complete.
-pub fn save_policy_dir(
-    dir: &std::path::Path,
-    policy: &SmolVlaPolicy,
-    tokenizer_json: &str,
-    processors: &PolicyProcessors,
-) -> Result<()> {
-    let parent =
-        dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| PolicyError::io(parent, e))?;
-    let name = dir.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
-    }
-    policy.save(&tmp)?;
-    processors.save(&tmp)?;
-    let vlm = tmp.join(VLM_SUBDIR);
-    std::fs::create_dir_all(&vlm).map_err(|e| PolicyError::io(&vlm, e))?;
-    let cfg = serde_json::to_string_pretty(&policy.vlm_config)
-        .map_err(|e| PolicyError::Config(e.to_string()))?;
-    std::fs::write(vlm.join("config.json"), cfg).map_err(|e| PolicyError::io(&vlm, e))?;
-    std::fs::write(vlm.join("tokenizer.json"), tokenizer_json)
-        .map_err(|e| PolicyError::io(&vlm, e))?;
-    if dir.exists() {
-        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        std::fs::rename(dir, &old).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::remove_dir_all(&old).map_err(|e| PolicyError::io(&old, e))?;
-    } else {
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-    }
-    Ok(())
-}
-
-/// Loads a policy folder as a tabletop [`Policy`]: the VLM config and tokenizer from
-/// [`VLM_SUBDIR`] when present (covla's own folders), otherwise through `vlm_model_name` and the
-/// hub cache as [`crate::pretrained::load_pretrained`] does; processors when saved.
+/// Loads a policy folder as a tabletop [`Policy`] (see [`crate::pretrained::load_policy_dir`]
+/// for how its VLM is found), with its processors when saved.
 pub fn load_policy_dir(dir: &std::path::Path, device: Device) -> Result<TabletopSmolVla> {
-    let p = load_policy_parts(dir, device)?;
+    let p = crate::pretrained::load_policy_dir(dir, device)?;
     let t = TabletopSmolVla::new(p.policy, p.tokenizer)?;
     Ok(match p.processors {
         Some(pr) => t.with_processors(pr),
         None => t,
-    })
-}
-
-/// Loads any policy folder (covla's, with [`VLM_SUBDIR`], or LeRobot's through the hub cache)
-/// into its parts, whatever its features.
-pub fn load_policy_parts(
-    dir: &std::path::Path,
-    device: Device,
-) -> Result<crate::pretrained::Pretrained> {
-    let vlm = dir.join(VLM_SUBDIR);
-    if !vlm.join("config.json").is_file() {
-        let cache = crate::hub::HubCache::from_env()?;
-        return crate::pretrained::load_pretrained(&dir.display().to_string(), &cache, device);
-    }
-    let vlm_config = VlmConfig::from_file(&vlm.join("config.json"))?;
-    let policy = SmolVlaPolicy::load(dir, vlm_config, device)?;
-    let processors = PolicyProcessors::load(dir)?;
-    let (max_length, padding) = match &processors.tokenizer {
-        Some(s) => (s.max_length, s.padding),
-        None => (policy.config.tokenizer_max_length, PadTo::Longest),
-    };
-    let tokenizer = LanguageTokenizer::from_file(&vlm.join("tokenizer.json"), max_length, padding)?;
-    Ok(crate::pretrained::Pretrained {
-        policy,
-        tokenizer,
-        processors: Some(processors),
-        dir: dir.to_path_buf(),
     })
 }

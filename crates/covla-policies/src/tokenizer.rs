@@ -284,3 +284,190 @@ pub fn word_level_json<'a>(texts: impl IntoIterator<Item = &'a str>) -> Result<S
     });
     serde_json::to_string_pretty(&j).map_err(|e| PolicyError::Config(e.to_string()))
 }
+
+/// A tokenizer's files as text: `tokenizer.json` and, when it has one, the
+/// `tokenizer_config.json` that names its pad token (as SmolVLM2's does).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TokenizerFiles {
+    /// `tokenizer.json`.
+    pub json: String,
+    /// `tokenizer_config.json`.
+    pub config: Option<String>,
+}
+
+impl TokenizerFiles {
+    /// A `tokenizer.json` whose padding section names the pad token.
+    pub fn from_json(json: String) -> Self {
+        Self { json, config: None }
+    }
+
+    /// Reads `tokenizer.json` and the `tokenizer_config.json` beside it, if any.
+    pub fn read(tokenizer_json: &Path) -> Result<Self> {
+        let json = std::fs::read_to_string(tokenizer_json)
+            .map_err(|e| PolicyError::io(tokenizer_json, e))?;
+        let cfg_path = tokenizer_json.with_file_name("tokenizer_config.json");
+        let config = if cfg_path.is_file() {
+            Some(std::fs::read_to_string(&cfg_path).map_err(|e| PolicyError::io(&cfg_path, e))?)
+        } else {
+            None
+        };
+        Ok(Self { json, config })
+    }
+
+    /// The tokenizer with `max_length` and `padding`.
+    pub fn tokenizer(
+        &self,
+        max_length: usize,
+        padding: PadTo,
+        origin: &str,
+    ) -> Result<LanguageTokenizer> {
+        let pad = match &self.config {
+            Some(c) => {
+                let v: serde_json::Value =
+                    serde_json::from_str(c).map_err(|e| PolicyError::Json {
+                        path: format!("{origin} tokenizer_config.json"),
+                        message: e.to_string(),
+                    })?;
+                config_pad_token(&v)
+            }
+            None => None,
+        };
+        LanguageTokenizer::from_json(&self.json, pad.as_deref(), max_length, padding, origin)
+    }
+
+    /// Writes `tokenizer.json` and `tokenizer_config.json` into `dir` (a config is written
+    /// even when none was read, so `transformers`' `AutoTokenizer` opens the folder).
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
+        let tj = dir.join("tokenizer.json");
+        std::fs::write(&tj, &self.json).map_err(|e| PolicyError::io(&tj, e))?;
+        let config = match &self.config {
+            Some(c) => c.clone(),
+            None => {
+                let v: serde_json::Value = serde_json::from_str(&self.json).map_err(|e| {
+                    PolicyError::Json { path: tj.display().to_string(), message: e.to_string() }
+                })?;
+                let pad = v.pointer("/padding/pad_token").cloned().unwrap_or_default();
+                // SmolVLM's processor and LeRobot read the image tokens' ids from these.
+                let doc = serde_json::json!({
+                    "tokenizer_class": "PreTrainedTokenizerFast",
+                    "pad_token": pad,
+                    "padding_side": "right",
+                    "model_max_length": 8192,
+                    "extra_special_tokens": {
+                        "fake_image_token": "<fake_token_around_image>",
+                        "image_token": "<image>",
+                        "global_image_token": "<global-img>",
+                        "end_of_utterance_token": "<end_of_utterance>",
+                    },
+                });
+                serde_json::to_string_pretty(&doc)
+                    .map_err(|e| PolicyError::Config(e.to_string()))?
+            }
+        };
+        let cp = dir.join("tokenizer_config.json");
+        std::fs::write(&cp, config).map_err(|e| PolicyError::io(&cp, e))
+    }
+}
+
+/// Special tokens of [`byte_level_json`] after the 256 byte tokens: padding, start and end of
+/// text, and SmolVLM's image tokens (so a processor built on it finds them).
+pub const BYTE_LEVEL_SPECIALS: [&str; 6] = [
+    "<|pad|>",
+    "<|im_start|>",
+    "<end_of_utterance>",
+    "<fake_token_around_image>",
+    "<image>",
+    "<global-img>",
+];
+
+/// A byte-level BPE `tokenizer.json` without merges (every UTF-8 byte is one token, GPT-2's
+/// byte alphabet) and [`BYTE_LEVEL_SPECIALS`]: any text tokenises, with no vocabulary to
+/// ship. It stands in for SmolVLM2's tokenizer in random-weight policies (`covla policy init`),
+/// whose token ids mean nothing yet; `<|im_start|>` is prepended as SmolVLM2's tokenizer does.
+pub fn byte_level_json() -> Result<String> {
+    // GPT-2's byte-to-unicode table: printable bytes map to themselves, the rest to 256 + n.
+    let mut printable: Vec<u32> = (33..=126).chain(161..=172).chain(174..=255).collect();
+    let mut chars = printable.clone();
+    let mut n = 0;
+    for b in 0..=255u32 {
+        if !printable.contains(&b) {
+            printable.push(b);
+            chars.push(256 + n);
+            n += 1;
+        }
+    }
+    let mut pairs: Vec<(u32, u32)> = printable.into_iter().zip(chars).collect();
+    pairs.sort_unstable();
+    let mut vocab = serde_json::Map::new();
+    for (b, c) in &pairs {
+        let ch = char::from_u32(*c)
+            .ok_or_else(|| PolicyError::Config(format!("byte {b} has no character")))?;
+        vocab.insert(ch.to_string(), serde_json::json!(b));
+    }
+    let base = vocab.len();
+    let added: Vec<serde_json::Value> = BYTE_LEVEL_SPECIALS
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            vocab.insert((*s).to_owned(), serde_json::json!(base + i));
+            serde_json::json!({"id": base + i, "content": s, "single_word": false,
+                "lstrip": false, "rstrip": false, "normalized": false, "special": true})
+        })
+        .collect();
+    let (pad, bos) = (BYTE_LEVEL_SPECIALS[0], BYTE_LEVEL_SPECIALS[1]);
+    let j = serde_json::json!({
+        "version": "1.0",
+        "truncation": null,
+        "padding": {"strategy": "BatchLongest", "direction": "Right", "pad_to_multiple_of": null,
+            "pad_id": base, "pad_type_id": 0, "pad_token": pad},
+        "added_tokens": added,
+        "normalizer": null,
+        "pre_tokenizer": {"type": "ByteLevel", "add_prefix_space": false, "trim_offsets": true,
+            "use_regex": true},
+        "post_processor": {"type": "TemplateProcessing",
+            "single": [{"SpecialToken": {"id": bos, "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}}],
+            "pair": [{"SpecialToken": {"id": bos, "type_id": 0}}, {"Sequence": {"id": "A", "type_id": 0}},
+                {"Sequence": {"id": "B", "type_id": 0}}],
+            "special_tokens": {bos: {"id": bos, "ids": [base + 1], "tokens": [bos]}}},
+        "decoder": {"type": "ByteLevel", "add_prefix_space": true, "trim_offsets": true,
+            "use_regex": true},
+        "model": {"type": "BPE", "dropout": null, "unk_token": null,
+            "continuing_subword_prefix": null, "end_of_word_suffix": null, "fuse_unk": false,
+            "byte_fallback": false, "ignore_merges": false, "vocab": vocab, "merges": []},
+    });
+    serde_json::to_string_pretty(&j).map_err(|e| PolicyError::Config(e.to_string()))
+}
+
+#[cfg(test)]
+mod byte_level_tests {
+    use super::*;
+
+    #[test]
+    fn every_text_tokenises_to_its_bytes() {
+        let files = TokenizerFiles::from_json(byte_level_json().unwrap());
+        let t = files.tokenizer(64, PadTo::Longest, "test").unwrap();
+        assert_eq!(t.vocab_size(), 256 + BYTE_LEVEL_SPECIALS.len());
+        let e = t.encode_raw(&["pick é\n", "a"]).unwrap();
+        // <|im_start|>, then one token per UTF-8 byte ("é" is two), padded with <|pad|>.
+        let bytes: Vec<i64> = "pick é\n".bytes().map(i64::from).collect();
+        assert_eq!(e.ids[0][0], 257);
+        assert_eq!(&e.ids[0][1..], bytes.as_slice());
+        assert_eq!(e.ids[1][..2], [257, i64::from(b'a')]);
+        assert!(e.ids[1][2..].iter().all(|&i| i == 256));
+        assert_eq!(e.mask[1].iter().filter(|m| **m).count(), 2);
+    }
+
+    #[test]
+    fn written_files_read_back_with_their_pad_token() {
+        let dir = std::env::temp_dir().join(format!("covla-tokfiles-{}", std::process::id()));
+        let files = TokenizerFiles::from_json(byte_level_json().unwrap());
+        files.write(&dir).unwrap();
+        let back = TokenizerFiles::read(&dir.join("tokenizer.json")).unwrap();
+        assert_eq!(back.json, files.json);
+        let t = back.tokenizer(8, PadTo::MaxLength, "test").unwrap();
+        assert_eq!(t.pad_id(), 256);
+        assert_eq!(t.encode_tasks(&["x"]).unwrap().ids[0].len(), 8);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

@@ -112,18 +112,35 @@ pub enum DataSource {
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
     /// `tiny`: the benchmark's tiny SmolVLA (hidden 64, 4 text layers, 2 vision layers),
-    /// trained from scratch, its features taken from the dataset.
+    /// trained from scratch, its features taken from the dataset (used without `init`).
     pub preset: String,
-    /// A trained policy folder (e.g. `runs/tabletop-spatial/runs/centralized/policy`) whose
-    /// base weights every run starts from; its config must equal this experiment's.
+    /// A SmolVLA policy folder (covla's or LeRobot's, e.g. one `covla policy init` wrote or
+    /// `runs/tabletop-spatial/runs/centralized/policy`) or a hub id in the Hugging Face cache
+    /// (`lerobot/smolvla_base`): every run starts from its architecture and weights, with the
+    /// dataset's features mapped onto its own. Nothing is downloaded.
     pub init: Option<PathBuf>,
+    /// Dataset camera key -> the `init` policy's camera key (LeRobot's `rename_map`), e.g.
+    /// `{ "observation.images.image" = "observation.images.camera1" }`.
+    pub rename_map: std::collections::BTreeMap<String, String>,
+    /// Overrides the policy's `train_expert_only` (LeRobot's default true: only the action
+    /// expert and the projections train and travel).
+    pub train_expert_only: Option<bool>,
+    /// Overrides the policy's `freeze_vision_encoder` (used when `train_expert_only` is false).
+    pub freeze_vision_encoder: Option<bool>,
     /// LoRA/SoRA adapters on the (frozen) base: only the adapters train and travel.
     pub lora: Option<LoraSettings>,
 }
 
 impl Default for ModelConfig {
     fn default() -> Self {
-        Self { preset: "tiny".into(), init: None, lora: None }
+        Self {
+            preset: "tiny".into(),
+            init: None,
+            rename_map: Default::default(),
+            train_expert_only: None,
+            freeze_vision_encoder: None,
+            lora: None,
+        }
     }
 }
 

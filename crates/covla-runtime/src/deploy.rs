@@ -50,10 +50,7 @@ use covla_net::{
 };
 use covla_params::st::{self, Limits};
 use covla_policies::nn::{self, Device};
-use covla_policies::processor::{PolicyProcessors, TokenizerStep};
-use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 use covla_policies::tabletop::save_policy_dir;
-use covla_policies::tokenizer::{LanguageTokenizer, PadTo};
 use covla_policies::train::SmolVlaTrainer;
 use covla_report::{MetricsLog, Record};
 
@@ -63,8 +60,9 @@ use crate::config::{DataSource, ExperimentConfig, RunConfig};
 use crate::coordinator::{Coordinator, RoundOutcome, Transport};
 use crate::data::ClientData;
 use crate::experiment::{
-    client_seed_state, host_modes, is_centralized, resolve_devices, sampler_config, train_settings,
+    client_seed_state, is_centralized, resolve_devices, sampler_config, train_settings,
 };
+use crate::model::ModelSetup;
 use crate::node::{ClientNode, DeviceWorker, SourceSlot};
 use crate::protocol::{ResultMsg, TaskMsg, decode_broadcast};
 use crate::source::DatasetSource;
@@ -186,25 +184,13 @@ impl Transport for GrpcTransport<'_> {
     }
 }
 
-/// The policy's config, VLM config and `tokenizer.json` of an experiment, without its data
-/// (the server holds none): for tabletop data, the tiny config over the tabletop vocabulary,
-/// as `experiment::prepare` builds it.
-pub fn model_config(cfg: &ExperimentConfig) -> crate::Result<(SmolVlaConfig, VlmConfig, String)> {
+/// The experiment's model without its data (the server holds none; only a LeRobot dataset's
+/// metadata is read when `data.path` names one), as `experiment::prepare` resolves it, so a
+/// deployment starts from the simulation's weights (and adapters).
+pub fn model_setup(cfg: &ExperimentConfig) -> crate::Result<ModelSetup> {
     let tabletop = cfg.data.source == DataSource::Tabletop;
     let root = cfg.data.path.clone().unwrap_or_default();
-    crate::experiment::model_config(cfg, tabletop, &root)
-}
-
-/// The initial model of `run` on `device`: `experiment::initial_policy`, so a deployment starts
-/// from the simulation's weights (and adapters).
-pub fn initial_model(
-    cfg: &ExperimentConfig,
-    run: &RunConfig,
-    config: &SmolVlaConfig,
-    vlm: &VlmConfig,
-    device: Device,
-) -> crate::Result<SmolVlaPolicy> {
-    crate::experiment::initial_policy(cfg, run, config, vlm, device)
+    ModelSetup::resolve(cfg, tabletop, &root)
 }
 
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
@@ -302,10 +288,10 @@ pub fn serve_experiment(
             RuntimeError::Config(format!("{} lists no clients", opts.registry.display())).into()
         );
     }
-    let (config, vlm, tokenizer_json) = model_config(cfg)?;
+    let model = model_setup(cfg)?;
     let seed = cfg.seed;
     // Aggregation runs on host parameter sets; the server's model only carries them to disk.
-    let mut policy = initial_model(cfg, run, &config, &vlm, Device::Cpu)?;
+    let mut policy = model.initial_policy(cfg, run, Device::Cpu)?;
     let (_, server_init) = crate::experiment::federated_init(&policy, run)?;
     let out = opts.out_dir.clone().unwrap_or_else(|| cfg.out_dir().join("deploy"));
     let run_dir = out.join("runs").join(&label);
@@ -439,16 +425,8 @@ pub fn serve_experiment(
     let with_processors = match &opts.stats {
         Some(path) => {
             let stats = read_stats(path)?;
-            let procs = PolicyProcessors::from_dataset_stats(
-                &policy.config,
-                &stats,
-                Some(TokenizerStep {
-                    tokenizer_name: Some(covla_policies::tabletop::VLM_SUBDIR.into()),
-                    max_length: policy.config.tokenizer_max_length,
-                    padding: PadTo::Longest,
-                }),
-            )?;
-            save_policy_dir(&policy_dir, &policy, &tokenizer_json, &procs)?;
+            let procs = model.processors(&policy, &stats, true)?;
+            save_policy_dir(&policy_dir, &policy, &model.tokenizer, &procs)?;
             true
         }
         None => {
@@ -692,10 +670,10 @@ pub fn run_client(
 ) -> DeployResult<ClientSummary> {
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
-    let (config, vlm, tokenizer_json) = model_config(cfg)?;
+    let model = model_setup(cfg)?;
     let data = ClientData::open(
         &opts.data_dir,
-        config.chunk_size as usize,
+        model.config.chunk_size as usize,
         cfg.data.heldout_fraction,
         cfg.seed,
         None,
@@ -704,21 +682,15 @@ pub fn run_client(
         Some(i) => data.train_frames(i)?,
         None => data.pooled_frames()?,
     };
-    let tokenizer = Arc::new(LanguageTokenizer::from_json(
-        &tokenizer_json,
-        None,
-        config.tokenizer_max_length,
-        PadTo::Longest,
-        "experiment tokenizer",
-    )?);
-    let host_norm = data.host_normalizer(&host_modes(&config)?)?;
+    let tokenizer = Arc::new(model.language_tokenizer()?);
+    let host_norm = data.host_normalizer(&model.host_modes()?)?;
     let device = resolve_devices(&cfg.runtime.devices)?.first().copied().unwrap_or_default();
     let seed = cfg.seed;
     let total_local = cfg.federation.rounds * cfg.federation.local_steps;
     let mut worker = DeviceWorker {
         device,
         trainer: SmolVlaTrainer::new(
-            initial_model(cfg, run, &config, &vlm, device)?,
+            model.initial_policy(cfg, run, device)?,
             SourceSlot::default(),
             train_settings(cfg, total_local, seed),
         ),
@@ -810,7 +782,8 @@ pub fn run_client(
                     sampler_config(cfg, &host_norm, index),
                     tokenizer.clone(),
                     device,
-                )?;
+                )?
+                .renamed(model.rename.clone());
                 let num_samples = covla_policies::train::BatchSource::num_samples(&src);
                 let fresh = ClientNode {
                     id: index,

@@ -8,17 +8,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use covla_data::normalize::NormMode as HostNorm;
 use covla_data::sampler::SamplerConfig;
 use covla_fed::{ClientInfo, StrategyConfig, StrategyState};
 use covla_params::ParamSet;
 use covla_policies::nn::{self, Device, Kind, Tensor};
-use covla_policies::processor::PolicyProcessors;
-use covla_policies::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy, VlmConfig};
-use covla_policies::tabletop::{
-    TabletopSmolVla, save_policy_dir, tabletop_tokenizer_json, tiny_tabletop_config,
-};
-use covla_policies::tokenizer::{LanguageTokenizer, PadTo};
+use covla_policies::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy};
+use covla_policies::tabletop::{TabletopSmolVla, save_policy_dir};
+use covla_policies::tokenizer::LanguageTokenizer;
 use covla_policies::train::{AdamWConfig, CosineWarmup, SmolVlaTrainer, TrainSettings};
 use covla_report::{EventWriter, MetricsLog, Record};
 use covla_tabletop::{EvalReport, RandomPolicy};
@@ -30,6 +26,7 @@ use crate::checkpoint;
 use crate::config::{DataSource, ExperimentConfig, RunConfig};
 use crate::coordinator::{Coordinator, InMemory, RoundOutcome};
 use crate::data::{ClientData, DemoStamp, ensure_demos};
+use crate::model::ModelSetup;
 use crate::node::{ClientNode, DeviceWorker, SourceSlot};
 use crate::source::DatasetSource;
 use crate::{Result, RuntimeError};
@@ -108,16 +105,12 @@ pub struct ExperimentSummary {
     pub report_path: PathBuf,
 }
 
-/// Everything the runs share: data split, model config, tokenizer, normalisation.
+/// Everything the runs share: data split, model, tokenizer, normalisation.
 pub struct Prepared {
     /// Clients' data.
     pub data: ClientData,
-    /// Policy config.
-    pub config: SmolVlaConfig,
-    /// VLM config.
-    pub vlm: VlmConfig,
-    /// `tokenizer.json` text.
-    pub tokenizer_json: String,
+    /// The model every run starts from.
+    pub model: ModelSetup,
     /// Tokenizer.
     pub tokenizer: Arc<LanguageTokenizer>,
     /// Devices the clients share.
@@ -171,80 +164,17 @@ pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Re
             (p, false)
         }
     };
-    let (config, vlm, tokenizer_json) = model_config(cfg, tabletop, &root)?;
+    let model = ModelSetup::resolve(cfg, tabletop, &root)?;
     let data = ClientData::open(
         &root,
-        config.chunk_size as usize,
+        model.config.chunk_size as usize,
         cfg.data.heldout_fraction,
         cfg.seed,
         cfg.data.clients,
     )?;
-    let tokenizer = Arc::new(LanguageTokenizer::from_json(
-        &tokenizer_json,
-        None,
-        config.tokenizer_max_length,
-        PadTo::Longest,
-        "experiment tokenizer",
-    )?);
+    let tokenizer = Arc::new(model.language_tokenizer()?);
     let devices = resolve_devices(&cfg.runtime.devices)?;
-    Ok(Prepared { data, config, vlm, tokenizer_json, tokenizer, devices })
-}
-
-/// The model config, VLM config and `tokenizer.json` of an experiment: the tabletop's tiny
-/// SmolVLA, or the same architecture fitted to a LeRobot dataset's features (read from `root`'s
-/// metadata only, so a deployment's server needs no episodes).
-pub fn model_config(
-    cfg: &ExperimentConfig,
-    tabletop: bool,
-    root: &Path,
-) -> Result<(SmolVlaConfig, VlmConfig, String)> {
-    let (mut config, vlm, json) = if tabletop {
-        let json = tabletop_tokenizer_json()?;
-        let tok = LanguageTokenizer::from_json(&json, None, 24, PadTo::Longest, "tabletop")?;
-        let (c, v) = tiny_tabletop_config(cfg.data.resolution, tok.vocab_size());
-        (c, v, json)
-    } else {
-        tiny_for_dataset(root)?
-    };
-    config.scheduler_warmup_steps = cfg.train.warmup_steps;
-    Ok((config, vlm, json))
-}
-
-/// The tiny config with a LeRobot dataset's cameras, state and action, and a word-level
-/// tokenizer over its tasks.
-fn tiny_for_dataset(root: &Path) -> Result<(SmolVlaConfig, VlmConfig, String)> {
-    use covla_policies::smolvla::config::{Feature, Ordered};
-    let meta = covla_data::DatasetMeta::read(root)?;
-    let tasks: Vec<&str> = meta.tasks.values().map(String::as_str).collect();
-    let json = covla_policies::tokenizer::word_level_json(tasks.iter().copied())?;
-    let longest = tasks.iter().map(|t| t.split_whitespace().count()).max().unwrap_or(0) + 4;
-    let tok = LanguageTokenizer::from_json(&json, None, longest, PadTo::Longest, "dataset")?;
-    let (mut c, v) = tiny_tabletop_config(64, tok.vocab_size());
-    let mut inputs = Vec::new();
-    for key in meta.info.camera_keys() {
-        let f = &meta.info.features[&key];
-        let (ch, h, w) = f.chw().ok_or_else(|| {
-            RuntimeError::Config(format!("{}: camera `{key}` has no CHW shape", root.display()))
-        })?;
-        inputs.push((key.clone(), Feature { kind: "VISUAL".into(), shape: vec![ch, h, w] }));
-    }
-    let dim =
-        |k: &str| -> Result<usize> {
-            meta.info.features.get(k).and_then(|f| f.shape.first().copied()).ok_or_else(|| {
-                RuntimeError::Config(format!("{}: no `{k}` feature", root.display()))
-            })
-        };
-    inputs.push((
-        "observation.state".into(),
-        Feature { kind: "STATE".into(), shape: vec![dim("observation.state")?] },
-    ));
-    c.input_features = Ordered(inputs);
-    c.output_features = Ordered(vec![(
-        "action".into(),
-        Feature { kind: "ACTION".into(), shape: vec![dim("action")?] },
-    )]);
-    c.tokenizer_max_length = longest;
-    Ok((c, v, json))
+    Ok(Prepared { data, model, tokenizer, devices })
 }
 
 /// Local-training settings of a run with `total_steps` optimiser steps per client.
@@ -269,23 +199,6 @@ pub fn train_settings(cfg: &ExperimentConfig, total_steps: usize, seed: u64) -> 
     }
 }
 
-/// The host-side normalisation mode of every feature of `config`.
-pub fn host_modes(config: &SmolVlaConfig) -> Result<BTreeMap<String, HostNorm>> {
-    let mut out = BTreeMap::new();
-    let mut feats = config.input_features.0.clone();
-    feats.extend(config.output_features.0.iter().cloned());
-    for (key, f) in feats {
-        let mode = config
-            .normalization_mapping
-            .0
-            .iter()
-            .find(|(k, _)| *k == f.kind)
-            .map_or("IDENTITY", |(_, m)| m.as_str());
-        out.insert(key, mode.parse::<HostNorm>()?);
-    }
-    Ok(out)
-}
-
 /// The sampler of client `client` (`usize::MAX`: the centralized run's pooled data).
 pub fn sampler_config(
     cfg: &ExperimentConfig,
@@ -301,39 +214,13 @@ pub fn sampler_config(
     }
 }
 
-/// The initial model of `run` on `device`, the same weights for every client of the run (and,
-/// without LoRA, for every run): built, drawn from the seed, the base weights of
-/// `model.init` loaded when given, and `model.lora`'s adapters attached (only they train).
-pub fn initial_policy(
-    cfg: &ExperimentConfig,
-    run: &RunConfig,
-    config: &SmolVlaConfig,
-    vlm: &VlmConfig,
-    device: Device,
-) -> Result<SmolVlaPolicy> {
-    let seed = cfg.seed;
-    nn::manual_seed(seed);
-    let mut p = SmolVlaPolicy::new(config.clone(), vlm.clone(), device)?;
-    p.store.reinit_seeded(seed)?;
-    if let Some(dir) = &cfg.model.init {
-        load_init(&mut p, dir)?;
-    }
-    if let Some(l) = run.lora(&cfg.model) {
-        nn::manual_seed(seed);
-        p.add_lora(&l.to_lora_config())?;
-        freeze_prefix_only_adapters(&mut p);
-        seed_adapters(&mut p, seed)?;
-    }
-    Ok(p)
-}
-
 /// Leaves frozen the adapters whose output only reaches the prefix's final hidden state,
 /// which the flow-matching loss never reads: the VLM's last text layer feeds the action expert
 /// through its keys and values alone, so adapters on its q/o projections and MLP get no
 /// gradient (PyTorch leaves them at their initial value, B = 0; the proximal step of Co-VLA
 /// and FedProx needs a gradient on every trainable tensor). They stay attached, so the saved
 /// adapter has PEFT's "all linear" layout.
-fn freeze_prefix_only_adapters(p: &mut SmolVlaPolicy) {
+pub(crate) fn freeze_prefix_only_adapters(p: &mut SmolVlaPolicy) {
     const TEXT: &str = "model.vlm_with_expert.vlm.model.text_model.layers.";
     let layer = |n: &str| -> Option<(usize, String)> {
         let rest = n.strip_prefix(TEXT)?;
@@ -357,7 +244,7 @@ fn freeze_prefix_only_adapters(p: &mut SmolVlaPolicy) {
 /// which other threads (or a second model being built) may advance between a `manual_seed`
 /// and the draw, and a server and its clients in other processes must agree on A. B stays
 /// zero and gates one, so the adapted model starts as the base, as in PEFT.
-fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
+pub(crate) fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
     let adapters = p.adapter_params()?;
     let mut redrawn = ParamSet::new();
     for (name, t) in adapters.iter() {
@@ -383,76 +270,6 @@ fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
         )?;
     }
     p.store.assign_paramset(&redrawn)?;
-    Ok(())
-}
-
-/// Fields of a policy config that describe how it was trained, not the model: a fine-tuning
-/// run may use other values than the run that produced `model.init`.
-fn architecture_only(c: &SmolVlaConfig) -> serde_json::Value {
-    let mut v = serde_json::to_value(c).unwrap_or_default();
-    if let Some(m) = v.as_object_mut() {
-        m.retain(|k, _| {
-            !(k.starts_with("optimizer_")
-                || k.starts_with("scheduler_")
-                || k == "use_peft"
-                || k == "pretrained_path")
-        });
-    }
-    v
-}
-
-/// The names of the top-level fields in which two JSON objects differ.
-fn differing_fields(a: &serde_json::Value, b: &serde_json::Value) -> Vec<String> {
-    let (Some(a), Some(b)) = (a.as_object(), b.as_object()) else { return vec!["*".into()] };
-    let mut keys: Vec<&String> = a.keys().chain(b.keys()).collect();
-    keys.sort();
-    keys.dedup();
-    keys.into_iter().filter(|k| a.get(*k) != b.get(*k)).cloned().collect()
-}
-
-/// Loads the base weights of the policy folder `dir` into `p`, whose model config it must share.
-fn load_init(p: &mut SmolVlaPolicy, dir: &Path) -> Result<()> {
-    let where_ = || format!("model.init `{}`", dir.display());
-    if !dir.join("config.json").is_file() {
-        return Err(RuntimeError::Config(format!(
-            "{}: not a policy folder (no config.json); train one first, e.g. the centralized run \
-             of `covla simulate --preset tabletop-spatial` (runs/tabletop-spatial/runs/centralized/policy)",
-            where_()
-        )));
-    }
-    let parts = covla_policies::tabletop::load_policy_parts(dir, Device::Cpu)
-        .map_err(|e| RuntimeError::Config(format!("{}: {e}", where_())))?;
-    let (theirs, ours) = (architecture_only(&parts.policy.config), architecture_only(&p.config));
-    if theirs != ours {
-        return Err(RuntimeError::Config(format!(
-            "{}: its model config differs from this experiment's in {}",
-            where_(),
-            differing_fields(&theirs, &ours).join(", ")
-        )));
-    }
-    if parts.policy.vlm_config != p.vlm_config {
-        let (a, b) = (
-            serde_json::to_value(&parts.policy.vlm_config).unwrap_or_default(),
-            serde_json::to_value(&p.vlm_config).unwrap_or_default(),
-        );
-        return Err(RuntimeError::Config(format!(
-            "{}: its VLM config differs from this experiment's in {}",
-            where_(),
-            differing_fields(&a, &b).join(", ")
-        )));
-    }
-    let base = parts.policy.state_dict()?;
-    let missing: Vec<&str> =
-        p.store.iter().map(|(n, _)| n).filter(|n| base.get(n).is_none()).collect();
-    if !missing.is_empty() {
-        return Err(RuntimeError::Config(format!(
-            "{}: lacks {} weight(s) of the model, e.g. `{}`",
-            where_(),
-            missing.len(),
-            missing[0]
-        )));
-    }
-    p.store.assign_paramset(&base)?;
     Ok(())
 }
 
@@ -690,8 +507,8 @@ fn run_one(
     let seed = cfg.seed;
     // The initial model: the same for every run of the experiment.
     nn::manual_seed(seed);
-    let make_policy = |device: Device| initial_policy(cfg, run, &prep.config, &prep.vlm, device);
-    let host_norm = prep.data.host_normalizer(&host_modes(&prep.config)?)?;
+    let make_policy = |device: Device| prep.model.initial_policy(cfg, run, device);
+    let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
     let sampler = |client: usize| sampler_config(cfg, &host_norm, client);
     let device0 = prep.devices.first().copied().unwrap_or_default();
     let total_local = rounds * local_steps;
@@ -716,8 +533,9 @@ fn run_one(
             sampler(c),
             prep.tokenizer.clone(),
             device0,
-        )?;
-        probes.push(probe(&src, &prep.config, cfg.train.batch_size.max(8), seed ^ c as u64)?);
+        )?
+        .renamed(prep.model.rename.clone());
+        probes.push(probe(&src, &prep.model.config, cfg.train.batch_size.max(8), seed ^ c as u64)?);
         if !is_centralized(run) {
             nodes.push((c, src));
         }
@@ -729,7 +547,8 @@ fn run_one(
             sampler(usize::MAX),
             prep.tokenizer.clone(),
             device0,
-        )?;
+        )?
+        .renamed(prep.model.rename.clone());
         nodes.push((0, src));
     }
     let infos: Vec<ClientInfo> = nodes
@@ -875,24 +694,17 @@ fn run_one(
     let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
         RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
     })?;
-    let procs = PolicyProcessors::from_dataset_stats(
-        &policy.config,
-        &stats,
-        Some(covla_policies::processor::TokenizerStep {
-            tokenizer_name: Some(covla_policies::tabletop::VLM_SUBDIR.into()),
-            max_length: policy.config.tokenizer_max_length,
-            padding: PadTo::Longest,
-        }),
-    )?;
+    let procs = prep.model.processors(&policy, &stats, true)?;
     let policy_dir = run_dir.join("policy");
-    save_policy_dir(&policy_dir, &policy, &prep.tokenizer_json, &procs)?;
+    save_policy_dir(&policy_dir, &policy, &prep.model.tokenizer, &procs)?;
     let finished = round >= rounds;
     let (success_rate, task_success) =
         if finished && cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0 {
             progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
-            let procs = PolicyProcessors::from_dataset_stats(&policy.config, &stats, None)?;
+            let procs = prep.model.processors(&policy, &stats, false)?;
             let mut p =
-                TabletopSmolVla::new(policy, (*prep.tokenizer).clone())?.with_processors(procs);
+                TabletopSmolVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
+                    .with_processors(procs);
             let rep = closed_loop(cfg, &mut p)?;
             let json = serde_json::to_string_pretty(&rep)
                 .map_err(|e| RuntimeError::Report(e.to_string()))?;

@@ -9,6 +9,7 @@ pub mod data;
 pub mod deploy;
 pub mod error;
 pub mod experiment;
+pub mod model;
 pub mod node;
 pub mod openloop;
 pub mod protocol;

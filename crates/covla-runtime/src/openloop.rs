@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 
 use covla_data::sampler::{SamplerConfig, build_batch};
 use covla_policies::nn::{Device, Kind, Tensor};
+use covla_policies::pretrained::load_policy_dir;
 use covla_policies::smolvla::policy::{ACTION, ACTION_IS_PAD, OBS_TOKEN_MASK, OBS_TOKENS};
-use covla_policies::tabletop::load_policy_parts;
 use covla_policies::train::batch_from_host;
 use serde::Serialize;
 
@@ -53,7 +53,7 @@ pub struct OpenLoopResult {
 
 /// Runs the evaluation on every dataset.
 pub fn evaluate(cfg: &OpenLoopConfig) -> Result<Vec<OpenLoopResult>> {
-    let parts = load_policy_parts(&cfg.policy, cfg.device)?;
+    let parts = load_policy_dir(&cfg.policy, cfg.device)?;
     let policy = parts.policy;
     let procs = parts.processors.ok_or_else(|| {
         RuntimeError::Config(format!(

@@ -24,6 +24,8 @@ pub struct DatasetSource {
     epoch: u64,
     /// Batches taken from that epoch.
     consumed: usize,
+    /// Dataset key -> policy key.
+    rename: covla_policies::features::RenameMap,
 }
 
 impl std::fmt::Debug for DatasetSource {
@@ -58,7 +60,14 @@ impl DatasetSource {
             loader: None,
             epoch,
             consumed: 0,
+            rename: Default::default(),
         })
+    }
+
+    /// Batches with each dataset feature key in `rename` under its policy key.
+    pub fn renamed(mut self, rename: covla_policies::features::RenameMap) -> Self {
+        self.rename = rename;
+        self
     }
 
     /// Where the next batch comes from: (epoch, batches already taken from it).
@@ -93,6 +102,11 @@ impl DatasetSource {
 
     fn to_device(&self, b: &covla_data::sampler::Batch) -> Result<Batch> {
         let mut out = batch_from_host(b, self.device)?;
+        for (from, to) in &self.rename {
+            if let Some(t) = out.remove(from) {
+                out.insert(to.clone(), t);
+            }
+        }
         let tasks: Vec<&str> = b.tasks.iter().map(String::as_str).collect();
         let (ids, mask) = self.tokenizer.tokenize(&tasks)?;
         out.insert(OBS_TOKENS.into(), ids.f_to_device(self.device.tch())?);

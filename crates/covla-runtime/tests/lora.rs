@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use covla_params::{ParamSet, Role};
 use covla_policies::nn::Device;
 use covla_runtime::config::RunConfig;
-use covla_runtime::experiment::{federated_init, initial_policy, prepare};
+use covla_runtime::experiment::{federated_init, prepare};
 use covla_runtime::{ExperimentConfig, RunOptions, RunSummary, run_experiment};
 
 fn tmp(name: &str) -> PathBuf {
@@ -83,7 +83,7 @@ fn adapters_start_from_the_seed_with_zero_b_and_the_roles_strategies_need() {
     let out = tmp("lora-init");
     let cfg = lora_cfg(&out, &format!("{CO_VLA_SORA}{FLORA}"));
     let prep = prepare(&cfg, &mut quiet()).unwrap();
-    let make = |r: &RunConfig| initial_policy(&cfg, r, &prep.config, &prep.vlm, Device::Cpu);
+    let make = |r: &RunConfig| prep.model.initial_policy(&cfg, r, Device::Cpu);
     let sora = make(&cfg.runs[0]).unwrap();
     // Another model drawn from libtorch's generator in between must not change the adapters.
     covla_policies::nn::manual_seed(12345);
@@ -163,7 +163,7 @@ fn lora_strategies_run_and_exchange_only_adapters() {
     let total = so.metrics["sora_rank_total"];
     let kept = so.metrics["sora_kept_rank_total"];
     let prep = prepare(&cfg, &mut quiet()).unwrap();
-    let p = initial_policy(&cfg, &cfg.runs[1], &prep.config, &prep.vlm, Device::Cpu).unwrap();
+    let p = prep.model.initial_policy(&cfg, &cfg.runs[1], Device::Cpu).unwrap();
     let n_mods =
         covla_fed::lora::modules(&federated_init(&p, &cfg.runs[1]).unwrap().0).unwrap().len();
     assert_eq!(total, (4 * n_mods) as f64);
@@ -290,12 +290,13 @@ fn bad_lora_setups_are_refused_with_their_reason() {
     let cj = other.join("config.json");
     let mut v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&cj).unwrap()).unwrap();
-    v["chunk_size"] = serde_json::json!(v["chunk_size"].as_i64().unwrap() + 1);
+    // max_action_dim shapes action_in_proj and action_out_proj: the weights no longer fit.
+    v["max_action_dim"] = serde_json::json!(v["max_action_dim"].as_i64().unwrap() + 1);
     std::fs::write(&cj, v.to_string()).unwrap();
     let cfg = ExperimentConfig::from_toml(&lora_text(&out, data, &other, LORA, CO_VLA_LORA), "t")
         .unwrap();
     let e = run_experiment(&cfg, &RunOptions::default(), &mut quiet()).unwrap_err().to_string();
-    assert!(e.contains("model config differs") && e.contains("chunk_size"), "{e}");
+    assert!(e.contains("model.init") && e.contains("action_"), "{e}");
     let cfg = ExperimentConfig::from_toml(
         &lora_text(&out, data, &out.join("nowhere"), LORA, CO_VLA_LORA),
         "t",

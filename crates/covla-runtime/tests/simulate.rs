@@ -122,10 +122,8 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
     let prep = prepare(&cfg, &mut quiet).unwrap();
     let run = &cfg.runs[0];
     let (_, steps, n) = run_shape(&cfg, &prep, run);
-    let host = prep.data.host_normalizer(&host_modes(&prep.config).unwrap()).unwrap();
-    let policy =
-        initial_policy(&cfg, run, &prep.config, &prep.vlm, covla_policies::nn::Device::Cpu)
-            .unwrap();
+    let host = prep.data.host_normalizer(&prep.model.host_modes().unwrap()).unwrap();
+    let policy = prep.model.initial_policy(&cfg, run, covla_policies::nn::Device::Cpu).unwrap();
     let init = policy.store.to_paramset(|_, p| p.trainable).unwrap();
     let mut workers = vec![covla_runtime::node::DeviceWorker {
         device: covla_policies::nn::Device::Cpu,

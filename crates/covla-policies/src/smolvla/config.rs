@@ -185,6 +185,20 @@ impl SmolVlaConfig {
         Ok(c)
     }
 
+    /// The `config.json` text LeRobot's `PreTrainedConfig.from_pretrained` reads: `"type":
+    /// "smolvla"` first, then every field in LeRobot's order.
+    pub fn to_json(&self) -> Result<String> {
+        #[derive(Serialize)]
+        struct Typed<'a> {
+            #[serde(rename = "type")]
+            kind: &'static str,
+            #[serde(flatten)]
+            config: &'a SmolVlaConfig,
+        }
+        serde_json::to_string_pretty(&Typed { kind: "smolvla", config: self })
+            .map_err(|e| PolicyError::Config(e.to_string()))
+    }
+
     /// Reads a `config.json`.
     pub fn from_file(path: &Path) -> Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
@@ -366,6 +380,19 @@ impl VlmConfig {
             )));
         }
         Ok(c)
+    }
+}
+
+impl VlmConfig {
+    /// The config as `transformers` writes a `SmolVLMConfig` (`model_type` on the model and
+    /// both towers), so `AutoConfig.from_pretrained` opens the folder; covla reads it back.
+    pub fn to_hf_json(&self) -> Result<String> {
+        let mut v = serde_json::to_value(self).map_err(|e| PolicyError::Config(e.to_string()))?;
+        v["model_type"] = "smolvlm".into();
+        v["architectures"] = serde_json::json!(["SmolVLMForConditionalGeneration"]);
+        v["text_config"]["model_type"] = "llama".into();
+        v["vision_config"]["model_type"] = "smolvlm_vision".into();
+        serde_json::to_string_pretty(&v).map_err(|e| PolicyError::Config(e.to_string()))
     }
 }
 

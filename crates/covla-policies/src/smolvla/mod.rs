@@ -5,6 +5,7 @@ pub mod llama;
 pub mod model;
 pub mod ops;
 pub mod policy;
+pub mod presets;
 pub mod vision;
 pub mod vlm_with_expert;
 

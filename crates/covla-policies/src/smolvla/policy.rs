@@ -101,10 +101,17 @@ impl SmolVlaPolicy {
     pub fn save(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
         let cfg_path = dir.join("config.json");
-        let text = match &self.config_json {
+        // The text read is written back (fields covla does not model survive) while the config
+        // is unchanged; LeRobot's `from_pretrained` dispatches on `type`, so a file without one
+        // (an older covla's) is written in full from the config.
+        let typed = self.config_json.as_ref().filter(|t| {
+            serde_json::from_str::<serde_json::Value>(t)
+                .is_ok_and(|v| v.get("type").and_then(|t| t.as_str()) == Some("smolvla"))
+                && SmolVlaConfig::from_json(t, "").is_ok_and(|c| c == self.config)
+        });
+        let text = match typed {
             Some(t) => t.clone(),
-            None => serde_json::to_string_pretty(&self.config)
-                .map_err(|e| PolicyError::Config(e.to_string()))?,
+            None => self.config.to_json()?,
         };
         std::fs::write(&cfg_path, text).map_err(|e| PolicyError::io(&cfg_path, e))?;
         let set = self.state_dict()?;
