@@ -358,7 +358,7 @@ impl CoVlaServer {
         if !self.cfg.sample_weighted {
             return 1.0;
         }
-        let total: u64 = self.clients.iter().map(|c| c.num_samples).sum();
+        let total: u128 = self.clients.iter().map(|c| u128::from(c.num_samples)).sum();
         self.clients.len() as f64 * self.clients[client].num_samples as f64 / total as f64
     }
 }
@@ -366,6 +366,10 @@ impl CoVlaServer {
 impl ServerStrategy for CoVlaServer {
     fn name(&self) -> &'static str {
         "co_vla"
+    }
+
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.clients.get(client)
     }
 
     fn num_clients(&self) -> usize {

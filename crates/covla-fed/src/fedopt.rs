@@ -171,6 +171,10 @@ impl ServerStrategy for FedOptServer {
         self.spec.name
     }
 
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.clients.get(client)
+    }
+
     fn num_clients(&self) -> usize {
         self.clients.len()
     }
@@ -196,7 +200,8 @@ impl ServerStrategy for FedOptServer {
         let weights: Vec<f64> = match self.spec.weighting {
             Weighting::Uniform => vec![1.0 / uploads.len() as f64; uploads.len()],
             Weighting::Samples => {
-                let total: u64 = uploads.iter().map(|(_, u)| u.num_samples).sum();
+                // u128: declared counts are u64 and their sum must not wrap.
+                let total: u128 = uploads.iter().map(|(_, u)| u128::from(u.num_samples)).sum();
                 if total == 0 {
                     return Err(FedError::Protocol(format!(
                         "{}: sample-weighted mean but every upload reports 0 samples",

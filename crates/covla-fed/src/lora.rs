@@ -195,7 +195,8 @@ fn split(params: &ParamSet) -> (ParamSet, ParamSet) {
 }
 
 fn weights(uploads: &[(usize, Upload)]) -> Result<Vec<f64>, FedError> {
-    let total: u64 = uploads.iter().map(|(_, u)| u.num_samples).sum();
+    // u128: declared counts are u64 and their sum must not wrap.
+    let total: u128 = uploads.iter().map(|(_, u)| u128::from(u.num_samples)).sum();
     if total == 0 {
         return Err(FedError::Protocol("every upload reports 0 samples".into()));
     }
@@ -301,6 +302,10 @@ impl ServerStrategy for FloraServer {
     fn name(&self) -> &'static str {
         "flora"
     }
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.clients.get(client)
+    }
+
     fn num_clients(&self) -> usize {
         self.clients.len()
     }
@@ -589,6 +594,10 @@ impl ServerStrategy for FlexLoraServer {
     fn name(&self) -> &'static str {
         "flexlora"
     }
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.clients.get(client)
+    }
+
     fn num_clients(&self) -> usize {
         self.clients.len()
     }

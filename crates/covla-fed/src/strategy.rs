@@ -1,6 +1,8 @@
 use covla_params::ParamSpec;
 
-use crate::{AggregateReport, Broadcast, FedError, LocalTrainer, StrategyState, Upload};
+use crate::{
+    AggregateReport, Broadcast, ClientInfo, FedError, LocalTrainer, StrategyState, Upload,
+};
 
 /// The server half of a strategy: holds the global state, answers broadcasts, aggregates.
 pub trait ServerStrategy: Send {
@@ -8,6 +10,9 @@ pub trait ServerStrategy: Send {
     fn name(&self) -> &'static str;
     /// Number of clients the federation was built for.
     fn num_clients(&self) -> usize;
+    /// What `client` declared when the federation was built (its sample count, the most its
+    /// uploads may claim).
+    fn client_info(&self, client: usize) -> Option<&ClientInfo>;
     /// Rounds aggregated so far (the round the next broadcast belongs to).
     fn round(&self) -> u64;
     /// The message for `client` this round.
@@ -91,6 +96,15 @@ pub fn check_upload_headers(
                 "upload is for round {}, the server is at round {}",
                 up.round,
                 server.round()
+            )));
+        }
+        // Sample counts weight the means: a client may not claim more than it declared when the
+        // federation was built (a hostile 1e15 would otherwise take over the global model).
+        let declared = server.client_info(client).map_or(0, |c| c.num_samples);
+        if up.num_samples > declared {
+            return Err(reject(format!(
+                "upload claims {} samples, the client declared {declared} when it joined",
+                up.num_samples
             )));
         }
         let spec = server.upload_spec(client)?;

@@ -33,7 +33,8 @@ fn up(params: ParamSet, round: u64) -> Upload {
 #[test]
 fn bad_uploads_are_rejected_and_change_nothing() {
     let p = QuadraticProblem::random(3, 4, 1, true);
-    for cfg in [co_vla(), StrategyConfig::FedAvg { persist_optimizer: false }] {
+    let fedprox = StrategyConfig::FedProx { mu: 0.1, persist_optimizer: false };
+    for cfg in [co_vla(), StrategyConfig::FedAvg { persist_optimizer: false }, fedprox] {
         let mut f = fed(&cfg, &p);
         f.full_round(1).unwrap();
         let before = f.server.state().unwrap();
@@ -55,6 +56,8 @@ fn bad_uploads_are_rejected_and_change_nothing() {
             (vec![(2, bad_metric)], "metric `train_loss` is not finite"),
             (vec![(0, up(good(), 1)), (1, up(x(vec![1.0; 3]), 1))], "client 1"),
             (vec![], "at least one upload"),
+            (vec![(0, Upload { num_samples: 1_000_000_000_000_000, ..up(good(), 1) })], "claims"),
+            (vec![(1, Upload { num_samples: u64::MAX, ..up(good(), 1) })], "declared"),
         ];
         for (ups, want) in cases {
             let err = f.server.aggregate(ups).unwrap_err();

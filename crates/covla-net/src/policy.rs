@@ -125,6 +125,13 @@ fn caller<T>(req: &Request<T>) -> String {
     req.extensions().get::<ClientId>().map(|c| c.0.clone()).unwrap_or_default()
 }
 
+/// The provider's key of a caller's session: the authenticated identity and the name, length-
+/// prefixed so no (id, name) pair can spell another's. Sessions are per caller: one caller
+/// can neither reset nor drive another's episode by reusing its session name.
+fn session_key(who: &str, session: &str) -> String {
+    format!("{}:{who}/{session}", who.len())
+}
+
 /// Checks a request against the description and orders its images as the description does.
 pub fn validate(info: &PolicyDescription, req: pb::InferRequest) -> Result<Observation, String> {
     if req.session.is_empty() {
@@ -214,7 +221,7 @@ impl<P: ActionProvider> Policy for Service<P> {
         if r.session.is_empty() {
             return Err(invalid(&who, "session is empty".to_owned()));
         }
-        self.provider.reset(&r.session, r.seed).map_err(provider_status)?;
+        self.provider.reset(&session_key(&who, &r.session), r.seed).map_err(provider_status)?;
         Ok(Response::new(pb::ResetReply {}))
     }
 
@@ -223,7 +230,9 @@ impl<P: ActionProvider> Policy for Service<P> {
         req: Request<pb::InferRequest>,
     ) -> Result<Response<pb::ActionChunk>, Status> {
         let who = caller(&req);
-        let observation = validate(&self.info, req.into_inner()).map_err(|m| invalid(&who, m))?;
+        let mut observation =
+            validate(&self.info, req.into_inner()).map_err(|m| invalid(&who, m))?;
+        observation.session = session_key(&who, &observation.session);
         let provider = Arc::clone(&self.provider);
         let start = Instant::now();
         // Inference is long and synchronous (libtorch): keep it off the async workers.

@@ -170,3 +170,31 @@ async fn wrong_token_is_unauthenticated() {
     let err = client.info().await.unwrap_err();
     assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_belong_to_their_caller() {
+    let pki = pki();
+    let (mut creds, registry) = credentials(2, Some(&pki.ca_path));
+    let options =
+        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
+    let server =
+        serve_policy(&options, registry, provider, covla_net::DEFAULT_POLICY_MESSAGE_BYTES)
+            .await
+            .unwrap();
+    for c in &mut creds {
+        c.server_url = format!("https://127.0.0.1:{}", server.local_addr().port());
+    }
+    let mut alice = PolicyClient::connect(&creds[0], 1 << 20).await.unwrap();
+    let mut mallory = PolicyClient::connect(&creds[1], 1 << 20).await.unwrap();
+    alice.reset("ep", 100).await.unwrap();
+    let before = alice.infer(request()).await.unwrap().actions;
+    // The same session name from another caller is another session: it cannot drive
+    // alice's episode before resetting its own, and its reset does not touch hers.
+    let err = mallory.infer(request()).await.unwrap_err();
+    assert_eq!(err.code(), Some(Code::InvalidArgument), "{err}");
+    mallory.reset("ep", 7).await.unwrap();
+    assert_ne!(mallory.infer(request()).await.unwrap().actions, before);
+    assert_eq!(alice.infer(request()).await.unwrap().actions, before);
+    server.shutdown().await.unwrap();
+}

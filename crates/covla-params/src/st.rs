@@ -332,21 +332,49 @@ pub fn read(mut r: impl Read, limits: Limits) -> Result<(ParamSet, Metadata), Pa
 }
 
 /// Reads a parameter set from bytes in memory.
+/// The declared data may not exceed what `bytes` holds, so a crafted header cannot make the
+/// reader allocate more than the message's size.
 pub fn from_bytes(bytes: &[u8], limits: Limits) -> Result<(ParamSet, Metadata), ParamError> {
-    read(bytes, limits)
+    let held = (bytes.len() as u64).saturating_sub(8);
+    read(bytes, Limits { max_data: limits.max_data.min(held), ..limits })
 }
 
 /// Reads a safetensors file.
 pub fn load(path: &Path) -> Result<(ParamSet, Metadata), ParamError> {
     let name = path.display().to_string();
     let f = std::fs::File::open(path).map_err(|e| ParamError::from(e).in_source(&name))?;
-    read(std::io::BufReader::with_capacity(1 << 20, f), Limits::default())
-        .map_err(|e| e.in_source(&name))
+    // A header may not declare more data than the file holds: the tensors are allocated before
+    // they are read, so a 100-byte file declaring a [2^40] tensor must fail here, not abort.
+    let len = f.metadata().map_err(|e| ParamError::from(e).in_source(&name))?.len();
+    let limits = Limits { max_data: len.saturating_sub(8), ..Limits::default() };
+    read(std::io::BufReader::with_capacity(1 << 20, f), limits).map_err(|e| e.in_source(&name))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A header declaring far more data than the file or message holds.
+    fn huge_header() -> Vec<u8> {
+        let n: u64 = 1 << 40;
+        let h = format!(r#"{{"w":{{"dtype":"F32","shape":[{n}],"data_offsets":[0,{}]}}}}"#, n * 4);
+        let mut b = (h.len() as u64).to_le_bytes().to_vec();
+        b.extend_from_slice(h.as_bytes());
+        b.resize(100, 0);
+        b
+    }
+
+    #[test]
+    fn declared_sizes_beyond_the_input_are_refused_before_allocating() {
+        let e = from_bytes(&huge_header(), Limits::default()).unwrap_err().to_string();
+        assert!(e.contains("data bytes"), "{e}");
+        let path =
+            std::env::temp_dir().join(format!("covla-huge-{}.safetensors", std::process::id()));
+        std::fs::write(&path, huge_header()).unwrap();
+        let e = load(&path).unwrap_err().to_string();
+        assert!(e.contains("data bytes") && e.contains("covla-huge"), "{e}");
+        let _ = std::fs::remove_file(&path);
+    }
 
     fn sample() -> ParamSet {
         let mut p = ParamSet::new();

@@ -149,10 +149,11 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
             ),
             params: init.clone(),
             trainer_state: client_seed_state(i),
-            num_samples: 10,
+            num_samples: prep.data.train_frames(i).unwrap().len() as u64,
         })
         .collect();
-    let infos = vec![covla_fed::ClientInfo { num_samples: 10 }; n];
+    let infos: Vec<covla_fed::ClientInfo> =
+        nodes.iter().map(|c| covla_fed::ClientInfo { num_samples: c.num_samples }).collect();
     let mut coord = Coordinator {
         server: run.strategy.server(&init, &infos).unwrap(),
         local_steps: steps,
