@@ -58,6 +58,13 @@ pub struct ClientArgs {
     /// The run (label) being served.
     #[arg(long)]
     run: String,
+    /// Device this site trains on (`cpu`, `cuda`, `cuda:N`; `runtime.devices`).
+    #[arg(long)]
+    device: Option<String>,
+    /// The federation's `meta/stats.json` (the one given to `covla server --stats`), so every
+    /// site normalises alike; default: this site's own dataset's stats.
+    #[arg(long)]
+    stats: Option<PathBuf>,
     #[command(flatten)]
     model: crate::util::ModelArgs,
     /// The LeRobot dataset this site trains on.
@@ -145,6 +152,9 @@ pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
 pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
     let mut cfg = ExperimentConfig::from_file(&a.config)?;
     a.model.apply(&mut cfg)?;
+    if let Some(d) = &a.device {
+        cfg.runtime.devices = vec![d.clone()];
+    }
     let credential = ClientCredential::load(&a.credentials)?;
     if !(a.reconnect_s.is_finite() && a.reconnect_s >= 0.0) {
         bail!("--reconnect-s must be a non-negative number of seconds");
@@ -156,6 +166,7 @@ pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
         stop_after: a.stop_after,
         reconnect: Duration::from_secs_f64(a.reconnect_s),
         hang_after_task: a.hang_after_task,
+        stats: a.stats.clone(),
     };
     let s = run_client(&cfg, &a.run, &credential, &opts, &mut report)
         .with_context(|| format!("client {} of run `{}`", credential.client_id, a.run))?;

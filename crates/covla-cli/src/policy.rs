@@ -48,6 +48,9 @@ pub enum Policy {
         /// `sampled_actions_padded`, `predict_action_chunk`).
         #[arg(long)]
         out: PathBuf,
+        /// Device: `cpu`, `cuda` or `cuda:N` (outputs are written from the CPU either way).
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
     /// Writes a random-weight policy folder of a published architecture, openable offline by
     /// covla and LeRobot: config.json, model.safetensors, processors without stats, and the
@@ -112,6 +115,9 @@ pub enum Policy {
         /// Where the configs and batches are written (default: a temporary folder).
         #[arg(long)]
         work_dir: Option<PathBuf>,
+        /// covla's device (`cpu`, `cuda`, `cuda:N`); LeRobot's side runs on the CPU.
+        #[arg(long, default_value = "cpu")]
+        device: String,
     },
 }
 
@@ -133,13 +139,18 @@ fn vlm_config_of(dir: &Path, given: Option<&PathBuf>) -> anyhow::Result<VlmConfi
     Ok(files.vlm_config)
 }
 
+fn parse_device(d: &str) -> anyhow::Result<Device> {
+    Device::parse(d).with_context(|| format!("--device `{d}` is not cpu, cuda or cuda:N"))
+}
+
 fn load(
     dir: &Path,
     adapter: Option<&PathBuf>,
     vlm: Option<&PathBuf>,
+    device: Device,
 ) -> anyhow::Result<SmolVlaPolicy> {
     let vlm_config = vlm_config_of(dir, vlm)?;
-    let mut p = SmolVlaPolicy::load(dir, vlm_config, Device::Cpu)
+    let mut p = SmolVlaPolicy::load(dir, vlm_config, device)
         .with_context(|| format!("loading the policy in {}", dir.display()))?;
     if let Some(a) = adapter {
         p.load_peft_adapter(a).with_context(|| format!("loading the adapter {}", a.display()))?;
@@ -150,7 +161,7 @@ fn load(
 pub fn run(p: &Policy) -> anyhow::Result<()> {
     match p {
         Policy::Info { dir, adapter, lora_rank, vlm_config, json } => {
-            let mut policy = load(dir, adapter.as_ref(), vlm_config.as_ref())?;
+            let mut policy = load(dir, adapter.as_ref(), vlm_config.as_ref(), Device::Cpu)?;
             if adapter.is_none() {
                 policy.add_lora(&LoraConfig::new(*lora_rank, LoraTargets::LeRobotDefault))?;
             }
@@ -161,13 +172,19 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                 print!("{}", info.to_text());
             }
         }
-        Policy::Forward { policy, adapter, vlm_config, inputs, out } => {
-            let p = load(policy, adapter.as_ref(), vlm_config.as_ref())?;
+        Policy::Forward { policy, adapter, vlm_config, inputs, out, device } => {
+            let device = parse_device(device)?;
+            let p = load(policy, adapter.as_ref(), vlm_config.as_ref(), device)?;
             let inp: BTreeMap<String, tch::Tensor> = tch::Tensor::read_safetensors(inputs)
                 .with_context(|| format!("reading {}", inputs.display()))?
                 .into_iter()
-                .collect();
-            let outs = covla_policies::forward::forward_outputs(&p, &inp)?;
+                .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
+                .collect::<anyhow::Result<_>>()?;
+            let outs: Vec<(String, tch::Tensor)> =
+                covla_policies::forward::forward_outputs(&p, &inp)?
+                    .into_iter()
+                    .map(|(k, t)| Ok((k, t.f_to_device(tch::Device::Cpu)?)))
+                    .collect::<anyhow::Result<_>>()?;
             tch::Tensor::write_safetensors(&outs, out)
                 .with_context(|| format!("writing {}", out.display()))?;
             println!("wrote {} tensors to {}", outs.len(), out.display());
@@ -211,7 +228,17 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                 t0.elapsed().as_secs_f64()
             );
         }
-        Policy::Bench { config, batch, steps, warmup, threads, lerobot_python, work_dir } => {
+        Policy::Bench {
+            config,
+            batch,
+            steps,
+            warmup,
+            threads,
+            lerobot_python,
+            work_dir,
+            device,
+        } => {
+            let device = parse_device(device)?;
             let work = work_dir.clone().unwrap_or_else(|| {
                 std::env::temp_dir().join(format!("covla-policy-bench-{}", std::process::id()))
             });
@@ -223,7 +250,7 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             for name in config {
                 let dir = work.join(name);
                 write_bench_config(name, &dir)?;
-                let r = bench_covla(&dir, *batch, *steps, *warmup)?;
+                let r = bench_covla(&dir, *batch, *steps, *warmup, device)?;
                 let mut line = format!(
                     "{name:<6} {batch:>6} {:>8} {:>10} {:>16.2} {:>21.1}",
                     r.params,
@@ -383,32 +410,48 @@ fn bench_batch(
     Ok(out)
 }
 
-fn bench_covla(dir: &Path, b: i64, steps: usize, warmup: usize) -> anyhow::Result<BenchResult> {
+fn bench_covla(
+    dir: &Path,
+    b: i64,
+    steps: usize,
+    warmup: usize,
+    device: Device,
+) -> anyhow::Result<BenchResult> {
     use covla_policies::smolvla::TrainMode;
     use covla_policies::train::{AdamW, AdamWConfig, clip_grad_norm};
     // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
     let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
-    let mut p = SmolVlaPolicy::new(cfg, vlm, Device::Cpu)?;
+    let mut p = SmolVlaPolicy::new(cfg, vlm, device)?;
     p.set_train_mode(TrainMode::ExpertOnly);
-    let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?.into_iter().collect();
+    let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
+        .collect::<anyhow::Result<_>>()?;
     let adamw = AdamWConfig::from_smolvla(&p.config);
     let mut opt = AdamW::new(adamw);
     let mut times = Vec::new();
     let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    // CUDA runs asynchronously: a phase ends when the device has finished it.
+    let now = || {
+        if let Device::Cuda(i) = device {
+            tch::Cuda::synchronize(i as i64);
+        }
+        std::time::Instant::now()
+    };
     for i in 0..warmup + steps {
-        let t0 = std::time::Instant::now();
+        let t0 = now();
         p.store.zero_grad();
         let out = p.forward(&batch, None, None)?;
-        let t1 = std::time::Instant::now();
+        let t1 = now();
         out.loss.f_backward()?;
-        let t2 = std::time::Instant::now();
+        let t2 = now();
         let params = p.store.trainable();
         clip_grad_norm(&params, adamw.grad_clip_norm)?;
         opt.step(&params, adamw.lr)?;
         if i >= warmup {
-            let t3 = std::time::Instant::now();
+            let t3 = now();
             times.push((t3 - t0).as_secs_f64());
             phases[0].push((t1 - t0).as_secs_f64());
             phases[1].push((t2 - t1).as_secs_f64());

@@ -37,6 +37,10 @@ pub struct Args {
     data: Option<PathBuf>,
     #[command(flatten)]
     model: crate::util::ModelArgs,
+    /// Devices the clients train on, e.g. `cuda`, `cuda:0,cuda:1`, `cpu`, `auto`
+    /// (`runtime.devices`).
+    #[arg(long, value_delimiter = ',')]
+    device: Vec<String>,
 }
 
 fn load(a: &Args) -> anyhow::Result<Option<ExperimentConfig>> {
@@ -62,6 +66,9 @@ fn load(a: &Args) -> anyhow::Result<Option<ExperimentConfig>> {
         cfg.eval.episodes_per_task = 0;
     }
     a.model.apply(&mut cfg)?;
+    if !a.device.is_empty() {
+        cfg.runtime.devices = a.device.clone();
+    }
     cfg.validate("the command line")?;
     Ok(Some(cfg))
 }

@@ -181,3 +181,48 @@ fn a_folder_covla_simulate_wrote_opens_with_no_extra_flags() {
     assert!(std::path::Path::new(names[0]).join("tokenizer.json").is_file());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn simulate_fine_tunes_a_hub_id_from_the_cache_with_the_example_config() {
+    let dir = tempdir("hub-init");
+    let policy = dir.join("random");
+    ok(&covla(&["policy", "init", "--layers", "1", "--out", s(&policy)]));
+    // The Hugging Face cache layout: refs/main names a snapshot holding the folder's files.
+    let commit = "0123456789abcdef0123456789abcdef01234567";
+    let repo = dir.join("hub").join("models--lerobot--smolvla_base");
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::create_dir_all(repo.join("snapshots")).unwrap();
+    std::fs::write(repo.join("refs").join("main"), commit).unwrap();
+    std::os::unix::fs::symlink(&policy, repo.join("snapshots").join(commit)).unwrap();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let out = dir.join("run");
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_covla"))
+        .current_dir(&root)
+        .env("HF_HUB_CACHE", dir.join("hub"))
+        .args(["simulate", "--config", "examples/configs/smolvla_base_federated.toml"])
+        .args(["--init", "lerobot/smolvla_base", "--only", "co_vla", "--out", s(&out)])
+        .output()
+        .unwrap();
+    let table = ok(&run);
+    assert!(table.contains("co_vla"), "{table}");
+    let cfg: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.join("runs/co_vla/policy/config.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        cfg["input_features"]["observation.images.camera1"]["shape"],
+        serde_json::json!([3, 48, 64])
+    );
+    // Without the cache entry: one clear error, nothing downloaded.
+    let missing = std::process::Command::new(env!("CARGO_BIN_EXE_covla"))
+        .current_dir(&root)
+        .env("HF_HUB_CACHE", dir.join("empty-hub"))
+        .args(["simulate", "--config", "examples/configs/smolvla_base_federated.toml"])
+        .args(["--init", "lerobot/smolvla_base", "--only", "co_vla", "--out", s(&out)])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    let e = String::from_utf8_lossy(&missing.stderr);
+    assert!(e.contains("lerobot/smolvla_base") && e.contains("cache"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

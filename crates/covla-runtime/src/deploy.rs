@@ -193,6 +193,12 @@ pub fn model_setup(cfg: &ExperimentConfig) -> crate::Result<ModelSetup> {
     ModelSetup::resolve(cfg, tabletop, &root)
 }
 
+/// The largest broadcast or upload of a run whose exchanged state is `set`: its data, plus the
+/// header the names, shapes and covla's metadata take.
+pub fn payload_limit(set: &covla_params::ParamSet) -> u64 {
+    set.nbytes() as u64 + 64 * 1024 + 512 * set.len() as u64
+}
+
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
 pub fn find_run<'a>(cfg: &'a ExperimentConfig, label: &str) -> crate::Result<&'a RunConfig> {
     let run = cfg.runs.iter().find(|r| r.label() == label).ok_or_else(|| {
@@ -297,7 +303,14 @@ pub fn serve_experiment(
     let run_dir = out.join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
 
-    let hub = HubConfig { run_id: format!("{}/{label}", cfg.name), ..HubConfig::default() };
+    let hub = HubConfig {
+        run_id: format!("{}/{label}", cfg.name),
+        // No payload in either direction is larger than the server's exchanged state (every
+        // upload and broadcast is a subset of it) plus its safetensors header; a hostile
+        // client cannot make the server buffer or decompress more than that.
+        max_payload_bytes: payload_limit(&server_init),
+        ..HubConfig::default()
+    };
     let server = BlockingFederationServer::start(
         &ServerOptions { bind: opts.bind, security: opts.security.clone() },
         TokenRegistry::new(&registry_file)?,
@@ -342,7 +355,7 @@ pub fn serve_experiment(
     let mut start_round = 0usize;
     let mut bytes = (0u64, 0u64);
     let mut wall_offset = 0.0;
-    if opts.resume && checkpoint::exists(&ckpt_dir) {
+    if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path)? {
         let ck = checkpoint::load(&ckpt_dir, &label, 0)?;
         coord.server.restore(&ck.server)?;
         start_round = ck.round;
@@ -492,6 +505,9 @@ pub struct ClientRunOptions {
     /// Fault injection for tests: on receiving its Nth task the client neither trains nor
     /// uploads, and blocks (still heartbeating) until it is killed.
     pub hang_after_task: Option<usize>,
+    /// The federation's `meta/stats.json` (the file the server saves its processors from), so
+    /// every site normalises alike; `None`: this site's own dataset's stats.
+    pub stats: Option<PathBuf>,
 }
 
 /// What a client did.
@@ -627,13 +643,15 @@ impl History {
 fn join_with_retry(
     credential: &ClientCredential,
     num_samples: u64,
+    max_payload: u64,
     budget: Duration,
     progress: &mut dyn FnMut(DeployProgress),
 ) -> DeployResult<(BlockingFedClient, covla_net::JoinInfo)> {
     let give_up = Instant::now() + budget;
     let mut pause = FIRST_BACKOFF;
     loop {
-        let attempt = BlockingFedClient::connect(credential, ClientOptions::default())
+        let options = ClientOptions { max_payload_bytes: max_payload, ..ClientOptions::default() };
+        let attempt = BlockingFedClient::connect(credential, options)
             .and_then(|mut c| c.join(num_samples, "").map(|info| (c, info)));
         let e = match attempt {
             Ok(joined) => return Ok(joined),
@@ -683,7 +701,10 @@ pub fn run_client(
         None => data.pooled_frames()?,
     };
     let tokenizer = Arc::new(model.language_tokenizer()?);
-    let host_norm = data.host_normalizer(&model.host_modes()?)?;
+    let host_norm = match &opts.stats {
+        Some(p) => covla_data::normalize::Normalizer::new(&read_stats(p)?, &model.host_modes()?)?,
+        None => data.host_normalizer(&model.host_modes()?)?,
+    };
     let device = resolve_devices(&cfg.runtime.devices)?.first().copied().unwrap_or_default();
     let seed = cfg.seed;
     let total_local = cfg.federation.rounds * cfg.federation.local_steps;
@@ -695,7 +716,9 @@ pub fn run_client(
             train_settings(cfg, total_local, seed),
         ),
     };
-    let (init, _) = crate::experiment::federated_init(&worker.trainer.policy, run)?;
+    let (init, server_view) = crate::experiment::federated_init(&worker.trainer.policy, run)?;
+    let max_payload = payload_limit(&server_view);
+    drop(server_view);
     let mut history = History::default();
     let mut saved_index = None;
     if let Some(d) = &opts.state_dir {
@@ -714,7 +737,8 @@ pub fn run_client(
         }
     }
     let num_samples = frames.len() as u64;
-    let (mut client, info) = join_with_retry(credential, num_samples, opts.reconnect, progress)?;
+    let (mut client, info) =
+        join_with_retry(credential, num_samples, max_payload, opts.reconnect, progress)?;
     progress(DeployProgress::Phase(format!(
         "joined run {} as {} with {num_samples} samples{}",
         info.run_id,
@@ -747,7 +771,14 @@ pub fn run_client(
             Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
                 progress(DeployProgress::Phase(format!("lost the server ({e}); reconnecting")));
                 drop(client);
-                client = join_with_retry(credential, num_samples, opts.reconnect, progress)?.0;
+                client = join_with_retry(
+                    credential,
+                    num_samples,
+                    max_payload,
+                    opts.reconnect,
+                    progress,
+                )?
+                .0;
                 after_round = after_round.min(history.oldest());
                 continue;
             }
@@ -847,7 +878,14 @@ pub fn run_client(
                     "round {round}: upload failed ({e}); reconnecting"
                 )));
                 drop(client);
-                client = join_with_retry(credential, num_samples, opts.reconnect, progress)?.0;
+                client = join_with_retry(
+                    credential,
+                    num_samples,
+                    max_payload,
+                    opts.reconnect,
+                    progress,
+                )?
+                .0;
                 after_round = history.oldest();
             }
             Err(e) => return Err(e.into()),

@@ -13,8 +13,11 @@
 //! Normalisation is one rule everywhere (training, evaluation, the saved processors and
 //! serving): the statistics of the dataset the federation is defined on (`meta/stats.json`,
 //! LeRobot's aggregate over every episode of every client), renamed like the features, frozen
-//! before round 0. A deployment's server and clients read the same file, so no client's
-//! frames or per-client statistics travel.
+//! before round 0. In a deployment the operator hands the federation's `stats.json` to the
+//! server (`covla server --stats`, for the saved processors) and to every client (`covla client
+//! --stats`), so no frames or per-client statistics travel; a client given none normalises
+//! with its own dataset's stats. Building that file from per-client summaries (counts, sums,
+//! sums of squares, extrema, quantile sketches) is not implemented yet.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

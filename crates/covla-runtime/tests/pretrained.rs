@@ -166,3 +166,48 @@ fn unmappable_features_and_misfit_checkpoints_are_refused_by_name() {
     let e = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap_err().to_string();
     assert!(e.contains("not a policy folder"), "{e}");
 }
+
+#[test]
+fn lerobot_training_modes_decide_what_trains_and_travels() {
+    let (init, (_, expert_only)) = base();
+    let out = tmp("pretrained-modes");
+    let runs = "[[runs]]\nstrategy = { name = \"fedavg\" }\n";
+    let exchanged = |expert: Option<bool>, vision: Option<bool>| {
+        let mut cfg = experiment(&out, init, runs);
+        cfg.model.train_expert_only = expert;
+        cfg.model.freeze_vision_encoder = vision;
+        let prep = covla_runtime::experiment::prepare(&cfg, &mut |_| {}).unwrap();
+        let p =
+            prep.model.initial_policy(&cfg, &cfg.runs[0], covla_policies::nn::Device::Cpu).unwrap();
+        let (params, _) = covla_runtime::experiment::federated_init(&p, &cfg.runs[0]).unwrap();
+        params.iter().map(|(n, _)| n.to_owned()).collect::<Vec<String>>()
+    };
+    let count = |names: &[String], part: &str| names.iter().filter(|n| n.contains(part)).count();
+    // LeRobot's default: the expert and the projections only.
+    let default = exchanged(None, None);
+    assert_eq!(count(&default, ".vlm."), 0);
+    assert!(count(&default, "lm_expert") > 0);
+    let numel: usize = {
+        let mut cfg = experiment(&out, init, runs);
+        cfg.model.train_expert_only = None;
+        let prep = covla_runtime::experiment::prepare(&cfg, &mut |_| {}).unwrap();
+        let p =
+            prep.model.initial_policy(&cfg, &cfg.runs[0], covla_policies::nn::Device::Cpu).unwrap();
+        covla_runtime::experiment::federated_init(&p, &cfg.runs[0])
+            .unwrap()
+            .0
+            .iter()
+            .map(|(_, t)| t.numel())
+            .sum()
+    };
+    assert_eq!(numel, *expert_only);
+    // The VLM trains too, its vision tower frozen (LeRobot's freeze_vision_encoder default);
+    // lm_head, the text norm and the last text layer stay frozen as in LeRobot.
+    let full = exchanged(Some(false), None);
+    assert!(count(&full, "connector") > 0 && count(&full, "embed_tokens") > 0);
+    assert_eq!(count(&full, "vision_model"), 0);
+    assert_eq!(count(&full, "lm_head") + count(&full, "text_model.norm"), 0);
+    assert_eq!(count(&full, "text_model.layers.0."), 0);
+    let with_vision = exchanged(Some(false), Some(false));
+    assert!(count(&with_vision, "vision_model") > 0);
+}

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# One short check for a machine with an NVIDIA GPU (never run by CI, which has none):
+#   1. install and build (release);
+#   2. SmolVLA parity on the GPU: the golden LeRobot batch through `covla policy forward
+#      --device cuda`, every output against LeRobot's golden within the stated tolerance, and
+#      against covla's own CPU result;
+#   3. a training step timed on the GPU (`covla policy bench --device cuda`) for the mid and the
+#      full-size smolvla_base (LIBERO-shaped) configs.
+# Usage: scripts/gpu-check.sh [OUT_DIR]   (about 15 minutes, most of it the first build)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-$(mktemp -d -t covla-gpu-XXXXXX)}
+mkdir -p "$OUT"
+scripts/setup.sh
+command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
+cargo build --release --locked -p covla-cli
+BIN=target/release/covla
+F=crates/covla-policies/tests/data/smolvla_tiny
+
+for dev in cuda cpu; do
+    "$BIN" policy forward --policy "$F/policy" --vlm-config "$F/vlm_config.json" \
+        --inputs "$F/inputs.safetensors" --out "$OUT/forward_$dev.safetensors" --device "$dev"
+done
+
+# f32 on the GPU: cuBLAS matmuls run in full f32 (libtorch leaves TF32 off for them), cuDNN's
+# convolution (the patch embedding) may use TF32, so the tolerance is 1e-3 relative L2.
+.venv/bin/python - "$OUT" "$F/outputs.safetensors" <<'EOF'
+import json, struct, sys
+import torch
+
+def load(path):
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        header = json.loads(f.read(n))
+        data = f.read()
+    kinds = {"F32": torch.float32, "F64": torch.float64, "I64": torch.int64, "U8": torch.uint8,
+             "BOOL": torch.bool, "BF16": torch.bfloat16}
+    out = {}
+    for k, v in header.items():
+        if k == "__metadata__":
+            continue
+        a, b = v["data_offsets"]
+        t = torch.frombuffer(bytearray(data[a:b]), dtype=kinds[v["dtype"]]) if b > a else torch.empty(0)
+        out[k] = t.reshape(v["shape"])
+    return out
+
+out, golden = sys.argv[1], load(sys.argv[2])
+gpu, cpu = load(f"{out}/forward_cuda.safetensors"), load(f"{out}/forward_cpu.safetensors")
+worst = 0.0
+for k in ("loss", "loss_per_sample", "losses_elementwise", "v_t_train", "predict_action_chunk"):
+    if k not in golden:
+        continue
+    g = golden[k].double()
+    rel = ((gpu[k].double() - g).norm() / g.norm().clamp_min(1e-30)).item()
+    rel_cpu = ((gpu[k].double() - cpu[k].double()).norm() / g.norm().clamp_min(1e-30)).item()
+    worst = max(worst, rel)
+    print(f"  {k:<22} GPU vs LeRobot golden rel L2 {rel:.2e}   GPU vs covla CPU {rel_cpu:.2e}")
+print(f"worst relative L2 against the golden: {worst:.2e} (tolerance 1e-3)")
+sys.exit(0 if worst <= 1e-3 else 1)
+EOF
+
+"$BIN" policy bench --config mid,base --batch 8 --steps 10 --warmup 3 --device cuda \
+    --work-dir "$OUT/bench" | tee "$OUT/bench_cuda.txt"
+echo "gpu-check: OK ($OUT)"
