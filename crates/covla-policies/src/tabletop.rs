@@ -12,7 +12,7 @@ use covla_tabletop::{ACTION_DIM, Action, Policy, PolicyInput, STATE_DIM, Suite, 
 use crate::nn::Device;
 use crate::processor::PolicyProcessors;
 pub use crate::runner::{PolicyRunner, RawImage, RawQuery};
-use crate::smolvla::config::{Feature, Ordered, TextConfig, VisionConfig};
+use crate::smolvla::config::{Feature, TextConfig, VisionConfig};
 use crate::smolvla::policy::OBS_STATE;
 use crate::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 use crate::tokenizer::{LanguageTokenizer, PadTo, word_level_json};
@@ -64,56 +64,23 @@ fn feature(kind: &str, shape: &[usize]) -> Feature {
 /// layers, expert hidden 48, chunk 10, 5 executed steps, images resized to 64, everything
 /// trainable (it starts from scratch, so the VLM is not frozen).
 pub fn tiny_tabletop_config(resolution: usize, vocab_size: usize) -> (SmolVlaConfig, VlmConfig) {
-    let s = |k: &str, v: &str| (k.to_owned(), v.to_owned());
-    let config = SmolVlaConfig {
-        input_features: Ordered(vec![
+    let mut config = SmolVlaConfig::lerobot_defaults(
+        vec![
             (TOP_IMAGE.into(), feature("VISUAL", &[3, resolution, resolution])),
             (WRIST_IMAGE.into(), feature("VISUAL", &[3, resolution, resolution])),
             (OBS_STATE.into(), feature("STATE", &[STATE_DIM])),
-        ]),
-        output_features: Ordered(vec![("action".into(), feature("ACTION", &[ACTION_DIM]))]),
-        normalization_mapping: Ordered(vec![
-            s("VISUAL", "IDENTITY"),
-            s("STATE", "MEAN_STD"),
-            s("ACTION", "MEAN_STD"),
-        ]),
-        chunk_size: 10,
-        n_action_steps: 5,
-        max_state_dim: 32,
-        max_action_dim: 32,
-        resize_imgs_with_padding: Some((64, 64)),
-        empty_cameras: 0,
-        adapt_to_pi_aloha: false,
-        use_delta_joint_actions_aloha: false,
-        tokenizer_max_length: TABLETOP_TOKENIZER_MAX_LENGTH,
-        num_steps: 10,
-        use_cache: true,
-        freeze_vision_encoder: false,
-        train_expert_only: false,
-        train_state_proj: true,
-        optimizer_lr: 1e-4,
-        optimizer_betas: (0.9, 0.95),
-        optimizer_eps: 1e-8,
-        optimizer_weight_decay: 1e-10,
-        optimizer_grad_clip_norm: 10.0,
-        scheduler_warmup_steps: 1000,
-        scheduler_decay_steps: 30000,
-        scheduler_decay_lr: 2.5e-6,
-        vlm_model_name: "covla/tabletop-tiny-vlm".into(),
-        load_vlm_weights: false,
-        add_image_special_tokens: false,
-        attention_mode: "cross_attn".into(),
-        prefix_length: -1,
-        pad_language_to: Some("longest".into()),
-        num_expert_layers: -1,
-        num_vlm_layers: 4,
-        self_attn_every_n_layers: 2,
-        expert_width_multiplier: 0.75,
-        min_period: 4e-3,
-        max_period: 4.0,
-        use_peft: false,
-        pretrained_path: None,
-    };
+        ],
+        vec![("action".into(), feature("ACTION", &[ACTION_DIM]))],
+    );
+    config.chunk_size = 10;
+    config.n_action_steps = 5;
+    config.resize_imgs_with_padding = Some((64, 64));
+    config.tokenizer_max_length = TABLETOP_TOKENIZER_MAX_LENGTH;
+    // Trained from scratch: nothing is frozen.
+    config.freeze_vision_encoder = false;
+    config.train_expert_only = false;
+    config.vlm_model_name = "covla/tabletop-tiny-vlm".into();
+    config.num_vlm_layers = 4;
     let vlm = VlmConfig {
         text_config: TextConfig {
             vocab_size: vocab_size as i64,

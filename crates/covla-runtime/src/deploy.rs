@@ -737,8 +737,10 @@ pub fn run_client(
         }
     }
     let num_samples = frames.len() as u64;
-    let (mut client, info) =
-        join_with_retry(credential, num_samples, max_payload, opts.reconnect, progress)?;
+    let rejoin = |progress: &mut dyn FnMut(DeployProgress)| {
+        join_with_retry(credential, num_samples, max_payload, opts.reconnect, progress)
+    };
+    let (mut client, info) = rejoin(progress)?;
     progress(DeployProgress::Phase(format!(
         "joined run {} as {} with {num_samples} samples{}",
         info.run_id,
@@ -771,14 +773,7 @@ pub fn run_client(
             Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
                 progress(DeployProgress::Phase(format!("lost the server ({e}); reconnecting")));
                 drop(client);
-                client = join_with_retry(
-                    credential,
-                    num_samples,
-                    max_payload,
-                    opts.reconnect,
-                    progress,
-                )?
-                .0;
+                client = rejoin(progress)?.0;
                 after_round = after_round.min(history.oldest());
                 continue;
             }
@@ -878,14 +873,7 @@ pub fn run_client(
                     "round {round}: upload failed ({e}); reconnecting"
                 )));
                 drop(client);
-                client = join_with_retry(
-                    credential,
-                    num_samples,
-                    max_payload,
-                    opts.reconnect,
-                    progress,
-                )?
-                .0;
+                client = rejoin(progress)?.0;
                 after_round = history.oldest();
             }
             Err(e) => return Err(e.into()),

@@ -170,6 +170,60 @@ pub struct SmolVlaConfig {
 }
 
 impl SmolVlaConfig {
+    /// LeRobot 0.6.1's `SmolVLAConfig()` defaults (reference/smolvla.md §1) with these
+    /// features: what `lerobot/smolvla_base` and covla's presets start from.
+    pub fn lerobot_defaults(
+        input_features: Vec<(String, Feature)>,
+        output_features: Vec<(String, Feature)>,
+    ) -> Self {
+        let s = |k: &str, v: &str| (k.to_owned(), v.to_owned());
+        Self {
+            input_features: Ordered(input_features),
+            output_features: Ordered(output_features),
+            normalization_mapping: Ordered(vec![
+                s("VISUAL", "IDENTITY"),
+                s("STATE", "MEAN_STD"),
+                s("ACTION", "MEAN_STD"),
+            ]),
+            chunk_size: 50,
+            n_action_steps: 50,
+            max_state_dim: 32,
+            max_action_dim: 32,
+            resize_imgs_with_padding: Some((512, 512)),
+            empty_cameras: 0,
+            adapt_to_pi_aloha: false,
+            use_delta_joint_actions_aloha: false,
+            tokenizer_max_length: 48,
+            num_steps: 10,
+            use_cache: true,
+            freeze_vision_encoder: true,
+            train_expert_only: true,
+            train_state_proj: true,
+            optimizer_lr: 1e-4,
+            optimizer_betas: (0.9, 0.95),
+            optimizer_eps: 1e-8,
+            optimizer_weight_decay: 1e-10,
+            optimizer_grad_clip_norm: 10.0,
+            scheduler_warmup_steps: 1000,
+            scheduler_decay_steps: 30000,
+            scheduler_decay_lr: 2.5e-6,
+            vlm_model_name: super::presets::SMOLVLM2_500M.into(),
+            load_vlm_weights: false,
+            add_image_special_tokens: false,
+            attention_mode: "cross_attn".into(),
+            prefix_length: -1,
+            pad_language_to: Some("longest".into()),
+            num_expert_layers: -1,
+            num_vlm_layers: 16,
+            self_attn_every_n_layers: 2,
+            expert_width_multiplier: 0.75,
+            min_period: 4e-3,
+            max_period: 4.0,
+            use_peft: false,
+            pretrained_path: None,
+        }
+    }
+
     /// Parses a `config.json`, checking the type and the options covla does not implement.
     pub fn from_json(text: &str, origin: &str) -> Result<Self> {
         let v: serde_json::Value = serde_json::from_str(text)

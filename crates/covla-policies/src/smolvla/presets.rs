@@ -3,7 +3,7 @@
 //! (`HuggingFaceTB/SmolVLM2-500M-Video-Instruct`) cut to 16 text layers, 450,046,176
 //! parameters, 99,880,992 of them trainable by default (../shared/reference/smolvla.md §3).
 
-use super::config::{Feature, Ordered, SmolVlaConfig, TextConfig, VisionConfig, VlmConfig};
+use super::config::{Feature, SmolVlaConfig, TextConfig, VisionConfig, VlmConfig};
 use crate::{PolicyError, Result};
 
 /// The VLM `lerobot/smolvla_base` is built on.
@@ -98,6 +98,7 @@ pub fn smolvla_base(
     if features.cameras.is_empty() {
         return Err(PolicyError::Config("a SmolVLA policy needs at least one camera".into()));
     }
+    // LeRobot's default max_state_dim / max_action_dim.
     let (max_state, max_action) = (32usize, 32usize);
     if features.state_dim > max_state || features.action_dim > max_action {
         return Err(PolicyError::Config(format!(
@@ -112,53 +113,11 @@ pub fn smolvla_base(
         .map(|(k, h, w)| (k.clone(), f("VISUAL", vec![3, *h, *w])))
         .collect();
     inputs.push(("observation.state".into(), f("STATE", vec![features.state_dim])));
-    let s = |k: &str, v: &str| (k.to_owned(), v.to_owned());
-    let text_layers = layers.unwrap_or(SMOLVLA_BASE_LAYERS);
-    let config = SmolVlaConfig {
-        input_features: Ordered(inputs),
-        output_features: Ordered(vec![("action".into(), f("ACTION", vec![features.action_dim]))]),
-        normalization_mapping: Ordered(vec![
-            s("VISUAL", "IDENTITY"),
-            s("STATE", "MEAN_STD"),
-            s("ACTION", "MEAN_STD"),
-        ]),
-        chunk_size: 50,
-        n_action_steps: 50,
-        max_state_dim: max_state as i64,
-        max_action_dim: max_action as i64,
-        resize_imgs_with_padding: Some((512, 512)),
-        empty_cameras: 0,
-        adapt_to_pi_aloha: false,
-        use_delta_joint_actions_aloha: false,
-        tokenizer_max_length: 48,
-        num_steps: 10,
-        use_cache: true,
-        freeze_vision_encoder: true,
-        train_expert_only: true,
-        train_state_proj: true,
-        optimizer_lr: 1e-4,
-        optimizer_betas: (0.9, 0.95),
-        optimizer_eps: 1e-8,
-        optimizer_weight_decay: 1e-10,
-        optimizer_grad_clip_norm: 10.0,
-        scheduler_warmup_steps: 1000,
-        scheduler_decay_steps: 30000,
-        scheduler_decay_lr: 2.5e-6,
-        vlm_model_name: SMOLVLM2_500M.into(),
-        load_vlm_weights: false,
-        add_image_special_tokens: false,
-        attention_mode: "cross_attn".into(),
-        prefix_length: -1,
-        pad_language_to: Some("longest".into()),
-        num_expert_layers: -1,
-        num_vlm_layers: text_layers,
-        self_attn_every_n_layers: 2,
-        expert_width_multiplier: 0.75,
-        min_period: 4e-3,
-        max_period: 4.0,
-        use_peft: false,
-        pretrained_path: None,
-    };
+    let mut config = SmolVlaConfig::lerobot_defaults(
+        inputs,
+        vec![("action".into(), f("ACTION", vec![features.action_dim]))],
+    );
+    config.num_vlm_layers = layers.unwrap_or(SMOLVLA_BASE_LAYERS);
     Ok((config, smolvlm2_500m(layers.unwrap_or(12))))
 }
 
