@@ -69,21 +69,7 @@ fn a_libero_shaped_smolvla_base_folder_is_written_opened_and_served() {
 
     // `covla serve` takes cameras, state and action from the folder.
     let (ca, cert, key) = common::pki(&dir);
-    let (cred_path, reg) = (dir.join("sim.toml"), dir.join("registry.toml"));
-    ok(&covla(&[
-        "credentials",
-        "issue",
-        "--client-id",
-        "sim",
-        "--server-url",
-        "https://127.0.0.1:1",
-        "--ca-cert",
-        s(&ca),
-        "--out",
-        s(&cred_path),
-        "--registry",
-        s(&reg),
-    ]));
+    let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
     let mut server = common::Proc::spawn(
         "serve",
         &[

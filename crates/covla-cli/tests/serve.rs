@@ -157,22 +157,7 @@ fn serve_answers_like_the_policy_in_process() {
     let dir = tempdir("serve");
     let policy = policy_dir(&dir);
     let (ca, cert, key) = common::pki(&dir);
-    let (cred_path, reg) = (dir.join("sim.toml"), dir.join("registry.toml"));
-    let out = covla(&[
-        "credentials",
-        "issue",
-        "--client-id",
-        "sim",
-        "--server-url",
-        "https://127.0.0.1:1",
-        "--ca-cert",
-        ca.to_str().unwrap(),
-        "--out",
-        cred_path.to_str().unwrap(),
-        "--registry",
-        reg.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
     let (_server, port) = start_server(&[
         "--policy",
         policy.to_str().unwrap(),

@@ -236,3 +236,25 @@ pub fn participants(metrics: &Path) -> Vec<(u64, f64)> {
         .map(|v| (v["round"].as_u64().unwrap(), v["participants"].as_f64().unwrap()))
         .collect()
 }
+
+/// Issues the token of a caller `sim` of a policy server whose certificate `ca` signed:
+/// (credential, registry) paths in `dir`.
+pub fn issue_serve_credential(dir: &Path, ca: &Path) -> (PathBuf, PathBuf) {
+    let (cred, reg) = (dir.join("sim.toml"), dir.join("registry.toml"));
+    let out = covla(&[
+        "credentials",
+        "issue",
+        "--client-id",
+        "sim",
+        "--server-url",
+        "https://127.0.0.1:1",
+        "--ca-cert",
+        s(ca),
+        "--out",
+        s(&cred),
+        "--registry",
+        s(&reg),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    (cred, reg)
+}
