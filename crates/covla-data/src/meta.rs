@@ -267,6 +267,13 @@ pub fn expand_template(template: &str, values: &[(&str, TemplateValue<'_>)]) -> 
             TemplateValue::Int(i) => {
                 let width: usize =
                     spec.trim_end_matches('d').trim_start_matches('0').parse().unwrap_or(0);
+                // A crafted `{chunk_index:0999999999d}` must not allocate a gigabyte.
+                if width > MAX_TEMPLATE_WIDTH {
+                    return Err(DataError::InvalidArgument(format!(
+                        "path template `{template}`: width {width} of `{name}` exceeds \
+                         {MAX_TEMPLATE_WIDTH}"
+                    )));
+                }
                 out.push_str(&format!("{i:0width$}"));
             }
             TemplateValue::Str(s) => out.push_str(s),
@@ -275,6 +282,25 @@ pub fn expand_template(template: &str, values: &[(&str, TemplateValue<'_>)]) -> 
     }
     out.push_str(rest);
     Ok(out)
+}
+
+/// Widest zero padding a path template may ask for (LeRobot's use 3).
+pub const MAX_TEMPLATE_WIDTH: usize = 32;
+
+/// `root` joined with a path built from info.json's templates, refused when it would leave the
+/// dataset: an absolute path, a `..` component, or a drive prefix (a template or a video key
+/// from a crafted info.json).
+pub fn confined(root: &Path, rel: &str, what: &str) -> Result<PathBuf> {
+    use std::path::Component;
+    let p = Path::new(rel);
+    if rel.is_empty()
+        || p.components().any(|c| !matches!(c, Component::Normal(_) | Component::CurDir))
+    {
+        return Err(DataError::InvalidArgument(format!(
+            "{what} `{rel}` leaves the dataset folder (absolute, or with `..`)"
+        )));
+    }
+    Ok(root.join(p))
 }
 
 /// A value substituted into a path template.
@@ -500,7 +526,7 @@ impl DatasetMeta {
                 ],
             )?,
         };
-        Ok(self.root.join(rel))
+        confined(&self.root, &rel, "info.json data_path")
     }
 
     /// Path of the mp4 holding camera `key` of episode `ep`.
@@ -534,7 +560,7 @@ impl DatasetMeta {
                 ],
             )?,
         };
-        Ok(self.root.join(rel))
+        confined(&self.root, &rel, &format!("info.json video_path for camera `{key}`"))
     }
 
     /// The task string of `task_index`.
@@ -671,4 +697,43 @@ fn episode_stats_from_table(t: &Table) -> Option<Vec<Stats>> {
         }
     }
     any.then_some(rows)
+}
+
+#[cfg(test)]
+mod confinement_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn templates_cannot_leave_the_dataset_or_pad_without_bound() {
+        let root = Path::new("/data/ds");
+        assert_eq!(
+            confined(root, "videos/cam/chunk-000/file-000.mp4", "t").unwrap(),
+            root.join("videos/cam/chunk-000/file-000.mp4")
+        );
+        for bad in ["/etc/passwd", "../x.parquet", "data/../../x", "videos/../../../etc/shadow", ""]
+        {
+            let e = confined(root, bad, "info.json data_path").unwrap_err().to_string();
+            assert!(e.contains("info.json data_path") && e.contains("leaves"), "{bad}: {e}");
+        }
+        // A video key that is a path is caught once expanded into the template.
+        let rel = expand_template(
+            "videos/{video_key}/file.mp4",
+            &[("video_key", TemplateValue::Str("../../../etc"))],
+        )
+        .unwrap();
+        assert!(confined(root, &rel, "video").is_err());
+        let e = expand_template(
+            "data/{chunk_index:0999999999d}",
+            &[("chunk_index", TemplateValue::Int(1))],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("width") && e.contains("chunk_index"), "{e}");
+        assert_eq!(
+            expand_template("c-{chunk_index:03d}", &[("chunk_index", TemplateValue::Int(7))])
+                .unwrap(),
+            "c-007"
+        );
+    }
 }
