@@ -283,14 +283,17 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn fixture_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../covla-policies/tests/data/smolvla_tiny")
-}
+// Embedded at build time, so an installed binary needs no source tree: the tiny golden
+// fixture's configs (the bench configs start from them) and LeRobot's side of the benchmark.
+const FIXTURE_CONFIG: &str =
+    include_str!("../../covla-policies/tests/data/smolvla_tiny/policy/config.json");
+const FIXTURE_VLM_CONFIG: &str =
+    include_str!("../../covla-policies/tests/data/smolvla_tiny/vlm_config.json");
+const LEROBOT_TRAIN_STEP_PY: &str = include_str!("../../../scripts/bench/lerobot_train_step.py");
+const LEROBOT_COMMON_PY: &str = include_str!("../../../scripts/bench/lerobot_common.py");
 
-fn read_json(path: &Path) -> anyhow::Result<serde_json::Value> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+fn parse_json(text: &str, what: &str) -> anyhow::Result<serde_json::Value> {
+    serde_json::from_str(text).with_context(|| format!("parsing {what}"))
 }
 
 /// Writes `dir/config.json` and `dir/vlm_config.json` of a named bench config, starting from
@@ -310,9 +313,8 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
         std::fs::write(dir.join("vlm_config.json"), v.to_hf_json()?)?;
         return Ok(());
     }
-    let f = fixture_dir();
-    let mut cfg = read_json(&f.join("policy/config.json"))?;
-    let mut vlm = read_json(&f.join("vlm_config.json"))?;
+    let mut cfg = parse_json(FIXTURE_CONFIG, "the embedded fixture config")?;
+    let mut vlm = parse_json(FIXTURE_VLM_CONFIG, "the embedded fixture VLM config")?;
     match name {
         "tiny" => {}
         "mid" => {
@@ -478,8 +480,12 @@ fn bench_lerobot(
     warmup: usize,
     threads: i32,
 ) -> anyhow::Result<BenchResult> {
-    let script =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/bench/lerobot_train_step.py");
+    // The script imports lerobot_common from its own folder: both go beside the configs.
+    let scripts = dir.join("lerobot-bench");
+    std::fs::create_dir_all(&scripts).with_context(|| format!("creating {}", scripts.display()))?;
+    let script = scripts.join("lerobot_train_step.py");
+    std::fs::write(&script, LEROBOT_TRAIN_STEP_PY)?;
+    std::fs::write(scripts.join("lerobot_common.py"), LEROBOT_COMMON_PY)?;
     let out = std::process::Command::new(python)
         .arg(&script)
         .arg("--config-dir")
