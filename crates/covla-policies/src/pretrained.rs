@@ -169,7 +169,8 @@ pub fn save_policy_dir(
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
     }
-    policy.save(&tmp)?;
+    std::fs::create_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
+    policy.save_weights(&tmp)?;
     // The folder is self-contained: its VLM_SUBDIR holds the VLM's config, tokenizer and
     // processor files, and model.safetensors every weight. LeRobot resolves `vlm_model_name`
     // and a relative `tokenizer_name` against its working directory, so both name VLM_SUBDIR

@@ -102,19 +102,7 @@ impl LanguageTokenizer {
     /// of a `tokenizer_config.json` beside the file, else the padding section of the
     /// tokenizer.json itself; a tokenizer without one cannot pad and is an error.
     pub fn from_file(path: &Path, max_length: usize, padding: PadTo) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
-        let cfg_path = path.with_file_name("tokenizer_config.json");
-        let pad = if cfg_path.exists() {
-            let cfg =
-                std::fs::read_to_string(&cfg_path).map_err(|e| PolicyError::io(&cfg_path, e))?;
-            let v: serde_json::Value = serde_json::from_str(&cfg).map_err(|e| {
-                PolicyError::Json { path: cfg_path.display().to_string(), message: e.to_string() }
-            })?;
-            config_pad_token(&v)
-        } else {
-            None
-        };
-        Self::from_json(&text, pad.as_deref(), max_length, padding, &path.display().to_string())
+        TokenizerFiles::read(path)?.tokenizer(max_length, padding, &path.display().to_string())
     }
 
     /// Loads a tokenizer for a policy config (its `tokenizer_max_length` and `pad_language_to`).

@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use covla_data::normalize::NormMode as HostNorm;
 use covla_policies::features::{RenameMap, fit_to_dataset, rename_stats};
 use covla_policies::nn::{self, Device};
-use covla_policies::pretrained::{VLM_SUBDIR, resolve_policy};
+use covla_policies::pretrained::resolve_policy;
 use covla_policies::processor::{PolicyProcessors, TokenizerStep};
 use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 use covla_policies::tabletop::{tabletop_tokenizer_json, tiny_tabletop_config};
@@ -118,8 +118,9 @@ impl ModelSetup {
         stats: &covla_data::meta::Stats,
         tokenizer: bool,
     ) -> Result<PolicyProcessors> {
+        // The name is the saved folder's own VLM_SUBDIR, which `save_policy_dir` fills in.
         let step = tokenizer.then(|| TokenizerStep {
-            tokenizer_name: Some(VLM_SUBDIR.into()),
+            tokenizer_name: None,
             max_length: policy.config.tokenizer_max_length,
             padding: PadTo::parse(policy.config.pad_language_to.as_deref())
                 .unwrap_or(PadTo::Longest),

@@ -114,9 +114,13 @@ impl SmolVlaPolicy {
             None => self.config.to_json()?,
         };
         std::fs::write(&cfg_path, text).map_err(|e| PolicyError::io(&cfg_path, e))?;
+        self.save_weights(dir)
+    }
+
+    /// Writes `model.safetensors` into `dir`: every base variable (adapters excluded).
+    pub fn save_weights(&self, dir: &Path) -> Result<()> {
         let set = self.state_dict()?;
-        crate::st_torch::save(&set, &Default::default(), &dir.join("model.safetensors"))?;
-        Ok(())
+        crate::st_torch::save(&set, &Default::default(), &dir.join("model.safetensors"))
     }
 
     /// Every base variable (no adapters) in the order PyTorch's safetensors writes them:
