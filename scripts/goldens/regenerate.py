@@ -8,6 +8,9 @@ anyone redo, how the goldens under `crates/*/tests/data/` were made.
 Subcommands:
 
   smolvla OUT_DIR                 rebuild the tiny SmolVLA goldens (smolvla_tiny/README.md)
+  xvla OUT_DIR                    rebuild the tiny X-VLA goldens, one folder per case
+                                  (xvla/README.md); ee6d must reproduce the shared
+                                  xvla_tiny fixture [--fixture DIR] [--fixture-atol X]
   compare OUT_DIR REF_DIR         compare every tensor of every safetensors file (and the JSONs)
   check-checkpoint POLICY_DIR     LeRobot loads a (covla-written) policy folder [--adapter DIR]
                                   and reproduces the golden loss and action chunk
@@ -481,6 +484,1071 @@ def cmd_smolvla(args) -> int:
     }
     (out_dir / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
     print(f"wrote {out_dir}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# X-VLA: tiny random policies built from configs (no hub), explicit time/noise, gradients
+# --------------------------------------------------------------------------------------------
+
+XVLA_OUT_REF = REPO / "crates/covla-policies/tests/data/xvla"
+XVLA_SHARED_FIXTURE = Path("/work/shared/fixtures/xvla_tiny")
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+XVLA_SEED_TRAIN = 7  # torch.rand(1) then torch.randn_like(action) in XVLAModel.forward
+XVLA_SEED_GENERATE = 8  # the x1 torch.randn of XVLAModel.generate_actions
+XVLA_PERTURB_STD = 0.05
+
+# The Florence-2 config of /work/shared/fixtures/xvla_tiny (lerobot's own X-VLA test config).
+XVLA_FLORENCE_FIXTURE = {
+    "vision_config": {
+        "depths": [1, 1], "patch_size": [7, 3], "patch_stride": [4, 2], "patch_padding": [3, 1],
+        "patch_prenorm": [False, True], "embed_dim": [16, 32], "num_heads": [1, 2],
+        "num_groups": [1, 2], "window_size": 2, "projection_dim": 32,
+    },
+    "text_config": {
+        "vocab_size": 64, "d_model": 32, "encoder_layers": 1, "decoder_layers": 1,
+        "encoder_attention_heads": 2, "decoder_attention_heads": 2, "encoder_ffn_dim": 64,
+        "decoder_ffn_dim": 64, "max_position_embeddings": 64,
+    },
+}
+
+
+def xvla_small_florence(embed_dim=(8, 16), window_size: int = 2, mlp_ratio: float = 2.0,
+                        max_position_embeddings: int = 64, **text_extra) -> dict:
+    """A smaller Florence-2 than the fixture's (DaViT [8, 16] or [8, 8], mlp_ratio 2,
+    projection / BART d_model 16) so that all goldens, gradients included, stay < 3 MB."""
+    return {
+        "vision_config": {
+            "depths": [1, 1], "patch_size": [7, 3], "patch_stride": [4, 2], "patch_padding": [3, 1],
+            "patch_prenorm": [False, True], "embed_dim": list(embed_dim), "num_heads": [1, 2],
+            "num_groups": [1, 2], "window_size": window_size, "mlp_ratio": mlp_ratio,
+            "projection_dim": 16,
+        },
+        "text_config": {
+            "vocab_size": 64, "d_model": 16, "encoder_layers": 1, "decoder_layers": 1,
+            "encoder_attention_heads": 2, "decoder_attention_heads": 2, "encoder_ffn_dim": 32,
+            "decoder_ffn_dim": 32, "max_position_embeddings": max_position_embeddings,
+            **text_extra,
+        },
+    }
+
+
+XVLA_SMALL_HEAD = dict(hidden_size=16, depth=2, num_heads=2, mlp_ratio=2.0, dim_time=8)
+
+
+@dataclasses.dataclass
+class XvlaCase:
+    name: str
+    description: str
+    config: dict  # XVLAConfig kwargs besides the features
+    cameras: dict  # configured camera key -> (3, H, W), in config order
+    batch_cameras: list  # the camera keys present in the batch (a subset, config order)
+    state_dim: int | None  # observation.state feature (and batch) dim; None: no state at all
+    action_dim: int  # the `action` output feature dim (the batch's action last dim)
+    batch: int
+    lang_len: int
+    domain_id: list
+    action_layout: dict  # how the target action is drawn (see xvla_draw_action)
+    seed_model: int
+    seed_inputs: int
+    seed_perturb: int | None = None  # N(0, 0.05) on every parameter after init, or None
+
+
+def xvla_cases() -> list:
+    cam = "observation.images."
+    return [
+        XvlaCase(
+            name="ee6d",
+            description="the shared fixture xvla_tiny: its config, seeds, inputs and tensor names "
+                        "(its outputs are checked against the fixture's, see *ee6d and the shared "
+                        "fixture*), plus the gradients of the total loss",
+            config=dict(chunk_size=5, n_action_steps=5, florence_config=XVLA_FLORENCE_FIXTURE,
+                        hidden_size=32, depth=2, num_heads=2, mlp_ratio=4.0, num_domains=3,
+                        len_soft_prompts=2, dim_time=8, max_len_seq=128, use_hetero_proj=False,
+                        action_mode="ee6d", num_denoising_steps=3, use_proprio=True,
+                        max_state_dim=32, num_image_views=2),
+            cameras={cam + "image": (3, 32, 32), cam + "image2": (3, 32, 32)},
+            batch_cameras=[cam + "image", cam + "image2"],
+            state_dim=6, action_dim=20, batch=2, lang_len=6, domain_id=[0, 2],
+            action_layout={"kind": "ee6d"}, seed_model=0, seed_inputs=11,
+        ),
+        XvlaCase(
+            name="joint_hetero",
+            description="joint action space (dim 14, BCE grippers 6 and 13), use_hetero_proj "
+                        "(DomainAwareLinear vlm/aux projections), 4 domains, batch 3, three "
+                        "configured cameras with the middle one absent from the batch (views = "
+                        "[image, image3, zero view with mask False]), BART with scale_embedding "
+                        "and gelu_new, DaViT window 3 on 28x28 images (7x7 and 4x4 maps: "
+                        "windows padded), 3 soft prompts, perturbed weights",
+            config=dict(chunk_size=6, n_action_steps=6,
+                        florence_config=xvla_small_florence(
+                            window_size=3, max_position_embeddings=32, scale_embedding=True,
+                            activation_function="gelu_new"),
+                        **XVLA_SMALL_HEAD, num_domains=4, len_soft_prompts=3, max_len_seq=64,
+                        use_hetero_proj=True, action_mode="joint", num_denoising_steps=4,
+                        use_proprio=True, max_state_dim=16, num_image_views=3),
+            cameras={cam + "image": (3, 28, 28), cam + "image2": (3, 28, 28),
+                     cam + "image3": (3, 28, 28)},
+            batch_cameras=[cam + "image", cam + "image3"],
+            state_dim=10, action_dim=14, batch=3, lang_len=5, domain_id=[1, 3, 0],
+            action_layout={"kind": "joints", "gripper": [6, 13]},
+            seed_model=1, seed_inputs=21, seed_perturb=101,
+        ),
+        XvlaCase(
+            name="auto_noproprio",
+            description="auto action space (7-dim action feature, model dim max_action_dim 20, "
+                        "MSE on the first 7), use_proprio False (the state is in the config and "
+                        "the batch but ignored: proprio is (B, 0)), no soft prompts, one camera "
+                        "of 30x36 (H x W) resized with padding to resize_imgs_with_padding = "
+                        "(48, 40) = (height, width), chunk 4, perturbed weights",
+            config=dict(chunk_size=4, n_action_steps=4, florence_config=xvla_small_florence(),
+                        **XVLA_SMALL_HEAD, num_domains=2, len_soft_prompts=0, max_len_seq=48,
+                        use_hetero_proj=False, action_mode="auto", max_action_dim=20,
+                        num_denoising_steps=3, use_proprio=False, max_state_dim=32,
+                        resize_imgs_with_padding=(48, 40)),
+            cameras={cam + "front": (3, 30, 36)},
+            batch_cameras=[cam + "front"],
+            state_dim=6, action_dim=7, batch=2, lang_len=6, domain_id=[1, 0],
+            action_layout={"kind": "joints", "gripper": []},
+            seed_model=2, seed_inputs=31, seed_perturb=102,
+        ),
+        XvlaCase(
+            name="so101",
+            description="so101_bimanual action space (12 real dims padded to 20; MSE terms; "
+                        "grippers 5 and 11 zeroed in proprio and noisy action), max_state_dim 20 "
+                        "(the 14-dim state is zero-padded to 20, which preprocess requires), "
+                        "perturbed weights",
+            config=dict(chunk_size=5, n_action_steps=5, florence_config=xvla_small_florence(
+                            embed_dim=(8, 8), max_position_embeddings=32),
+                        **XVLA_SMALL_HEAD, num_domains=3, len_soft_prompts=2, max_len_seq=32,
+                        use_hetero_proj=False, action_mode="so101_bimanual",
+                        num_denoising_steps=3, use_proprio=True, max_state_dim=20),
+            cameras={cam + "top": (3, 16, 16), cam + "wrist": (3, 16, 16)},
+            batch_cameras=[cam + "top", cam + "wrist"],
+            state_dim=14, action_dim=12, batch=2, lang_len=6, domain_id=[2, 0],
+            action_layout={"kind": "joints", "gripper": [5, 11]},
+            seed_model=3, seed_inputs=41, seed_perturb=103,
+        ),
+        XvlaCase(
+            name="agibot_ee6d",
+            description="agibot_ee6d action space (ee6d layout, MSE grippers x 10, no "
+                        "preprocess / postprocess), perturbed weights",
+            config=dict(chunk_size=5, n_action_steps=5, florence_config=xvla_small_florence(
+                            embed_dim=(8, 8), max_position_embeddings=32),
+                        **XVLA_SMALL_HEAD, num_domains=3, len_soft_prompts=2, max_len_seq=32,
+                        use_hetero_proj=False, action_mode="agibot_ee6d",
+                        num_denoising_steps=3, use_proprio=True, max_state_dim=16),
+            cameras={cam + "image": (3, 16, 16), cam + "image2": (3, 16, 16)},
+            batch_cameras=[cam + "image", cam + "image2"],
+            state_dim=8, action_dim=20, batch=2, lang_len=6, domain_id=[1, 2],
+            action_layout={"kind": "ee6d"},
+            seed_model=4, seed_inputs=51, seed_perturb=104,
+        ),
+        XvlaCase(
+            name="franka_joint7",
+            description="franka_joint7 action space (7-dim action feature padded to 20, MSE on "
+                        "the first 7, output trimmed to 7), perturbed weights",
+            config=dict(chunk_size=5, n_action_steps=5, florence_config=xvla_small_florence(
+                            embed_dim=(8, 8), max_position_embeddings=32),
+                        **XVLA_SMALL_HEAD, num_domains=3, len_soft_prompts=2, max_len_seq=32,
+                        use_hetero_proj=False, action_mode="franka_joint7",
+                        num_denoising_steps=3, use_proprio=True, max_state_dim=8),
+            cameras={cam + "image": (3, 16, 16), cam + "image2": (3, 16, 16)},
+            batch_cameras=[cam + "image", cam + "image2"],
+            state_dim=7, action_dim=7, batch=2, lang_len=6, domain_id=[0, 1],
+            action_layout={"kind": "joints", "gripper": []},
+            seed_model=5, seed_inputs=61, seed_perturb=105,
+        ),
+    ]
+
+
+def xvla_config(case: XvlaCase):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.xvla.configuration_xvla import XVLAConfig
+
+    inputs = {k: PolicyFeature(type=FeatureType.VISUAL, shape=s) for k, s in case.cameras.items()}
+    if case.state_dim is not None:
+        inputs["observation.state"] = PolicyFeature(type=FeatureType.STATE, shape=(case.state_dim,))
+    outputs = {"action": PolicyFeature(type=FeatureType.ACTION, shape=(case.action_dim,))}
+    return XVLAConfig(input_features=inputs, output_features=outputs, device="cpu",
+                      push_to_hub=False, **case.config)
+
+
+def xvla_build_policy(case: XvlaCase):
+    """`torch.manual_seed(seed_model)`, `XVLAPolicy(config)`, then (perturbed cases) every
+    parameter, in `named_parameters()` order, += 0.05 * randn from Generator(seed_perturb)."""
+    import torch
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    torch.manual_seed(case.seed_model)
+    policy = XVLAPolicy(xvla_config(case))
+    if case.seed_perturb is not None:
+        g = torch.Generator().manual_seed(case.seed_perturb)
+        with torch.no_grad():
+            for _, p in policy.named_parameters():
+                p.add_(torch.randn(p.shape, generator=g) * XVLA_PERTURB_STD)
+    policy.eval()
+    return policy
+
+
+def xvla_draw_action(case: XvlaCase, g, chunk: int):
+    """The target action (B, chunk, action_dim).
+
+    ee6d layout: xyz (B, chunk, 6) = randn x 0.1 at 0-2 and 10-12, rotations (B, chunk, 12) =
+    randn x 0.5 at 3-8 and 13-18, grippers (B, chunk, 2) = (rand > 0.5) at 9 and 19.
+    joints layout: the non-gripper channels randn x 0.5, then the gripper channels (rand > 0.5).
+    """
+    import torch
+
+    b, d = case.batch, case.action_dim
+    a = torch.zeros((b, chunk, d))
+    if case.action_layout["kind"] == "ee6d":
+        xyz = torch.randn((b, chunk, 6), generator=g) * 0.1
+        rot = torch.randn((b, chunk, 12), generator=g) * 0.5
+        grip = (torch.rand((b, chunk, 2), generator=g) > 0.5).float()
+        a[..., [0, 1, 2, 10, 11, 12]] = xyz
+        a[..., [3, 4, 5, 6, 7, 8, 13, 14, 15, 16, 17, 18]] = rot
+        a[..., [9, 19]] = grip
+        return a
+    grip_idx = list(case.action_layout["gripper"])
+    joint_idx = [i for i in range(d) if i not in grip_idx]
+    a[..., joint_idx] = torch.randn((b, chunk, len(joint_idx)), generator=g) * 0.5
+    if grip_idx:
+        a[..., grip_idx] = (torch.rand((b, chunk, len(grip_idx)), generator=g) > 0.5).float()
+    return a
+
+
+def xvla_make_inputs(case: XvlaCase, policy) -> dict:
+    """The batch (ImageNet-normalised views in batch order, state, tokens, action, domain ids)
+    from Generator(seed_inputs), then t/noise from Generator(7) and x1 from Generator(8): the
+    very draws lerobot makes after `torch.manual_seed(7)` / `torch.manual_seed(8)`."""
+    import torch
+
+    cfg = policy.config
+    g = torch.Generator().manual_seed(case.seed_inputs)
+    mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    t = {}
+    for key in case.batch_cameras:
+        img = torch.rand((case.batch, *case.cameras[key]), generator=g)
+        t[key] = (img - mean) / std
+    if case.state_dim is not None:
+        t["observation.state"] = torch.randn((case.batch, case.state_dim), generator=g)
+    vocab = cfg.florence_config["text_config"]["vocab_size"]
+    t["observation.language.tokens"] = torch.randint(0, vocab, (case.batch, case.lang_len), generator=g)
+    t["action"] = xvla_draw_action(case, g, cfg.chunk_size)
+    t["domain_id"] = torch.tensor(case.domain_id, dtype=torch.int64)
+
+    gt = torch.Generator().manual_seed(XVLA_SEED_TRAIN)
+    t_rand = torch.rand(1, generator=gt)
+    t["t_rand_train"] = t_rand
+    b = case.batch
+    t["t_train"] = (t_rand + torch.arange(b, dtype=torch.float32) / b) % (1 - 1e-5)
+    dim_action = policy.model.dim_action
+    t["noise_train"] = torch.randn((b, cfg.chunk_size, dim_action), generator=gt)
+    gg = torch.Generator().manual_seed(XVLA_SEED_GENERATE)
+    t["x1_generate"] = torch.randn((b, cfg.chunk_size, dim_action), generator=gg)
+    return t
+
+
+XVLA_EXTRA_INPUTS = ("t_rand_train", "t_train", "noise_train", "x1_generate")
+
+
+def xvla_batch(inputs: dict) -> dict:
+    """The dict XVLAPolicy sees, a fresh copy for every call."""
+    return {k: v.clone() for k, v in inputs.items() if k not in XVLA_EXTRA_INPUTS}
+
+
+def xvla_forward_vlm(model, input_ids, pixel_values, image_mask):
+    """Line-by-line copy of `XVLAModel.forward_vlm` that also returns the per-view features."""
+    import torch
+
+    batch_size, num_views = pixel_values.shape[:2]
+    flat_mask = image_mask.view(-1).to(dtype=torch.bool)
+    flat_images = pixel_values.flatten(0, 1)
+    valid_images = flat_images[flat_mask]
+    valid_feats = model.vlm.get_image_features(valid_images).pooler_output
+    tokens_per_view, hidden_dim = valid_feats.shape[1:]
+    image_features = valid_feats.new_zeros((batch_size * num_views, tokens_per_view, hidden_dim))
+    image_features[flat_mask] = valid_feats
+    image_features = image_features.view(batch_size, num_views, tokens_per_view, hidden_dim)
+    inputs_embeds = model.vlm.get_input_embeddings()(input_ids)
+    merged_embeds = torch.cat([image_features[:, 0], inputs_embeds], dim=1)
+    attention_mask = torch.ones(merged_embeds.shape[:2], dtype=torch.long, device=merged_embeds.device)
+    enc_out = model.vlm.language_model.encoder(attention_mask=attention_mask,
+                                               inputs_embeds=merged_embeds)[0]
+    aux_visual_inputs = image_features[:, 1:].reshape(batch_size, -1, hidden_dim)
+    return {"vlm_features": enc_out, "aux_visual_inputs": aux_visual_inputs}, image_features
+
+
+def xvla_train_explicit(model, mi: dict, action, t_rand, noise, rec: dict | None):
+    """Line-by-line copy of `XVLAModel.forward` with the `torch.rand(1)` draw (t_rand) and the
+    `torch.randn_like(action)` draw (noise) passed in. Returns compute_loss's dict."""
+    import torch
+    from lerobot.policies.xvla.soft_transformer import timestep_embedding
+
+    target_dtype = model._get_target_dtype()
+    input_ids = mi["input_ids"]
+    image_input = mi["image_input"].to(dtype=target_dtype)
+    proprio = mi["proprio"].to(dtype=target_dtype)
+    action = action.to(dtype=target_dtype)
+    enc, image_features = xvla_forward_vlm(model, input_ids, image_input, mi["image_mask"])
+    batch_size = input_ids.shape[0]
+    t = (t_rand + torch.arange(batch_size, device=input_ids.device, dtype=target_dtype) / batch_size) % (
+        1 - 1e-5)
+    action_noisy = noise * t.view(-1, 1, 1) + action * (1 - t).view(-1, 1, 1)
+    proprio_m, action_noisy_m = model.action_space.preprocess(proprio, action_noisy)
+    pred_action = model.transformer(domain_id=mi["domain_id"], action_with_noise=action_noisy_m, t=t,
+                                    proprio=proprio_m, **enc)
+    losses = model.action_space.compute_loss(pred_action, action)
+    if rec is not None:
+        rec["image_features"] = image_features
+        rec["vlm_features"] = enc["vlm_features"]
+        rec["aux_visual_inputs"] = enc["aux_visual_inputs"]
+        rec["t_train"] = t
+        rec["time_emb_train"] = timestep_embedding(t, model.transformer.dim_time)
+        rec["action_noisy"] = action_noisy
+        rec["proprio_m"] = proprio_m
+        rec["action_noisy_m"] = action_noisy_m
+        rec["pred_action"] = pred_action
+    return losses
+
+
+def xvla_generate_explicit(model, mi: dict, x1, steps: int, rec: dict):
+    """Line-by-line copy of `XVLAModel.generate_actions` with x1 passed in."""
+    import torch
+
+    target_dtype = model._get_target_dtype()
+    input_ids = mi["input_ids"]
+    image_input = mi["image_input"].to(dtype=target_dtype)
+    proprio = mi["proprio"].to(dtype=target_dtype)
+    enc, _ = xvla_forward_vlm(model, input_ids, image_input, mi["image_mask"])
+    batch_size = input_ids.shape[0]
+    action = torch.zeros_like(x1)
+    steps = max(1, int(steps))
+    for k, i in enumerate(range(steps, 0, -1)):
+        t = torch.full((batch_size,), i / steps, device=proprio.device, dtype=target_dtype)
+        x_t = x1 * t.view(-1, 1, 1) + action * (1 - t).view(-1, 1, 1)
+        proprio_m, x_t_m = model.action_space.preprocess(proprio, x_t)
+        action = model.transformer(domain_id=mi["domain_id"], action_with_noise=x_t_m,
+                                   proprio=proprio_m, t=t, **enc)
+        rec[f"gen_t_step{k}"] = t.clone()
+        rec[f"gen_x_t_step{k}"] = x_t.clone()
+        rec[f"gen_pred_step{k}"] = action.clone()
+    return model.action_space.postprocess(action)
+
+
+def bit_equal(a, b) -> bool:
+    import torch
+
+    return a.dtype == b.dtype and a.shape == b.shape and torch.equal(a, b) and (
+        tensor_bytes(a.detach().contiguous()) == tensor_bytes(b.detach().contiguous()))
+
+
+def xvla_run(policy, inputs: dict) -> tuple[dict, dict]:
+    """Every golden output of one case, with lerobot's own forward / predict_action_chunk
+    (replayed seeds 7 / 8) checked bit for bit against the explicit copies."""
+    import torch
+
+    model = policy.model
+    cfg = policy.config
+    out, info, checks = {}, {}, {}
+    policy.eval()
+    with torch.no_grad():
+        b = xvla_batch(inputs)
+        mi = policy._build_model_inputs(b)
+        targets = policy._prepare_action_targets(b)
+        out["prep_image_input"] = mi["image_input"]
+        out["prep_image_mask"] = mi["image_mask"]
+        out["prep_proprio"] = mi["proprio"]
+        out["prep_domain_id"] = mi["domain_id"]
+        out["prep_action_targets"] = targets
+        rec = {}
+        losses = xvla_train_explicit(model, mi, targets, inputs["t_rand_train"], inputs["noise_train"], rec)
+        total = sum(losses.values())
+        lerobot_enc = model.forward_vlm(mi["input_ids"], mi["image_input"], mi["image_mask"])
+        checks["forward_vlm_copy_equals_lerobot"] = all(
+            bit_equal(rec[k], lerobot_enc[k]) for k in ("vlm_features", "aux_visual_inputs"))
+        checks["t_train_equals_input"] = bit_equal(rec["t_train"], inputs["t_train"])
+        for k in ("image_features", "vlm_features", "aux_visual_inputs", "time_emb_train",
+                  "action_noisy", "proprio_m", "action_noisy_m", "pred_action"):
+            out[k] = rec[k]
+        for k, v in losses.items():
+            out[f"loss_{k}"] = v.reshape(1)
+        out["loss"] = total.reshape(1)
+
+        # lerobot's own forward under torch.manual_seed(7): same t, noise, transformer output, loss
+        seen = {}
+
+        def hook(_mod, _args, kwargs, output):
+            seen["t"] = kwargs["t"].clone()
+            seen["action_with_noise"] = kwargs["action_with_noise"].clone()
+            seen["out"] = output.clone()
+
+        h = model.transformer.register_forward_hook(hook, with_kwargs=True)
+        try:
+            torch.manual_seed(XVLA_SEED_TRAIN)
+            lr_loss, lr_log = policy.forward(xvla_batch(inputs))
+        finally:
+            h.remove()
+        checks["lerobot_forward_loss"] = bit_equal(lr_loss.reshape(1), out["loss"])
+        checks["lerobot_forward_t"] = bit_equal(seen["t"], rec["t_train"])
+        checks["lerobot_forward_noisy_action"] = bit_equal(seen["action_with_noise"], rec["action_noisy_m"])
+        checks["lerobot_forward_pred_action"] = bit_equal(seen["out"], rec["pred_action"])
+        info["lerobot_log_dict"] = lr_log
+
+        # generation: explicit x1 vs lerobot's predict_action_chunk under torch.manual_seed(8)
+        gen = xvla_generate_explicit(model, mi, inputs["x1_generate"], cfg.num_denoising_steps, out)
+        out["generated_actions"] = gen
+        policy.reset()
+        torch.manual_seed(XVLA_SEED_GENERATE)
+        chunk = policy.predict_action_chunk(xvla_batch(inputs))
+        policy.reset()
+        checks["lerobot_predict_action_chunk"] = bit_equal(chunk, gen)
+
+    # gradients of the total loss (eval mode: dropout off), explicit t / noise
+    named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+    for _, p in named:
+        p.grad = None
+    b = xvla_batch(inputs)
+    mi = policy._build_model_inputs(b)
+    targets = policy._prepare_action_targets(b)
+    g_losses = xvla_train_explicit(model, mi, targets, inputs["t_rand_train"], inputs["noise_train"], None)
+    g_total = sum(g_losses.values())
+    g_total.backward()
+    checks["grad_pass_loss_equals_no_grad_loss"] = bit_equal(g_total.detach().reshape(1), out["loss"])
+    no_grad = []
+    for n, p in named:
+        if p.grad is None:
+            no_grad.append(n)
+            out[f"grad.{n}"] = torch.zeros_like(p)
+        else:
+            out[f"grad.{n}"] = p.grad.detach().clone()
+        p.grad = None
+    info["params_without_grad_stored_as_zeros"] = no_grad
+    info["grad_total_norm"] = torch.sqrt(sum((out[f"grad.{n}"].double() ** 2).sum() for n, _ in named)).item()
+    info["loss_terms"] = {k: v.item() for k, v in losses.items()}
+    info["loss"] = total.item()
+    info["checks"] = checks
+    return out, info
+
+
+def xvla_save_policy(policy, folder: Path) -> dict:
+    """save_pretrained, then reload with XVLAPolicy.from_pretrained and compare the state dict."""
+    import torch
+    from safetensors import safe_open
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    policy.save_pretrained(folder)
+    with safe_open(str(folder / "model.safetensors"), framework="pt") as fh:
+        stored = list(fh.keys())
+        st_meta = fh.metadata()
+    sd = policy.state_dict()
+    re = XVLAPolicy.from_pretrained(str(folder))
+    rsd = re.state_dict()
+    same = set(sd) == set(rsd) and all(torch.equal(sd[k], rsd[k]) for k in sd)
+    return {
+        "reload": re,
+        "reload_state_dict_equal": same,
+        "state_dict_keys_not_in_model_safetensors": sorted(set(sd) - set(stored)),
+        "model_safetensors_metadata": st_meta,
+    }
+
+
+# ---- the old vendored (Microsoft remote-code) Florence-2 layout ---------------------------
+
+
+def xvla_to_vendored_state_dict(sd: dict, prefix: str = "model.vlm.") -> dict:
+    """The inverse of lerobot's `_remap_vendored_florence_state_dict`: native transformers
+    Florence-2 keys -> the vendored remote-code keys (+ `final_logits_bias`). The tied token
+    embedding is stored once, as `language_model.model.shared.weight`."""
+    import re as _re
+
+    import torch
+
+    vision = _re.escape(prefix) + r"vision_tower\."
+    block = vision + r"blocks\.(\d+)\.(\d+)\.(spatial_block|channel_block)\."
+    nb = prefix + r"vision_tower.blocks.\1.\2.\3."
+    attn = {"spatial_block": "window_attn", "channel_block": "channel_attn"}
+    p = _re.escape(prefix)
+    rules = [
+        (vision + r"convs\.(\d+)\.conv\.", lambda m: f"{prefix}vision_tower.convs.{m.group(1)}.proj."),
+        (block + r"conv1\.", lambda m: m.expand(nb + "conv1.fn.dw.")),
+        (block + r"conv2\.", lambda m: m.expand(nb + "conv2.fn.dw.")),
+        (block + r"norm1\.", lambda m: m.expand(nb) + attn[m.group(3)] + ".norm."),
+        (block + r"(window_attn|channel_attn)\.", lambda m: m.expand(nb + r"\4.fn.")),
+        (block + r"norm2\.", lambda m: m.expand(nb + "ffn.norm.")),
+        (block + r"ffn\.", lambda m: m.expand(nb + "ffn.fn.net.")),
+        (p + r"multi_modal_projector\.image_proj_norm\.", lambda m: prefix + "image_proj_norm."),
+        (p + r"multi_modal_projector\.image_position_embed\.", lambda m: prefix + "image_pos_embed."),
+        (p + r"multi_modal_projector\.visual_temporal_embed\.", lambda m: prefix + "visual_temporal_embed."),
+        (p + r"language_model\.", lambda m: prefix + "language_model.model."),
+    ]
+    out = {}
+    for key, value in sd.items():
+        if key == f"{prefix}language_model.encoder.embed_tokens.weight":
+            continue  # tied to shared.weight; lerobot's from_pretrained restores the alias
+        if key == f"{prefix}multi_modal_projector.image_projection.weight":
+            out[f"{prefix}image_projection"] = value.transpose(0, 1).contiguous()
+            continue
+        new_key = key
+        for pattern, repl in rules:
+            m = _re.match(pattern, key)
+            if m:
+                new_key = repl(m) + key[m.end():]
+                break
+        out[new_key] = value.contiguous()
+    vocab = sd[f"{prefix}language_model.shared.weight"].shape[0]
+    out[f"{prefix}language_model.final_logits_bias"] = torch.zeros((1, vocab))
+    return out
+
+
+def xvla_vendored_florence_config(native: dict) -> dict:
+    """florence_config in the Microsoft remote-code format of existing X-VLA checkpoints."""
+    v = dict(native["vision_config"])
+    vision = {"model_type": "davit"}
+    for k, val in v.items():
+        vision["dim_embed" if k == "embed_dim" else k] = val
+    vision["enable_checkpoint"] = False
+    vision["image_pos_embed"] = {"type": "learned_abs_2d", "max_pos_embeddings": 50}
+    vision["visual_temporal_embedding"] = {"type": "COSINE", "max_temporal_embeddings": 100}
+    vision["image_feature_source"] = ["spatial_avg_pool", "temporal_avg_pool"]
+    text = {"model_type": "florence2_language", **native["text_config"]}
+    return {"vision_config": vision, "text_config": text}
+
+
+def xvla_write_vendored(src_policy, src_folder: Path, folder: Path) -> dict:
+    import torch
+    from safetensors.torch import save_file
+    from lerobot.policies.xvla.modeling_xvla import (
+        _is_vendored_florence_state_dict,
+        _remap_vendored_florence_state_dict,
+    )
+
+    sd = {k: v.detach().clone() for k, v in src_policy.state_dict().items()}
+    vend = xvla_to_vendored_state_dict(sd)
+    back = _remap_vendored_florence_state_dict(vend)
+    emb = "model.vlm.language_model.encoder.embed_tokens.weight"
+    back_full = dict(back)
+    back_full[emb] = back["model.vlm.language_model.shared.weight"]
+    inverse_ok = set(back_full) == set(sd) and all(torch.equal(back_full[k], sd[k]) for k in sd)
+    if not inverse_ok:
+        missing = sorted(set(sd) ^ set(back_full))[:8]
+        raise GoldenError(f"vendored layout is not the inverse of lerobot's remap: {missing}")
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file(dict(sorted(vend.items())), str(folder / "model.safetensors"),
+              metadata={"format": "pt"})
+    cfg = json.loads((src_folder / "config.json").read_text())
+    cfg["florence_config"] = xvla_vendored_florence_config(cfg["florence_config"])
+    (folder / "config.json").write_text(json.dumps(cfg, indent=4))
+    return {
+        "is_vendored_detected": bool(_is_vendored_florence_state_dict(vend)),
+        "remap_of_vendored_equals_native_state_dict": inverse_ok,
+        "vendored_keys": sorted(vend),
+        "florence_config": cfg["florence_config"],
+    }
+
+
+def xvla_so101_state32_probe() -> str:
+    """What lerobot does with so101_bimanual and the default max_state_dim 32."""
+    import torch
+
+    case = next(c for c in xvla_cases() if c.name == "so101")
+    case = dataclasses.replace(case, config={**case.config, "max_state_dim": 32})
+    policy = xvla_build_policy(case)
+    inputs = xvla_make_inputs(case, policy)
+    try:
+        with torch.no_grad():
+            torch.manual_seed(XVLA_SEED_TRAIN)
+            policy.forward(xvla_batch(inputs))
+    except Exception as e:  # noqa: BLE001 - recorded in meta.json
+        return f"{type(e).__name__}: {e}"
+    return "no error"
+
+
+def xvla_load_reference(path: Path) -> dict | None:
+    from safetensors.torch import load_file
+
+    if not (path / "outputs.safetensors").is_file():
+        return None
+    return {"inputs": load_file(str(path / "inputs.safetensors")),
+            "outputs": load_file(str(path / "outputs.safetensors")),
+            "model": load_file(str(path / "policy/model.safetensors")),
+            "config": json.loads((path / "policy/config.json").read_text())}
+
+
+def xvla_check_reference(ref: dict, inputs: dict, outputs: dict, policy, where: Path,
+                         atol: float) -> dict:
+    """ee6d against the shared xvla_tiny fixture: every input, output and weight bit for bit.
+
+    Raises on any difference unless `atol` > 0 (`--fixture-atol`); then differences up to atol
+    are accepted, printed, and recorded in meta.json."""
+    bad, diffs, ident = [], {}, []
+    for group, mine in (("inputs", inputs), ("outputs", outputs)):
+        for k, v in ref[group].items():
+            if k not in mine:
+                bad.append(f"{group}:{k} missing")
+                continue
+            m = to_store(mine[k])
+            if bit_equal(m, v):
+                ident.append(f"{group}:{k}")
+                continue
+            if m.shape != v.shape or m.dtype != v.dtype:
+                bad.append(f"{group}:{k} {m.dtype}{list(m.shape)} vs {v.dtype}{list(v.shape)}")
+                continue
+            d = max_diff(m, v)
+            diffs[f"{group}:{k}"] = d
+            if d > atol:
+                bad.append(f"{group}:{k} differs (max|diff| {d:.3e})")
+    sd = policy.state_dict()
+    n_w = 0
+    for k, v in ref["model"].items():
+        if k not in sd or not bit_equal(sd[k].detach(), v):
+            bad.append(f"model:{k} differs")
+        else:
+            n_w += 1
+    if bad:
+        raise GoldenError(f"ee6d does not reproduce {where} bit for bit: " + "; ".join(bad[:12])
+                          + (f" ... ({len(bad)} in all)" if len(bad) > 12 else "")
+                          + ("" if atol else " (--fixture-atol accepts small CPU rounding differences)"))
+    n = len(ref["inputs"]) + len(ref["outputs"])
+    if diffs:
+        print(f"  WARNING: ee6d is NOT bit-identical to {where}: {len(diffs)} of {n} tensors differ "
+              f"(max|diff| {max(diffs.values()):.3e} <= --fixture-atol {atol:g}): "
+              + ", ".join(sorted(diffs)), file=sys.stderr)
+    else:
+        print(f"  ee6d reproduces {where}: {n} tensors and {n_w} weights bit for bit")
+    return {"reference": str(where), "bit_identical": not diffs, "atol": atol,
+            "tensors_compared": n, "tensors_bit_identical": sorted(ident),
+            "tensors_differing_max_abs_diff": diffs, "weights_bit_identical": n_w}
+
+
+def xvla_machine() -> dict:
+    import platform
+
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "torch_threads": torch.get_num_threads(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
+def xvla_meta(case: XvlaCase, policy, inputs: dict, outputs: dict, info: dict, saved: dict) -> dict:
+    names = [n for n, _ in policy.named_parameters()]
+    shared = "model.vlm.language_model.shared.weight"
+    embed = "model.vlm.language_model.encoder.embed_tokens.weight"
+    lm = policy.model.vlm.language_model
+    model = policy.model
+    cfg = policy.config
+    return {
+        "generator": f"scripts/goldens/regenerate.py xvla (case {case.name})",
+        "case": case.name,
+        "description": case.description,
+        "versions": versions(),
+        "machine": xvla_machine(),
+        "seeds": {
+            "model_init": case.seed_model,
+            "perturb": case.seed_perturb,
+            "perturb_std": XVLA_PERTURB_STD if case.seed_perturb is not None else None,
+            "inputs": case.seed_inputs,
+            "train_rng": XVLA_SEED_TRAIN,
+            "generate_rng": XVLA_SEED_GENERATE,
+        },
+        "config_kwargs": json.loads(json.dumps(case.config, default=list)),
+        "action_mode": cfg.action_mode,
+        "batch": case.batch,
+        "chunk_size": cfg.chunk_size,
+        "num_denoising_steps": cfg.num_denoising_steps,
+        "cameras_configured": {k: list(v) for k, v in case.cameras.items()},
+        "cameras_in_batch": list(case.batch_cameras),
+        "num_image_views": cfg.num_image_views,
+        "state_dim": case.state_dim,
+        "action_feature_dim": case.action_dim,
+        "dim_action": model.dim_action,
+        "dim_proprio": model.dim_proprio,
+        "lang_len": case.lang_len,
+        "domain_id": list(case.domain_id),
+        "tokens_per_view": int(outputs["image_features"].shape[2]),
+        "transformer_seq_len": int(cfg.chunk_size + outputs["vlm_features"].shape[1]
+                                   + outputs["aux_visual_inputs"].shape[1]),
+        "loss_terms": info["loss_terms"],
+        "loss": info["loss"],
+        "lerobot_log_dict": info["lerobot_log_dict"],
+        "grad_total_norm": info["grad_total_norm"],
+        "checks": info["checks"],
+        "shared_fixture_check": info.get("shared_fixture"),
+        "n_params": sum(p.numel() for p in policy.parameters()),
+        "n_trainable": sum(p.numel() for p in policy.parameters() if p.requires_grad),
+        "n_trainable_tensors": sum(1 for p in policy.parameters() if p.requires_grad),
+        "params_without_grad_stored_as_zeros": info["params_without_grad_stored_as_zeros"],
+        "tied_embedding": {
+            "same_parameter": lm.shared.weight is lm.encoder.embed_tokens.weight,
+            "named_parameters_name": shared if shared in names else embed,
+            "alias_not_in_named_parameters": embed if shared in names else shared,
+            "embed_scale": float(getattr(lm.shared, "embed_scale", 1.0)),
+        },
+        "bart_activation": type(lm.encoder.layers[0].activation_fn).__name__,
+        "bart_config_activation_function": lm.config.activation_function,
+        "state_dict_keys_not_in_model_safetensors": saved["state_dict_keys_not_in_model_safetensors"],
+        "model_safetensors_metadata": saved["model_safetensors_metadata"],
+        "reload_state_dict_equal": saved["reload_state_dict_equal"],
+        "buffers": {n: list(b.shape) for n, b in policy.named_buffers()},
+        "inputs": shapes_of(inputs),
+        "outputs": {k: v for k, v in shapes_of(outputs).items() if not k.startswith("grad.")},
+    }
+
+
+XVLA_TENSOR_DOCS = {
+    "inputs": [
+        ("observation.images.<cam>", "F32", "(B, 3, H, W) per camera present in the batch: `torch.rand` "
+         "images ImageNet-normalised ((x - mean) / std, mean [0.485, 0.456, 0.406], std [0.229, 0.224, "
+         "0.225]), i.e. what lerobot's X-VLA processor hands the policy"),
+        ("observation.state", "F32", "(B, state_dim) `randn`; zero-padded (or truncated) to max_state_dim "
+         "by `_prepare_state` (ignored when use_proprio is False)"),
+        ("observation.language.tokens", "I64", "(B, L) `randint(0, vocab)` token ids (tokenizer bypassed)"),
+        ("action", "F32", "(B, chunk, action_feature_dim) targets (layouts below)"),
+        ("domain_id", "I64", "(B,) embodiment ids, read from `batch[\"domain_id\"]`"),
+        ("t_rand_train", "F32", "(1,) the `torch.rand(1)` draw of XVLAModel.forward"),
+        ("t_train", "F32", "(B,) t = (t_rand_train + arange(B) / B) % (1 - 1e-5)"),
+        ("noise_train", "F32", "(B, chunk, dim_action) the `torch.randn_like(action)` draw of "
+         "XVLAModel.forward (action = the padded targets)"),
+        ("x1_generate", "F32", "(B, chunk, dim_action) the `torch.randn` x1 of generate_actions"),
+    ],
+    "outputs": [
+        ("prep_image_input", "F32", "(B, V, 3, H', W') `_prepare_images`: present cameras in config order, "
+         "resized with padding when resize_imgs_with_padding is set, then zero views up to num_image_views"),
+        ("prep_image_mask", "U8", "(B, V) 1 for a present camera, 0 for a padded view"),
+        ("prep_proprio", "F32", "(B, max_state_dim) `_prepare_state`, or (B, 0) when use_proprio is False"),
+        ("prep_domain_id", "I64", "(B,) `_get_domain_id`"),
+        ("prep_action_targets", "F32", "(B, chunk, dim_action) `_prepare_action_targets` (zero-padded "
+         "to dim_action when the action feature is narrower)"),
+        ("image_features", "F32", "(B, V, T, D) `vlm.get_image_features(valid views).pooler_output` "
+         "scattered back per view (zeros for masked views); token 0 is the spatial-mean token"),
+        ("vlm_features", "F32", "(B, T + L, D) BART encoder output for [view-0 image tokens; token "
+         "embeddings] (`forward_vlm`)"),
+        ("aux_visual_inputs", "F32", "(B, (V - 1) * T, D) image tokens of views 1.. (`forward_vlm`); "
+         "(B, 0, D) with one view"),
+        ("time_emb_train", "F32", "(B, dim_time) `timestep_embedding(t_train, dim_time)`"),
+        ("action_noisy", "F32", "(B, chunk, dim_action) noise_train * t + targets * (1 - t)"),
+        ("proprio_m", "F32", "proprio after `action_space.preprocess` (transformer input)"),
+        ("action_noisy_m", "F32", "action_noisy after `action_space.preprocess` (transformer input)"),
+        ("pred_action", "F32", "(B, chunk, dim_action) SoftPromptedTransformer output (gripper "
+         "channels are logits where the space uses BCE)"),
+        ("loss_<term>", "F32", "(1,) every term `action_space.compute_loss` returns"),
+        ("loss", "F32", "(1,) sum of the terms = `XVLAPolicy.forward`'s total loss"),
+        ("gen_t_step<k>", "F32", "(B,) t of generation step k: (steps - k) / steps"),
+        ("gen_x_t_step<k>", "F32", "x_t = x1 * t + action * (1 - t) at step k (before preprocess)"),
+        ("gen_pred_step<k>", "F32", "transformer output at step k (the new `action`, before postprocess)"),
+        ("generated_actions", "F32", "`generate_actions` = `predict_action_chunk` result after "
+         "`postprocess` (sigmoid on BCE grippers, trimmed to the real dim for auto / franka / so101)"),
+        ("grad.<parameter name>", "F32", "gradient of `loss` for every parameter with requires_grad, "
+         "named as in `policy.named_parameters()` (eval mode, explicit t / noise)"),
+    ],
+}
+
+
+def xvla_case_table_row(m: dict) -> str:
+    terms = ", ".join(f"{k} {v!r}" for k, v in m["loss_terms"].items())
+    return (f"| `{m['case']}` | {m['action_mode']} | {m['n_params']} | "
+            f"{m['seeds']['model_init']} / {m['seeds']['perturb']} / {m['seeds']['inputs']} | "
+            f"{terms}; total {m['loss']!r} |")
+
+
+def xvla_write_readme(out_dir: Path, metas: dict) -> None:
+    files = sorted(p for p in out_dir.rglob("*") if p.is_file() and p.name != "README.md")
+    total = sum(p.stat().st_size for p in files)
+    L = []
+    w = L.append
+    w("# xvla: tiny random X-VLA goldens (lerobot 0.6.1), one folder per case")
+    w("")
+    w("Written by `scripts/goldens/regenerate.py xvla` (do not edit by hand). Regenerate from the "
+      "repository root with")
+    w("")
+    w("```sh")
+    w("/path/to/venv/bin/python scripts/goldens/regenerate.py xvla crates/covla-policies/tests/data/xvla")
+    w("```")
+    w("")
+    ee = metas.get("ee6d", {})
+    fx = ee.get("shared_fixture_check") or {}
+    if fx and not fx.get("bit_identical", True):
+        w("On a CPU where `ee6d` does not reproduce the shared `xvla_tiny` fixture bit for bit the "
+          "command stops with an error; `--fixture-atol 1e-4` accepts the difference and records it "
+          "(see *ee6d and the shared fixture* below). These files were written with "
+          f"`--fixture-atol {fx.get('atol')}`.")
+        w("")
+    v = ee.get("versions", {})
+    w(f"lerobot {v.get('lerobot')}, torch {v.get('torch')}, transformers {v.get('transformers')}, "
+      f"safetensors {v.get('safetensors')}; float32 on CPU ({ee.get('machine', {}).get('cpu')}), "
+      "`torch.use_deterministic_algorithms(True)`. No hub access: every model is built from an "
+      "`XVLAConfig(...)` with a `florence_config` dict and random weights. Paths are relative to "
+      "this folder.")
+    w("")
+    w("## Cases")
+    w("")
+    w("| case | action_mode | parameters | seeds model / perturb / inputs | loss terms |")
+    w("|---|---|---|---|---|")
+    for name, m in metas.items():
+        if name != "vendored":
+            w(xvla_case_table_row(m))
+    if "vendored" in metas:
+        vm = metas["vendored"]
+        w(f"| `vendored` | ee6d | (ee6d's) | (ee6d's) | as ee6d: total {vm['loss']!r} |")
+    w("")
+    for name, m in metas.items():
+        w(f"### `{name}`")
+        w("")
+        w(m["description"][0].upper() + m["description"][1:] + ".")
+        w("")
+        if name == "vendored":
+            w("* `policy/` only: inputs and expected outputs (gradients included) are "
+              "`../ee6d/inputs.safetensors` and `../ee6d/outputs.safetensors`; "
+              "`XVLAPolicy.from_pretrained(\"vendored/policy\")` reproduces every one of them bit for bit.")
+            w("* `policy/model.safetensors`: the inverse of lerobot's `_remap_vendored_florence_state_dict` "
+              "(keys under `model.vlm.`): `vision_tower.convs.N.conv.` -> `convs.N.proj.`; in "
+              "`vision_tower.blocks.i.j.{spatial,channel}_block.`: `conv1.` -> `conv1.fn.dw.`, `conv2.` -> "
+              "`conv2.fn.dw.`, `norm1.` -> `window_attn.norm.` / `channel_attn.norm.`, `window_attn.` / "
+              "`channel_attn.` -> `window_attn.fn.` / `channel_attn.fn.`, `norm2.` -> `ffn.norm.`, `ffn.` -> "
+              "`ffn.fn.net.`; `multi_modal_projector.{image_proj_norm,image_position_embed,"
+              "visual_temporal_embed}.` -> `image_proj_norm.`, `image_pos_embed.`, `visual_temporal_embed.`; "
+              "`multi_modal_projector.image_projection.weight` (out, in) -> the raw parameter "
+              "`image_projection` (in, out) = its transpose; `language_model.` -> `language_model.model.`; "
+              "plus a zero `language_model.final_logits_bias` (1, vocab) that lerobot drops. The tied "
+              "embedding is stored once as `model.vlm.language_model.model.shared.weight` (ee6d's "
+              "save_pretrained stores `encoder.embed_tokens.weight` instead, so the two folders exercise "
+              "both branches of lerobot's alias restore). No safetensors alias metadata.")
+            w("* `policy/config.json`: ee6d's, with `florence_config` in the Microsoft remote-code format: "
+              "vision_config `model_type: davit`, `dim_embed` for `embed_dim`, `image_pos_embed: {type: "
+              "learned_abs_2d, max_pos_embeddings: 50}`, `visual_temporal_embedding: {type: COSINE, "
+              "max_temporal_embeddings: 100}`, `image_feature_source: [spatial_avg_pool, "
+              "temporal_avg_pool]`, `enable_checkpoint: false`; text_config `model_type: "
+              "florence2_language`. `get_florence_config()` translates it to the same Florence2Config as ee6d's.")
+            w("* `meta.json`: checks, the vendored key list, the config.")
+            w("")
+            continue
+        w(f"* config (besides the features; everything else lerobot's default): "
+          f"`{json.dumps(m['config_kwargs'])}`")
+        w(f"* cameras configured {m['cameras_configured']}; in the batch {m['cameras_in_batch']}; "
+          f"num_image_views {m['num_image_views']}; tokens per view {m['tokens_per_view']}; "
+          f"transformer sequence {m['transformer_seq_len']} + {m['config_kwargs'].get('len_soft_prompts')} "
+          "soft prompts")
+        w(f"* batch {m['batch']}, chunk {m['chunk_size']}, denoising steps {m['num_denoising_steps']}, "
+          f"state dim {m['state_dim']} (dim_proprio {m['dim_proprio']}), action feature "
+          f"{m['action_feature_dim']} (dim_action {m['dim_action']}), language length {m['lang_len']}, "
+          f"domain_id {m['domain_id']}")
+        w(f"* seeds: model init {m['seeds']['model_init']}, weight perturbation "
+          f"{m['seeds']['perturb']} (N(0, {m['seeds']['perturb_std']}) added to every parameter)"
+          if m["seeds"]["perturb"] is not None else
+          f"* seeds: model init {m['seeds']['model_init']}, no weight perturbation (lerobot's init: "
+          "zero biases, unit LayerNorms)")
+        w(f"* loss terms {json.dumps(m['loss_terms'])}; total {m['loss']!r}; gradient norm "
+          f"{m['grad_total_norm']!r}")
+        if name == "so101":
+            w(f"* with max_state_dim 32 (the default) lerobot fails: `{m['so101_with_max_state_dim_32']}` "
+              "(preprocess pads only 12 -> 20, so the proprio must already be 12 or 20 wide)")
+        w("")
+    w("## How the tensors were produced (every case)")
+    w("")
+    w("* Model: `torch.manual_seed(seed_model)`, `XVLAPolicy(config)`; perturbed cases then add "
+      "`0.05 * torch.randn(p.shape, generator=Generator(seed_perturb))` to every parameter in "
+      "`named_parameters()` order (the tied embedding once); `.eval()` (the transformer's dropout 0.1 "
+      "and DaViT's drop path are off). `policy/` is `save_pretrained`; reloading it with "
+      "`XVLAPolicy.from_pretrained` gives the same state dict and every output bit for bit.")
+    w("* Inputs from `torch.Generator().manual_seed(seed_inputs)`, drawn in the order: each camera in the "
+      "batch (`rand`, then normalised), state (`randn`), tokens (`randint(0, vocab)`), then the action. "
+      "ee6d / agibot_ee6d layout: xyz (B, chunk, 6) `randn * 0.1` at 0-2 and 10-12, rotations (B, chunk, "
+      "12) `randn * 0.5` at 3-8 and 13-18, grippers (B, chunk, 2) `rand > 0.5` at 9 and 19. Other layouts: "
+      "the non-gripper channels (B, chunk, n) `randn * 0.5`, then the gripper channels `rand > 0.5` "
+      "(joint: 6 and 13; so101: 5 and 11; auto / franka: none).")
+    w(f"* Training: `Generator().manual_seed({XVLA_SEED_TRAIN})` gives `t_rand_train = rand(1)` then "
+      "`noise_train = randn(B, chunk, dim_action)`; these are exactly the draws of XVLAModel.forward after "
+      f"`torch.manual_seed({XVLA_SEED_TRAIN})`. A line-by-line copy of XVLAModel.forward (and forward_vlm) "
+      "takes them explicitly; lerobot's own `XVLAPolicy.forward(batch)` after "
+      f"`torch.manual_seed({XVLA_SEED_TRAIN})` gives a bit-identical loss, t, noisy action and "
+      "transformer output (checked with a forward hook) in every case.")
+    w(f"* Generation: `x1_generate` from `Generator().manual_seed({XVLA_SEED_GENERATE})`; a copy of "
+      "generate_actions with x1 passed in equals `predict_action_chunk(batch)` after "
+      f"`torch.manual_seed({XVLA_SEED_GENERATE})` bit for bit. Steps: for i = steps..1: t = i / steps, "
+      "x_t = x1 * t + action * (1 - t), action = transformer(preprocess(x_t)); x1 is reused at every step; "
+      "`action` starts at 0. (0.6.1's `predict_action_chunk(batch, noise=...)` ignores `noise`.)")
+    w("* Gradients: the same explicit forward with autograd on (eval mode), `sum(losses.values())."
+      "backward()`; its loss is bit-identical to the no-grad one. Every trainable parameter got a "
+      "gradient (X-VLA trains everything by default); rows of unused domains, soft prompts and "
+      "positions are zeros.")
+    w("* Tied embedding: `model.vlm.language_model.shared.weight` and `...encoder.embed_tokens.weight` "
+      "are one Parameter; `named_parameters()` lists it as `model.vlm.language_model.shared.weight` "
+      "(so the gradient is `grad.model.vlm.language_model.shared.weight`), while `save_pretrained` "
+      "stores it as `encoder.embed_tokens.weight` (safetensors metadata maps shared -> embed_tokens).")
+    w("* Every generator was run twice; all files were byte-identical.")
+    w("")
+    if fx:
+        w("## ee6d and the shared fixture")
+        w("")
+        if fx.get("bit_identical"):
+            w(f"`ee6d` reproduces `{fx['reference']}` bit for bit: all {fx['tensors_compared']} inputs / "
+              f"outputs and {fx['weights_bit_identical']} weights.")
+        else:
+            d = fx["tensors_differing_max_abs_diff"]
+            w(f"The inputs, t / noise / x1 and all {fx['weights_bit_identical']} weights equal "
+              f"`{fx['reference']}` bit for bit, and so do the outputs of batch element 0; on this CPU the "
+              "DaViT features of batch element 1 differ in the last bits, and so does everything "
+              f"downstream: {len(d)} of {fx['tensors_compared']} tensors differ, max |diff| "
+              + ", ".join(f"{k.split(':', 1)[1]} {v:.2e}" for k, v in sorted(d.items()))
+              + ". Every other output is identical. These goldens hold this machine's values (so the "
+              "gradients match them); compare with a tolerance of about 1e-4 on the loss / 1e-6 "
+              "elsewhere, not bit for bit, against the shared fixture.")
+        w("")
+    w("## Tensors")
+    w("")
+    w("Shapes per case are in each `meta.json` (`inputs`, `outputs`); B batch, V views, T tokens per "
+      "view, D projection_dim, L language length.")
+    for group in ("inputs", "outputs"):
+        w("")
+        w(f"### `{group}.safetensors`")
+        w("")
+        w("| tensor | dtype | meaning |")
+        w("|---|---|---|")
+        for n, dt, what in XVLA_TENSOR_DOCS[group]:
+            w(f"| `{n}` | {dt} | {what} |")
+    w("")
+    w("## LeRobot behaviour worth knowing")
+    w("")
+    w("* `resize_imgs_with_padding` is (height, width): `resize_with_pad(img, height, width, "
+      "pad_value=0.0)` keeps the aspect ratio (ratio = max(w / W, h / H), sizes truncated with int()), "
+      "bilinear with align_corners False and no antialias, then pads on the LEFT and TOP with 0.0 (in "
+      "the normalised space). auto_noproprio: 30x36 -> 33x40 -> 15 zero rows on top -> 48x40.")
+    w("* The views are the cameras present in the batch, in config order, then zero views: a configured "
+      "camera missing from the batch does not keep its slot (joint_hetero: [image, image3, zeros]). "
+      "A masked view skips DaViT and its features are zeros, but those zero tokens still go through "
+      "aux_visual_proj (bias) and are attended to.")
+    w("* BART `scale_embedding` multiplies only the text token embeddings (by sqrt(d_model)): the image "
+      "tokens are concatenated after `get_input_embeddings()`. `activation_function: gelu_new` is "
+      "accepted (the tanh GELU).")
+    w("* use_proprio False gives a (B, 0) proprio and dim_proprio 0 (state ignored); one view gives "
+      "aux_visual_inputs (B, 0, D) and runs (reshape of the empty tensor works).")
+    w("* so101_bimanual needs max_state_dim 12 or 20 (see so101). auto / franka_joint7 / so101 pad the "
+      "targets to 20 in `_prepare_action_targets` already; postprocess trims the output.")
+    w("")
+    w("## Files")
+    w("")
+    w(f"{total} bytes in all (this README aside).")
+    w("")
+    w("| file | bytes |")
+    w("|---|---|")
+    for p in files:
+        w(f"| `{p.relative_to(out_dir)}` | {p.stat().st_size} |")
+    w("")
+    (out_dir / "README.md").write_text("\n".join(L))
+
+
+def cmd_xvla(args) -> int:
+    require_lerobot()
+    import torch
+
+    torch.use_deterministic_algorithms(True)
+    out_dir = Path(args.out_dir)
+    ref_path = Path(args.fixture) if args.fixture else None
+    if ref_path is None:
+        for cand in (XVLA_SHARED_FIXTURE, XVLA_OUT_REF / "ee6d"):
+            if (cand / "outputs.safetensors").is_file():
+                ref_path = cand
+                break
+    ref = None
+    if not args.no_fixture_check:
+        if ref_path is None:
+            raise GoldenError("no xvla_tiny reference found; pass --fixture DIR or --no-fixture-check")
+        ref = xvla_load_reference(ref_path)  # read now: OUT_DIR may be the reference's own folder
+        if ref is None:
+            raise GoldenError(f"{ref_path} holds no outputs.safetensors")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metas = {}
+    ee6d = None
+    for case in xvla_cases():
+        if args.only and case.name not in args.only:
+            continue
+        print(f"case {case.name}")
+        folder = out_dir / case.name
+        policy = xvla_build_policy(case)
+        saved = xvla_save_policy(policy, folder / "policy")
+        inputs = xvla_make_inputs(case, policy)
+        outputs, info = xvla_run(policy, inputs)
+        if not saved["reload_state_dict_equal"]:
+            raise GoldenError(f"{case.name}: from_pretrained does not restore the state dict")
+        re_out, _ = xvla_run(saved["reload"], inputs)
+        info["checks"]["reloaded_policy_reproduces_outputs"] = (
+            set(re_out) == set(outputs) and all(bit_equal(re_out[k], outputs[k]) for k in outputs))
+        if case.name == "ee6d" and ref is not None:
+            info["shared_fixture"] = xvla_check_reference(ref, inputs, outputs, policy, ref_path,
+                                                          args.fixture_atol)
+        failed = [k for k, v in info["checks"].items() if v is False]
+        if failed:
+            raise GoldenError(f"{case.name}: checks failed: {failed}")
+        save_st(inputs, folder / "inputs.safetensors")
+        save_st(outputs, folder / "outputs.safetensors")
+        meta = xvla_meta(case, policy, inputs, outputs, info, saved)
+        if case.name == "so101":
+            meta["so101_with_max_state_dim_32"] = xvla_so101_state32_probe()
+        (folder / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+        metas[case.name] = meta
+        print(f"  loss {info['loss']!r} {info['loss_terms']}; {meta['n_params']} parameters; "
+              f"checks {sorted(k for k, v in info['checks'].items() if v)}")
+        if case.name == "ee6d":
+            ee6d = (case, policy, inputs, outputs, folder)
+
+    if ee6d is not None and (not args.only or "vendored" in args.only):
+        from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+        print("case vendored")
+        case, policy, inputs, outputs, src = ee6d
+        folder = out_dir / "vendored"
+        vinfo = xvla_write_vendored(policy, src / "policy", folder / "policy")
+        loaded = XVLAPolicy.from_pretrained(str(folder / "policy"))
+        v_out, v_info = xvla_run(loaded, inputs)
+        same = set(v_out) == set(outputs) and all(bit_equal(v_out[k], outputs[k]) for k in outputs)
+        native_cfg = policy.config.get_florence_config().to_dict()
+        vend_cfg = loaded.config.get_florence_config().to_dict()
+        checks = dict(v_info["checks"])
+        checks["reproduces_ee6d_outputs_and_grads"] = same
+        checks["translated_florence_config_equals_native"] = native_cfg == vend_cfg
+        checks["is_vendored_detected"] = vinfo["is_vendored_detected"]
+        checks["remap_of_vendored_equals_native_state_dict"] = vinfo["remap_of_vendored_equals_native_state_dict"]
+        failed = [k for k, v in checks.items() if v is False]
+        if failed:
+            raise GoldenError(f"vendored: checks failed: {failed}")
+        if args.copy_vendored_io:
+            shutil.copyfile(src / "inputs.safetensors", folder / "inputs.safetensors")
+            shutil.copyfile(src / "outputs.safetensors", folder / "outputs.safetensors")
+        meta = {
+            "generator": "scripts/goldens/regenerate.py xvla (case vendored)",
+            "case": "vendored",
+            "description": "case ee6d's policy written in the old vendored Microsoft remote-code "
+                           "Florence-2 layout (state-dict keys and florence_config); "
+                           "XVLAPolicy.from_pretrained remaps it and reproduces ee6d's outputs",
+            "versions": versions(),
+            "same_as": "ee6d",
+            "inputs_outputs": ("copied from ee6d" if args.copy_vendored_io
+                               else "../ee6d/inputs.safetensors and ../ee6d/outputs.safetensors"),
+            "loss_terms": v_info["loss_terms"],
+            "loss": v_info["loss"],
+            "checks": checks,
+            "florence_config": vinfo["florence_config"],
+            "vendored_state_dict_keys": vinfo["vendored_keys"],
+        }
+        (folder / "meta.json").write_text(json.dumps(meta, indent=1) + "\n")
+        metas["vendored"] = meta
+        print(f"  loss {v_info['loss']!r}; checks {sorted(k for k, v in checks.items() if v)}")
+
+    if not args.only:
+        xvla_write_readme(out_dir, metas)
+    total = sum(p.stat().st_size for p in out_dir.rglob("*") if p.is_file())
+    print(f"wrote {out_dir} ({total} bytes)")
     return 0
 
 
@@ -996,6 +2064,22 @@ def main(argv=None) -> int:
     p.add_argument("--vlm-config", default=str(SMOLVLA_REF / "vlm_config.json"),
                    help="the tiny SmolVLMConfig.to_dict() (default: the repo's copy)")
     p.set_defaults(fn=cmd_smolvla)
+
+    p = sub.add_parser("xvla", help="rebuild the tiny X-VLA goldens (one folder per case)")
+    p.add_argument("out_dir")
+    p.add_argument("--fixture", help="the xvla_tiny reference ee6d must reproduce bit for bit "
+                                     f"(default: {XVLA_SHARED_FIXTURE} if present, else "
+                                     "the repo's xvla/ee6d)")
+    p.add_argument("--no-fixture-check", action="store_true",
+                   help="skip the bit-for-bit comparison of ee6d with the reference")
+    p.add_argument("--fixture-atol", type=float, default=0.0,
+                   help="accept ee6d differences from the reference up to this (default 0: "
+                        "anything but bit-identical is an error); recorded in ee6d/meta.json")
+    p.add_argument("--only", action="append", default=[], metavar="CASE",
+                   help="build only these cases (repeatable; vendored needs ee6d)")
+    p.add_argument("--copy-vendored-io", action="store_true",
+                   help="also copy ee6d's inputs/outputs into vendored/")
+    p.set_defaults(fn=cmd_xvla)
 
     p = sub.add_parser("compare", help="compare every tensor of every safetensors file")
     p.add_argument("out_dir")

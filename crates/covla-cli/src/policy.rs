@@ -30,7 +30,10 @@ pub enum Policy {
         json: bool,
     },
     /// One batch through the policy with explicit noise and time: loss, velocity and sampled
-    /// actions, as safetensors.
+    /// actions, as safetensors. SmolVLA or X-VLA, by the folder's `config.json` `type` (X-VLA:
+    /// inputs `t_train`, `noise_train`, `x1_generate`; outputs `loss`, `loss_<term>`,
+    /// `pred_action`, `generated_actions`, `vlm_features`, `aux_visual_inputs`,
+    /// `image_features`).
     Forward {
         /// Policy folder.
         #[arg(long)]
@@ -158,8 +161,74 @@ fn load(
     Ok(p)
 }
 
+/// The `type` of a policy folder's `config.json` (`smolvla`, `xvla`, ...).
+fn policy_type(dir: &Path) -> anyhow::Result<String> {
+    let path = dir.join("config.json");
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(v.get("type").and_then(|t| t.as_str()).unwrap_or("smolvla").to_string())
+}
+
+fn load_xvla(
+    dir: &Path,
+    adapter: Option<&PathBuf>,
+    device: Device,
+) -> anyhow::Result<covla_policies::xvla::XVlaPolicy> {
+    if adapter.is_some() {
+        anyhow::bail!("PEFT adapter folders are read for SmolVLA only; X-VLA adapters are not yet");
+    }
+    covla_policies::xvla::XVlaPolicy::load(dir, device)
+        .with_context(|| format!("loading the X-VLA policy in {}", dir.display()))
+}
+
+fn read_inputs(path: &Path, device: Device) -> anyhow::Result<BTreeMap<String, tch::Tensor>> {
+    tch::Tensor::read_safetensors(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
+        .collect()
+}
+
+fn write_outputs(outs: Vec<(String, tch::Tensor)>, out: &Path) -> anyhow::Result<()> {
+    let outs: Vec<(String, tch::Tensor)> = outs
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.f_to_device(tch::Device::Cpu)?)))
+        .collect::<anyhow::Result<_>>()?;
+    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        out.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
+        std::process::id()
+    ));
+    tch::Tensor::write_safetensors(&outs, &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out).with_context(|| format!("renaming onto {}", out.display()))?;
+    println!("wrote {} tensors to {}", outs.len(), out.display());
+    Ok(())
+}
+
 pub fn run(p: &Policy) -> anyhow::Result<()> {
     match p {
+        Policy::Info { dir, adapter, lora_rank, json, .. } if policy_type(dir)? == "xvla" => {
+            let mut policy = load_xvla(dir, adapter.as_ref(), Device::Cpu)?;
+            policy.add_lora(&LoraConfig::new(*lora_rank, LoraTargets::AllLinear))?;
+            let info = covla_policies::info::xvla_param_info(&mut policy);
+            if *json {
+                println!("{}", serde_json::to_string_pretty(&info)?);
+            } else {
+                print!("{}", info.to_text());
+            }
+        }
+        Policy::Forward { policy, adapter, inputs, out, device, .. }
+            if policy_type(policy)? == "xvla" =>
+        {
+            let device = parse_device(device)?;
+            let p = load_xvla(policy, adapter.as_ref(), device)?;
+            let inp = read_inputs(inputs, device)?;
+            write_outputs(covla_policies::forward::xvla_forward_outputs(&p, &inp)?, out)?;
+        }
         Policy::Info { dir, adapter, lora_rank, vlm_config, json } => {
             let mut policy = load(dir, adapter.as_ref(), vlm_config.as_ref(), Device::Cpu)?;
             if adapter.is_none() {
@@ -175,19 +244,8 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
         Policy::Forward { policy, adapter, vlm_config, inputs, out, device } => {
             let device = parse_device(device)?;
             let p = load(policy, adapter.as_ref(), vlm_config.as_ref(), device)?;
-            let inp: BTreeMap<String, tch::Tensor> = tch::Tensor::read_safetensors(inputs)
-                .with_context(|| format!("reading {}", inputs.display()))?
-                .into_iter()
-                .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
-                .collect::<anyhow::Result<_>>()?;
-            let outs: Vec<(String, tch::Tensor)> =
-                covla_policies::forward::forward_outputs(&p, &inp)?
-                    .into_iter()
-                    .map(|(k, t)| Ok((k, t.f_to_device(tch::Device::Cpu)?)))
-                    .collect::<anyhow::Result<_>>()?;
-            tch::Tensor::write_safetensors(&outs, out)
-                .with_context(|| format!("writing {}", out.display()))?;
-            println!("wrote {} tensors to {}", outs.len(), out.display());
+            let inp = read_inputs(inputs, device)?;
+            write_outputs(covla_policies::forward::forward_outputs(&p, &inp)?, out)?;
         }
         Policy::Init {
             like,

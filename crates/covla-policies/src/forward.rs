@@ -47,3 +47,42 @@ pub fn forward_outputs(
     // Contiguous copies: safetensors stores dense row-major data only.
     outs.into_iter().map(|(n, t)| Ok((n.to_string(), t.f_contiguous()?))).collect()
 }
+
+/// X-VLA's explicit time (B,) in the golden inputs.
+pub const XVLA_T_TRAIN: &str = "t_train";
+/// X-VLA's explicit training noise (B, chunk, dim_action).
+pub const XVLA_NOISE_TRAIN: &str = "noise_train";
+/// X-VLA's explicit sampling start x1 (B, chunk, dim_action).
+pub const XVLA_X1: &str = "x1_generate";
+
+/// Runs one X-VLA batch (LeRobot's keys, images already ImageNet-normalised, plus
+/// [`XVLA_T_TRAIN`], [`XVLA_NOISE_TRAIN`], [`XVLA_X1`]) in eval mode without gradients and
+/// returns the golden fixture's names: `loss` (1,), `loss_<term>` (1,) per term,
+/// `pred_action`, `generated_actions`, `vlm_features`, `aux_visual_inputs`, `image_features`.
+pub fn xvla_forward_outputs(
+    policy: &crate::xvla::XVlaPolicy,
+    inputs: &BTreeMap<String, Tensor>,
+) -> Result<Vec<(String, Tensor)>> {
+    let get = |k: &str| {
+        inputs.get(k).ok_or_else(|| PolicyError::Input(format!("the inputs have no `{k}`")))
+    };
+    let (t, noise, x1) = (get(XVLA_T_TRAIN)?, get(XVLA_NOISE_TRAIN)?, get(XVLA_X1)?);
+    let batch: Batch = inputs
+        .iter()
+        .filter(|(k, _)| ![XVLA_T_TRAIN, XVLA_NOISE_TRAIN, XVLA_X1].contains(&k.as_str()))
+        .map(|(k, v)| (k.clone(), v.shallow_clone()))
+        .collect();
+    let _g = tch::no_grad_guard();
+    let r = policy.forward(&batch, Some(t), Some(noise), false)?;
+    let generated = policy.predict_action_chunk(&batch, Some(x1))?;
+    let mut outs = vec![("loss".to_string(), r.loss.f_reshape([1])?)];
+    for (name, v) in r.terms {
+        outs.push((format!("loss_{name}"), v.f_reshape([1])?));
+    }
+    outs.push(("pred_action".into(), r.pred_action));
+    outs.push(("generated_actions".into(), generated));
+    outs.push(("vlm_features".into(), r.vlm.vlm_features));
+    outs.push(("aux_visual_inputs".into(), r.vlm.aux_visual_inputs));
+    outs.push(("image_features".into(), r.vlm.image_features));
+    outs.into_iter().map(|(n, t)| Ok((n, t.f_contiguous()?))).collect()
+}

@@ -199,3 +199,122 @@ impl ParamInfo {
         s
     }
 }
+
+/// X-VLA's module groups, in report order.
+const XVLA_GROUPS: &[(&str, &[&str])] = &[
+    ("vision_tower", &["model.vlm.vision_tower."]),
+    ("projector", &["model.vlm.multi_modal_projector."]),
+    ("language_encoder", &["model.vlm.language_model."]),
+    ("transformer_blocks", &["model.transformer.blocks."]),
+    ("vlm_projections", &["model.transformer.vlm_proj.", "model.transformer.aux_visual_proj."]),
+    ("soft_prompts", &["model.transformer.soft_prompt_hub."]),
+    ("action_heads", &["model.transformer.action_encoder.", "model.transformer.action_decoder."]),
+    ("positions_and_norm", &["model.transformer.pos_emb", "model.transformer.norm."]),
+];
+
+/// The X-VLA group of a variable (`adapters` for LoRA/SoRA tensors, `other` if none fits).
+pub fn xvla_param_group(name: &str) -> &'static str {
+    if is_adapter_key(name) {
+        return "adapters";
+    }
+    XVLA_GROUPS
+        .iter()
+        .find(|(_, prefixes)| prefixes.iter().any(|p| name.starts_with(p)))
+        .map_or("other", |(g, _)| g)
+}
+
+/// Counts an X-VLA policy's parameters as LeRobot does (the temporal cosine table is a buffer,
+/// the tied token table counts once) per group, and its trainable parameters per mode:
+/// `config` (the config's freeze switches; LeRobot trains everything by default),
+/// `frozen_vlm` (`freeze_vision_encoder` and `freeze_language_encoder`), and with adapters
+/// `lora` (factors only), `lora_heads` (the Co-VLA paper's setup: factors, soft prompts,
+/// action encoder and decoder) and `sora_heads` (the same plus one gate of size r per layer).
+/// Trainable flags and config are restored before returning.
+pub fn xvla_param_info(policy: &mut crate::xvla::XVlaPolicy) -> ParamInfo {
+    use crate::xvla::XVlaTrainMode;
+    use crate::xvla::florence::TEMPORAL_TABLE;
+    let counted = |n: &str| n != TEMPORAL_TABLE;
+    let mut groups: Vec<GroupCount> = Vec::new();
+    let order: Vec<&str> =
+        XVLA_GROUPS.iter().map(|(g, _)| *g).chain(["adapters", "other"]).collect();
+    for g in order {
+        let (mut params, mut tensors) = (0, 0);
+        for (n, p) in policy.store.iter() {
+            if counted(n) && xvla_param_group(n) == g {
+                params += p.tensor.numel();
+                tensors += 1;
+            }
+        }
+        if tensors > 0 {
+            groups.push(GroupCount { group: g.to_string(), params, tensors });
+        }
+    }
+    let adapter_total: usize =
+        groups.iter().filter(|g| g.group == "adapters").map(|g| g.params).sum();
+    let base_total = policy.num_parameters() - adapter_total;
+    let saved = policy.store.trainable_names();
+    let saved_config = policy.config.clone();
+    let trainable = |p: &crate::xvla::XVlaPolicy| -> usize {
+        p.store.iter().filter(|(_, v)| v.trainable).map(|(_, v)| v.tensor.numel()).sum()
+    };
+    let mut modes = Vec::new();
+    let mut push = |mode: &str, description: &str, trainable: usize, total: usize| {
+        modes.push(ModeCount {
+            mode: mode.to_string(),
+            description: description.to_string(),
+            trainable,
+            total,
+        });
+    };
+    policy.set_train_mode(XVlaTrainMode::Config);
+    push(
+        "config",
+        "the config's freeze switches (LeRobot's default trains everything)",
+        trainable(policy),
+        base_total,
+    );
+    policy.config.freeze_vision_encoder = true;
+    policy.config.freeze_language_encoder = true;
+    policy.set_train_mode(XVlaTrainMode::Config);
+    push(
+        "frozen_vlm",
+        "freeze_vision_encoder and freeze_language_encoder",
+        trainable(policy),
+        base_total,
+    );
+    policy.config = saved_config;
+    if adapter_total > 0 {
+        policy.set_train_mode(XVlaTrainMode::AdapterOnly);
+        let lora = trainable(policy);
+        policy.set_train_mode(XVlaTrainMode::AdapterAndHeads);
+        let heads = trainable(policy);
+        let gates: usize = policy
+            .store
+            .iter()
+            .filter(|(n, _)| n.contains(".lora_A."))
+            .map(|(_, p)| p.tensor.size().first().copied().unwrap_or(0).max(0) as usize)
+            .sum();
+        let existing_gates: usize = policy
+            .store
+            .iter()
+            .filter(|(n, _)| n.ends_with(".lora_gate"))
+            .map(|(_, p)| p.tensor.numel())
+            .sum();
+        let extra = gates - existing_gates.min(gates);
+        push("lora", "the LoRA factors only", lora, base_total + adapter_total);
+        push(
+            "lora_heads",
+            "the Co-VLA paper's X-VLA setup: LoRA factors, soft prompts, action encoder and decoder",
+            heads,
+            base_total + adapter_total,
+        );
+        push(
+            "sora_heads",
+            "lora_heads plus the SoRA gates (r per adapted layer)",
+            heads + extra,
+            base_total + adapter_total + extra,
+        );
+    }
+    policy.store.set_trainable_where(|n, _| saved.iter().any(|s| s == n));
+    ParamInfo { base_total, adapter_total, groups, modes }
+}

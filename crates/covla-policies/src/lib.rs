@@ -20,6 +20,7 @@ pub mod tabletop;
 pub mod tokenizer;
 pub mod train;
 mod util;
+pub mod xvla;
 
 pub use error::{PolicyError, Result};
 pub use util::write_atomic;

@@ -46,7 +46,7 @@ pub enum LoraTargets {
 }
 
 impl LoraTargets {
-    fn matcher(&self) -> Result<Matcher> {
+    pub(crate) fn matcher(&self) -> Result<Matcher> {
         let re = |s: &str| -> Result<Matcher> {
             let r = Regex::new(&format!("^(?:{s})$"))
                 .map_err(|e| PolicyError::Config(format!("target regex: {e}")))?;
@@ -157,23 +157,51 @@ impl LoraConfig {
     }
 }
 
+/// Attaches fresh adapters to the `linears` that `matches` selects (ranks and scales from
+/// `cfg`), registering their variables in `store`; returns the adapted module paths.
+pub(crate) fn attach(
+    store: &mut crate::nn::ParamStore,
+    linears: Vec<&mut Linear>,
+    cfg: &LoraConfig,
+    matches: impl Fn(&str) -> bool,
+) -> Result<Vec<String>> {
+    let mut done = Vec::new();
+    for lin in linears {
+        if !matches(lin.path()) {
+            continue;
+        }
+        let (r, s) = cfg.rank_and_scale(lin.path());
+        lin.add_lora(store, r, s, cfg.sora)?;
+        done.push(lin.path().to_string());
+    }
+    if done.is_empty() {
+        return Err(PolicyError::Config("the LoRA targets match no linear layer".into()));
+    }
+    Ok(done)
+}
+
+impl crate::xvla::XVlaPolicy {
+    /// Attaches fresh adapters (`AllLinear`: every nn.Linear of the VLM and the transformer,
+    /// PEFT's "all-linear") and trains the adapters with the soft prompts and the action
+    /// encoder and decoder, as the Co-VLA paper fine-tunes X-VLA.
+    pub fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
+        let m: Matcher = match cfg.targets {
+            LoraTargets::AllLinear => Box::new(|_: &str| true),
+            _ => cfg.targets.matcher()?,
+        };
+        let (store, linears) = self.linears_mut();
+        let done = attach(store, linears, cfg, m)?;
+        self.set_train_mode(crate::xvla::XVlaTrainMode::AdapterAndHeads);
+        Ok(done)
+    }
+}
+
 impl SmolVlaPolicy {
     /// Attaches fresh adapters to every target layer and makes only adapters trainable;
     /// returns the adapted module paths.
     pub fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
         let m = cfg.targets.matcher()?;
-        let mut done = Vec::new();
-        for lin in self.model.linears_mut() {
-            if !m(lin.path()) {
-                continue;
-            }
-            let (r, s) = cfg.rank_and_scale(lin.path());
-            lin.add_lora(&mut self.store, r, s, cfg.sora)?;
-            done.push(lin.path().to_string());
-        }
-        if done.is_empty() {
-            return Err(PolicyError::Config("the LoRA targets match no linear layer".into()));
-        }
+        let done = attach(&mut self.store, self.model.linears_mut(), cfg, m)?;
         self.set_train_mode(TrainMode::AdapterOnly);
         Ok(done)
     }

@@ -134,10 +134,24 @@ impl AdamW {
     /// One update of every variable that has a gradient, at learning rate `lr`. The op
     /// sequence is `torch.optim.adamw`'s single-tensor path, so results agree bit for bit.
     pub fn step(&mut self, params: &[(&str, &Tensor)], lr: f64) -> Result<()> {
+        self.step_grouped(params, lr, |_| (1.0, 1.0))
+    }
+
+    /// [`AdamW::step`] with parameter groups: `group(name)` gives the (learning-rate, weight-
+    /// decay) factors of a variable's group, as a `torch.optim.AdamW` built from groups whose
+    /// learning rates one scheduler scales alike.
+    pub fn step_grouped(
+        &mut self,
+        params: &[(&str, &Tensor)],
+        base_lr: f64,
+        group: impl Fn(&str) -> (f64, f64),
+    ) -> Result<()> {
         let (b1, b2) = self.config.betas;
-        let (eps, wd) = (self.config.eps, self.config.weight_decay);
+        let eps = self.config.eps;
         let _g = tch::no_grad_guard();
         for (name, p) in params {
+            let (lr_f, wd_f) = group(name);
+            let (lr, wd) = (base_lr * lr_f, self.config.weight_decay * wd_f);
             let grad = p.grad();
             if !grad.defined() {
                 continue;
@@ -205,18 +219,31 @@ pub struct CosineWarmup {
 impl CosineWarmup {
     /// SmolVLA's preset, auto-scaled as LeRobot does when training is shorter than the decay.
     pub fn from_smolvla(c: &SmolVlaConfig, num_training_steps: usize) -> Self {
-        let (mut w, mut d) = (c.scheduler_warmup_steps, c.scheduler_decay_steps);
+        Self::auto_scaled(
+            c.optimizer_lr,
+            c.scheduler_decay_lr,
+            c.scheduler_warmup_steps,
+            c.scheduler_decay_steps,
+            num_training_steps,
+        )
+    }
+
+    /// LeRobot's `CosineDecayWithWarmupSchedulerConfig.build`: when training is shorter than
+    /// the decay, warmup and decay shrink by the same factor.
+    pub fn auto_scaled(
+        peak_lr: f64,
+        decay_lr: f64,
+        warmup_steps: usize,
+        decay_steps: usize,
+        num_training_steps: usize,
+    ) -> Self {
+        let (mut w, mut d) = (warmup_steps, decay_steps);
         if num_training_steps < d {
             let scale = num_training_steps as f64 / d as f64;
             w = (w as f64 * scale) as usize;
             d = num_training_steps;
         }
-        Self {
-            peak_lr: c.optimizer_lr,
-            decay_lr: c.scheduler_decay_lr,
-            warmup_steps: w,
-            decay_steps: d,
-        }
+        Self { peak_lr, decay_lr, warmup_steps: w, decay_steps: d }
     }
 
     /// Learning rate at optimiser step `step` (0-based).
@@ -275,11 +302,131 @@ impl TrainSettings {
     }
 }
 
-/// A federated client's local solver around a SmolVLA policy.
+/// What local training needs of a policy: its variables, a training loss, and the optimiser
+/// group of each variable.
+pub trait TrainablePolicy {
+    /// The variables.
+    fn store(&self) -> &crate::nn::ParamStore;
+    /// The variables, mutably.
+    fn store_mut(&mut self) -> &mut crate::nn::ParamStore;
+    /// The training loss of one batch (train mode). With `rng`, every random draw of the step
+    /// comes from it (reproducible across processes, resumptions and devices); without, from
+    /// libtorch's generator, as LeRobot draws them.
+    fn training_loss(&self, batch: &Batch, rng: Option<&mut SplitMix64>) -> Result<Tensor>;
+    /// (learning-rate, weight-decay) factors of the optimiser group of variable `name`.
+    fn optim_group(&self, _name: &str) -> (f64, f64) {
+        (1.0, 1.0)
+    }
+}
+
+use covla_tabletop::rng::SplitMix64;
+
+impl TrainablePolicy for SmolVlaPolicy {
+    fn store(&self) -> &crate::nn::ParamStore {
+        &self.store
+    }
+
+    fn store_mut(&mut self) -> &mut crate::nn::ParamStore {
+        &mut self.store
+    }
+
+    /// Noise (B, chunk, max_action_dim) ~ N(0, 1) then time (B,) ~ Beta(1.5, 1)·0.999 + 0.001
+    /// (inverse CDF U^(2/3), as [`SmolVlaPolicy::sample_time`]) from `rng`.
+    fn training_loss(&self, batch: &Batch, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
+        let Some(rng) = rng else { return Ok(self.forward(batch, None, None)?.loss) };
+        let b = self.prepare_action(batch)?.size()[0];
+        let c = &self.config;
+        let n = (b * c.chunk_size * c.max_action_dim) as usize;
+        let noise: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
+        let time: Vec<f32> =
+            (0..b).map(|_| rng.next_f32().powf(1.0 / 1.5) * 0.999 + 0.001).collect();
+        let dev = self.store.device().tch();
+        let noise = Tensor::f_from_slice(&noise)?
+            .f_reshape([b, c.chunk_size, c.max_action_dim])?
+            .f_to_device(dev)?;
+        let time = Tensor::f_from_slice(&time)?.f_to_device(dev)?;
+        Ok(self.forward(batch, Some(&noise), Some(&time))?.loss)
+    }
+}
+
+impl TrainablePolicy for crate::xvla::XVlaPolicy {
+    fn store(&self) -> &crate::nn::ParamStore {
+        &self.store
+    }
+
+    fn store_mut(&mut self) -> &mut crate::nn::ParamStore {
+        &mut self.store
+    }
+
+    /// LeRobot's draws in its order, from `rng`: one uniform for the stratified times, the
+    /// noise (B, chunk, dim_action), then a seed for libtorch's generator, which the dropout
+    /// masks of this step draw from.
+    fn training_loss(&self, batch: &Batch, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
+        let Some(rng) = rng else { return Ok(self.forward(batch, None, None, true)?.loss) };
+        let targets = self.prepare_action_targets(batch)?;
+        let s = targets.size();
+        let dev = self.store.device().tch();
+        let u = Tensor::f_from_slice(&[rng.next_f32()])?.f_to_device(dev)?;
+        let t = crate::xvla::XVlaPolicy::stratified_time(&u, s[0])?;
+        let noise: Vec<f32> = (0..targets.numel()).map(|_| rng.normal()).collect();
+        let noise = Tensor::f_from_slice(&noise)?.f_reshape(&s)?.f_to_device(dev)?;
+        crate::nn::manual_seed(rng.next_u64() >> 1);
+        Ok(self.forward(batch, Some(&t), Some(&noise), true)?.loss)
+    }
+
+    /// `XVLAAdamWConfig`: names containing "vlm" at 0.1× learning rate and weight decay (the
+    /// policy's `vlm_proj` too), "soft_prompt" at the soft-prompt scale, the rest at 1×.
+    fn optim_group(&self, name: &str) -> (f64, f64) {
+        let n = name.to_lowercase();
+        if n.contains("vlm") {
+            (0.1, 0.1)
+        } else if n.contains("soft_prompt") {
+            let c = &self.config;
+            (
+                c.optimizer_soft_prompt_warmup_lr_scale.unwrap_or(c.optimizer_soft_prompt_lr_scale),
+                1.0,
+            )
+        } else {
+            (1.0, 1.0)
+        }
+    }
+}
+
+impl TrainSettings {
+    /// LeRobot's X-VLA preset (`XVLAAdamWConfig`, cosine warmup) for `total_steps` steps.
+    pub fn xvla(c: &crate::xvla::XVlaConfig, total_steps: usize) -> Self {
+        Self {
+            adamw: AdamWConfig {
+                lr: c.optimizer_lr,
+                betas: c.optimizer_betas,
+                eps: c.optimizer_eps,
+                weight_decay: c.optimizer_weight_decay,
+                grad_clip_norm: c.optimizer_grad_clip_norm,
+            },
+            schedule: Some(CosineWarmup::auto_scaled(
+                c.optimizer_lr,
+                c.scheduler_decay_lr,
+                c.scheduler_warmup_steps,
+                c.scheduler_decay_steps,
+                total_steps,
+            )),
+            grad_accumulation: 1,
+            noise_seed: None,
+        }
+    }
+}
+
+/// A SmolVLA client's local solver.
+pub type SmolVlaTrainer<S> = Trainer<SmolVlaPolicy, S>;
+
+/// An X-VLA client's local solver.
+pub type XVlaTrainer<S> = Trainer<crate::xvla::XVlaPolicy, S>;
+
+/// A federated client's local solver around a policy.
 #[derive(Debug)]
-pub struct SmolVlaTrainer<S> {
+pub struct Trainer<P, S> {
     /// The policy being trained.
-    pub policy: SmolVlaPolicy,
+    pub policy: P,
     /// Batches.
     pub source: S,
     /// Settings.
@@ -287,13 +434,13 @@ pub struct SmolVlaTrainer<S> {
     opt: AdamW,
     step: usize,
     /// Which noise stream of `settings.noise_seed` this trainer draws from (federated clients
-    /// sharing one device model each keep their own; part of [`SmolVlaTrainer::trainer_state`]).
+    /// sharing one device model each keep their own; part of [`Trainer::trainer_state`]).
     pub noise_stream: u64,
 }
 
-impl<S: BatchSource> SmolVlaTrainer<S> {
+impl<P: TrainablePolicy, S: BatchSource> Trainer<P, S> {
     /// A trainer; the policy's trainable variables are what it optimises and exchanges.
-    pub fn new(policy: SmolVlaPolicy, source: S, settings: TrainSettings) -> Self {
+    pub fn new(policy: P, source: S, settings: TrainSettings) -> Self {
         Self { policy, source, opt: AdamW::new(settings.adamw), settings, step: 0, noise_stream: 0 }
     }
 
@@ -308,23 +455,22 @@ impl<S: BatchSource> SmolVlaTrainer<S> {
         loss_scale: f64,
         prox: Option<(f64, &HashMap<String, Tensor>)>,
     ) -> Result<f64> {
-        self.policy.store.zero_grad();
+        self.policy.store_mut().zero_grad();
         let accum = self.settings.grad_accumulation.max(1);
         let mut total = 0.0;
         for micro in 0..accum {
             let batch = self.source.next_batch()?;
-            let (noise, time) = match self.settings.noise_seed {
-                Some(seed) => {
-                    let (n, t) = self.seeded_noise(&batch, seed, micro)?;
-                    (Some(n), Some(t))
-                }
-                None => (None, None),
-            };
-            let out = self.policy.forward(&batch, noise.as_ref(), time.as_ref())?;
-            total += out.loss.f_double_value(&[])?;
-            out.loss.f_mul_scalar(loss_scale / accum as f64)?.f_backward()?;
+            let mut rng = self.settings.noise_seed.map(|seed| {
+                SplitMix64::new(covla_tabletop::rng::derive_seed(
+                    seed,
+                    &[self.noise_stream, self.step as u64, micro as u64],
+                ))
+            });
+            let loss = self.policy.training_loss(&batch, rng.as_mut())?;
+            total += loss.f_double_value(&[])?;
+            loss.f_mul_scalar(loss_scale / accum as f64)?.f_backward()?;
         }
-        let params: Vec<(&str, &Tensor)> = self.policy.store.trainable();
+        let params: Vec<(&str, &Tensor)> = self.policy.store().trainable();
         if let Some((rho, center)) = prox {
             // ∇ rho/2‖x − c‖² = rho (x − c), added where backward left the loss gradient.
             let _g = tch::no_grad_guard();
@@ -343,35 +489,14 @@ impl<S: BatchSource> SmolVlaTrainer<S> {
             clip_grad_norm(&params, self.settings.adamw.grad_clip_norm)?;
         }
         let lr = self.settings.schedule.map_or(self.settings.adamw.lr, |s| s.lr(self.step));
-        self.opt.step(&params, lr)?;
+        let policy = &self.policy;
+        self.opt.step_grouped(&params, lr, |n| policy.optim_group(n))?;
         self.step += 1;
         Ok(total / accum as f64)
     }
 }
 
-impl<S> SmolVlaTrainer<S> {
-    /// Noise (B, chunk, max_action_dim) ~ N(0, 1) and time (B,) ~ Beta(1.5, 1)·0.999 + 0.001
-    /// (inverse CDF U^(2/3), as [`SmolVlaPolicy::sample_time`]) from `seed`, step and micro-batch.
-    fn seeded_noise(&self, batch: &Batch, seed: u64, micro: usize) -> Result<(Tensor, Tensor)> {
-        let b = self.policy.prepare_action(batch)?.size()[0];
-        let c = &self.policy.config;
-        let mut rng = covla_tabletop::rng::SplitMix64::new(covla_tabletop::rng::derive_seed(
-            seed,
-            &[self.noise_stream, self.step as u64, micro as u64],
-        ));
-        let n = (b * c.chunk_size * c.max_action_dim) as usize;
-        let noise: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
-        let time: Vec<f32> =
-            (0..b).map(|_| rng.next_f32().powf(1.0 / 1.5) * 0.999 + 0.001).collect();
-        let dev = self.policy.store.device().tch();
-        Ok((
-            Tensor::f_from_slice(&noise)?
-                .f_reshape([b, c.chunk_size, c.max_action_dim])?
-                .f_to_device(dev)?,
-            Tensor::f_from_slice(&time)?.f_to_device(dev)?,
-        ))
-    }
-
+impl<P: TrainablePolicy, S> Trainer<P, S> {
     /// The trainer's own state (optimiser moments and step counts, the schedule's step) as a
     /// [`covla_fed::StrategyState`]: sets `exp_avg`, `exp_avg_sq`; scalars `step`,
     /// `noise_stream`, `adam_step/{name}`. Parameters are not included (the strategy exchanges those).
@@ -388,7 +513,7 @@ impl<S> SmolVlaTrainer<S> {
         Ok(st)
     }
 
-    /// Restores [`SmolVlaTrainer::trainer_state`] output (an empty state: a fresh optimiser).
+    /// Restores [`Trainer::trainer_state`] output (an empty state: a fresh optimiser).
     pub fn load_trainer_state(&mut self, st: &covla_fed::StrategyState) -> Result<()> {
         self.step = st.scalars.get("step").copied().unwrap_or(0.0) as usize;
         self.noise_stream = st.scalars.get("noise_stream").copied().unwrap_or(0.0) as u64;
@@ -400,17 +525,17 @@ impl<S> SmolVlaTrainer<S> {
             .iter()
             .filter_map(|(k, v)| k.strip_prefix("adam_step/").map(|n| (n.to_owned(), *v as u64)))
             .collect();
-        self.opt.import(avg, sq, &steps, self.policy.store.device())
+        self.opt.import(avg, sq, &steps, self.policy.store().device())
     }
 }
 
-impl<S: BatchSource> LocalTrainer for SmolVlaTrainer<S> {
+impl<P: TrainablePolicy, S: BatchSource> LocalTrainer for Trainer<P, S> {
     fn load(&mut self, params: &ParamSet) -> std::result::Result<(), TrainError> {
-        Ok(self.policy.store.assign_paramset(params)?)
+        Ok(self.policy.store_mut().assign_paramset(params)?)
     }
 
     fn params(&self) -> std::result::Result<ParamSet, TrainError> {
-        Ok(self.policy.store.to_paramset(|_, p| p.trainable)?)
+        Ok(self.policy.store().to_paramset(|_, p| p.trainable)?)
     }
 
     fn train(&mut self, job: &LocalJob<'_>) -> std::result::Result<LocalReport, TrainError> {
@@ -418,7 +543,7 @@ impl<S: BatchSource> LocalTrainer for SmolVlaTrainer<S> {
             Some(p) => {
                 let mut m = HashMap::new();
                 for (name, t) in p.center.iter() {
-                    let Some(var) = self.policy.store.get(name) else {
+                    let Some(var) = self.policy.store().get(name) else {
                         return Err(Box::new(PolicyError::Input(format!(
                             "prox centre has unknown `{name}`"
                         ))));
@@ -426,7 +551,7 @@ impl<S: BatchSource> LocalTrainer for SmolVlaTrainer<S> {
                     let kind: Kind = var.tensor.kind();
                     m.insert(
                         name.to_string(),
-                        tensor_from_param(t, self.policy.store.device())?.f_to_kind(kind)?,
+                        tensor_from_param(t, self.policy.store().device())?.f_to_kind(kind)?,
                     );
                 }
                 Some((p.rho, m))

@@ -50,6 +50,23 @@ impl Linear {
         Ok(Self { path: path.to_string(), weight, bias, lora: None })
     }
 
+    /// Registers the variables with explicit initialisations (X-VLA's xavier-uniform with zero
+    /// bias, Florence-2's N(0, 0.02)).
+    pub fn with_init(
+        store: &mut ParamStore,
+        path: &str,
+        inp: i64,
+        out: i64,
+        bias: bool,
+        weight_init: Init,
+        bias_init: Init,
+    ) -> Result<Self> {
+        let weight = store.var(&join(path, "weight"), &[out, inp], weight_init)?;
+        let bias =
+            if bias { Some(store.var(&join(path, "bias"), &[out], bias_init)?) } else { None };
+        Ok(Self { path: path.to_string(), weight, bias, lora: None })
+    }
+
     /// The module path (checkpoint key without `.weight`).
     pub fn path(&self) -> &str {
         &self.path
@@ -270,5 +287,54 @@ impl PatchConv {
     /// x (B, in, H, W) -> (B, out, H/patch, W/patch).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         Ok(x.f_conv2d(&self.weight, Some(&self.bias), [self.patch], [0], [1], 1)?)
+    }
+}
+
+/// PyTorch's `nn.Conv2d` with bias: any kernel, stride, padding and channel groups.
+#[derive(Debug)]
+pub struct Conv2d {
+    /// Kernel, (out, in / groups, k, k).
+    pub weight: Tensor,
+    /// Bias, (out,).
+    pub bias: Tensor,
+    stride: i64,
+    padding: i64,
+    groups: i64,
+}
+
+impl Conv2d {
+    /// Registers `path.weight` (out, in / groups, k, k) and `path.bias` (out,).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        store: &mut ParamStore,
+        path: &str,
+        inp: i64,
+        out: i64,
+        kernel: i64,
+        stride: i64,
+        padding: i64,
+        groups: i64,
+    ) -> Result<Self> {
+        let per_group = inp / groups.max(1);
+        let bound = 1.0 / ((per_group * kernel * kernel).max(1) as f64).sqrt();
+        let weight = store.var(
+            &join(path, "weight"),
+            &[out, per_group, kernel, kernel],
+            Init::Uniform(bound),
+        )?;
+        let bias = store.var(&join(path, "bias"), &[out], Init::Uniform(bound))?;
+        Ok(Self { weight, bias, stride, padding, groups })
+    }
+
+    /// x (B, in, H, W) -> (B, out, H', W').
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.f_conv2d(
+            &self.weight,
+            Some(&self.bias),
+            [self.stride],
+            [self.padding],
+            [1],
+            self.groups,
+        )?)
     }
 }

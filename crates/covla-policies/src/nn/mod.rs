@@ -10,7 +10,7 @@ mod layers;
 mod store;
 
 pub use convert::{dtype_of_kind, kind_of_dtype, paramset_tensor, tensor_from_param};
-pub use layers::{Embedding, LayerNorm, Linear, LoraAdapter, PatchConv, RmsNorm};
+pub use layers::{Conv2d, Embedding, LayerNorm, Linear, LoraAdapter, PatchConv, RmsNorm};
 pub use store::{Init, Param, ParamStore};
 
 /// The engine's tensor type.

@@ -9,8 +9,14 @@ use serde::{Deserialize, Serialize};
 use crate::{PolicyError, Result};
 
 /// A JSON object read in file order (LeRobot iterates `input_features` in that order).
-#[derive(Debug, Clone, PartialEq, Default)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Ordered<V>(pub Vec<(String, V)>);
+
+impl<V> Default for Ordered<V> {
+    fn default() -> Self {
+        Self(Vec::new())
+    }
+}
 
 // Written back as the JSON object it was read from (in the same order), so that a saved
 // `config.json` loads again, in covla and in LeRobot.
