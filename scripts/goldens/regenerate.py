@@ -19,6 +19,8 @@ Subcommands:
                                   `covla dataset frames`] and compares its items with covla's
   check-folder POLICY_DIR         LeRobot opens a covla-written policy folder with no patch;
                                   its loss and action chunk equal `covla policy forward`'s
+  check-xvla-folder POLICY_DIR    the same for an X-VLA folder (`covla policy init --like
+                                  xvla_tiny`): loss terms, prediction, generated chunk
 
 Everything runs on CPU in float32 and is deterministic (the seeds are those the fixture READMEs
 document).
@@ -2055,6 +2057,78 @@ def cmd_check_folder(args) -> int:
 # --------------------------------------------------------------------------------------------
 
 
+def cmd_check_xvla_folder(args) -> int:
+    """LeRobot's `XVLAPolicy.from_pretrained` opens an X-VLA folder covla wrote (`covla policy
+    init --like xvla_tiny`, or a trained one) with no patch, and its loss terms, prediction and
+    generated chunk on a seeded batch equal `covla policy forward`'s."""
+    require_lerobot()
+    import subprocess
+    import tempfile
+
+    import torch
+    from safetensors.torch import load_file, save_file
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    d = Path(args.policy_dir)
+    policy = XVLAPolicy.from_pretrained(str(d))
+    policy.eval()
+    cfg = policy.config
+    g = torch.Generator().manual_seed(args.seed)
+    b = args.batch
+    batch = {}
+    for key, feat in cfg.image_features.items():
+        if key.split(".")[-1].startswith("empty_camera_"):
+            continue
+        c, h, w = feat.shape
+        batch[key] = torch.rand(b, c, h, w, generator=g)
+    if cfg.robot_state_feature is not None:
+        batch["observation.state"] = torch.randn(b, cfg.robot_state_feature.shape[0], generator=g)
+    vocab = policy.model.vlm.config.text_config.vocab_size
+    batch["observation.language.tokens"] = torch.randint(0, vocab, (b, 7), generator=g)
+    batch["domain_id"] = torch.randint(0, cfg.num_domains, (b,), generator=g)
+    adim = cfg.output_features["action"].shape[0]
+    batch["action"] = torch.randn(b, cfg.chunk_size, adim, generator=g) * 0.1
+    grippers = {"ee6d": (9, 19), "joint": (6, 13)}.get(cfg.action_mode.lower(), ())
+    for gi in grippers:
+        if gi < adim:
+            batch["action"][..., gi] = (batch["action"][..., gi] > 0).float()
+    t_rand = torch.rand(1, generator=g)
+    dim_action = policy.model.dim_action
+    noise = torch.randn(b, cfg.chunk_size, dim_action, generator=g)
+    x1 = torch.randn(b, cfg.chunk_size, dim_action, generator=g)
+    with torch.no_grad():
+        mi = policy._build_model_inputs(batch)
+        targets = policy._prepare_action_targets(batch)
+        rec = {}
+        losses = xvla_train_explicit(policy.model, mi, targets, t_rand, noise, rec)
+        gen = xvla_generate_explicit(policy.model, mi, x1, cfg.num_denoising_steps, {})
+    want = {"loss": sum(losses.values()).reshape(1), "pred_action": rec["pred_action"],
+            "generated_actions": gen, "vlm_features": rec["vlm_features"]}
+    for k, v in losses.items():
+        want[f"loss_{k}"] = v.reshape(1)
+    with tempfile.TemporaryDirectory() as tmp:
+        inp = dict(batch)
+        inp["t_train"] = rec["t_train"]
+        inp["noise_train"] = noise
+        inp["x1_generate"] = x1
+        ip, op = Path(tmp) / "in.safetensors", Path(tmp) / "out.safetensors"
+        save_file({k: v.contiguous() for k, v in inp.items()}, str(ip))
+        subprocess.run([args.covla, "policy", "forward", "--policy", str(d), "--inputs", str(ip),
+                        "--out", str(op)], check=True)
+        got = load_file(str(op))
+    worst = 0.0
+    for k, w in want.items():
+        if k not in got:
+            raise GoldenError(f"covla's output lacks `{k}`")
+        rel = ((got[k].double() - w.double()).norm() / w.double().norm().clamp_min(1e-12)).item()
+        worst = max(worst, rel)
+        print(f"{k}: rel L2 {rel:.3e}")
+        if rel > args.rtol:
+            raise GoldenError(f"`{k}` differs: relative L2 {rel:.3e} > {args.rtol}")
+    print(f"LeRobot {versions().get('lerobot')} opened {d} unpatched; worst relative L2 {worst:.3e}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -2121,6 +2195,15 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--atol", type=float, default=1e-5)
     p.set_defaults(fn=cmd_check_folder)
+
+    p = sub.add_parser("check-xvla-folder",
+                       help="LeRobot opens a covla-written X-VLA folder unpatched; same numbers")
+    p.add_argument("policy_dir")
+    p.add_argument("--covla", default="target/release/covla", help="the covla binary")
+    p.add_argument("--batch", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rtol", type=float, default=1e-5)
+    p.set_defaults(fn=cmd_check_xvla_folder)
 
     args = ap.parse_args(argv)
     try:

@@ -60,7 +60,10 @@ pub enum Policy {
     /// VLM's config with a byte-level stand-in tokenizer under `vlm/`.
     Init {
         /// The architecture: `smolvla_base` (SmolVLM2-500M cut to 16 layers plus the action
-        /// expert, 450,046,176 parameters).
+        /// expert, 450,046,176 parameters), `xvla_tiny` (the X-VLA golden fixture's widths) or
+        /// `xvla_default` (LeRobot's XVLAConfig() on transformers' default Florence-2 and BART
+        /// configs). X-VLA folders hold config.json and model.safetensors (X-VLA's tokenizer
+        /// is facebook/bart-large, read from the Hugging Face cache).
         #[arg(long, default_value = "smolvla_base")]
         like: String,
         /// Output folder (replaced atomically when it exists and `--force` is given).
@@ -259,8 +262,50 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             force,
         } => {
             use covla_policies::smolvla::presets::{PresetFeatures, parse_cameras, smolvla_base};
+            if out.exists() && !force {
+                anyhow::bail!("{} exists; pass --force to replace it", out.display());
+            }
+            if like == "xvla_tiny" || like == "xvla_default" {
+                use covla_policies::xvla::presets::{XVlaFeatures, init_random_folder};
+                if layers.is_some() {
+                    anyhow::bail!("--layers applies to smolvla_base only");
+                }
+                let side = if like == "xvla_tiny" { 32 } else { 224 };
+                let mut f = match features.as_str() {
+                    "libero" | "smolvla_base" => XVlaFeatures::libero(side),
+                    o => anyhow::bail!("--features `{o}`: known: libero"),
+                };
+                if !cameras.is_empty() {
+                    f.cameras = parse_cameras(cameras)?;
+                }
+                f.state_dim = state_dim.unwrap_or(f.state_dim);
+                f.action_dim = action_dim.map(Some).unwrap_or(f.action_dim);
+                let config = if like == "xvla_tiny" {
+                    covla_policies::xvla::presets::xvla_tiny(&f)?
+                } else {
+                    covla_policies::xvla::presets::xvla_default(&f)?
+                };
+                let t0 = std::time::Instant::now();
+                let tmp = out.with_extension(format!("tmp-{}", std::process::id()));
+                let info = init_random_folder(&tmp, config, *seed)?;
+                if out.exists() {
+                    std::fs::remove_dir_all(out)
+                        .with_context(|| format!("replacing {}", out.display()))?;
+                }
+                std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
+                println!(
+                    "wrote {} ({} parameters, {} trainable by default, {:.1} s)",
+                    out.display(),
+                    info.0,
+                    info.1,
+                    t0.elapsed().as_secs_f64()
+                );
+                return Ok(());
+            }
             if like != "smolvla_base" {
-                anyhow::bail!("--like `{like}`: known architectures: smolvla_base");
+                anyhow::bail!(
+                    "--like `{like}`: known architectures: smolvla_base, xvla_tiny, xvla_default"
+                );
             }
             let mut f = match features.as_str() {
                 "smolvla_base" => PresetFeatures::smolvla_base(),
@@ -272,9 +317,6 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             }
             f.state_dim = state_dim.unwrap_or(f.state_dim);
             f.action_dim = action_dim.unwrap_or(f.action_dim);
-            if out.exists() && !force {
-                anyhow::bail!("{} exists; pass --force to replace it", out.display());
-            }
             let (config, vlm) = smolvla_base(&f, *layers)?;
             let t0 = std::time::Instant::now();
             let info = covla_policies::pretrained::init_random_folder(out, config, vlm, *seed)?;

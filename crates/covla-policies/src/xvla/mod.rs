@@ -8,6 +8,7 @@ pub mod config;
 pub mod davit;
 pub mod florence;
 pub mod policy;
+pub mod presets;
 pub mod soft_transformer;
 
 pub use action_hub::ActionSpace;

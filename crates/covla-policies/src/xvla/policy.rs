@@ -132,6 +132,19 @@ impl XVlaPolicy {
         Ok(p)
     }
 
+    /// Redraws every weight from its initialisation with per-variable streams of `seed`
+    /// ([`ParamStore::reinit_seeded`]), the fixed cosine table restored.
+    pub fn reinit_seeded(&mut self, seed: u64) -> Result<()> {
+        self.store.reinit_seeded(seed)?;
+        let v = &self.florence_config.vision;
+        let last = v.embed_dim.last().copied().unwrap_or(0);
+        let table =
+            super::florence::cosine_table(v.max_temporal_embeddings, last, self.store.device())?;
+        let t = &self.vlm.multi_modal_projector.temporal;
+        tch::no_grad(|| t.shallow_clone().f_copy_(&table.f_to_kind(t.kind())?))?;
+        Ok(())
+    }
+
     fn apply_dtype(&mut self) -> Result<()> {
         if self.config.dtype == "bfloat16" {
             self.store.cast(Kind::BFloat16, |n| !n.ends_with(".lora_gate"))?;
