@@ -100,7 +100,10 @@ pub enum Policy {
     Bench {
         /// Configs: `tiny` (the test fixture's), `mid` (VLM hidden 256, 4 layers, expert
         /// 192, two 128x128 cameras, chunk 50), `base` (smolvla_base, LIBERO-shaped: two
-        /// 256x256 cameras, state 8, action 7) and `base-lN` (the same cut to N layers).
+        /// 256x256 cameras, state 8, action 7) and `base-lN` (the same cut to N layers);
+        /// X-VLA: `xvla-tiny` (the golden fixture's widths, two 32x32 views, ee6d, chunk 10)
+        /// and `xvla-mid` (two 128x128 views, DaViT 32/64/128, BART 128x2, transformer
+        /// 256x4, chunk 30), trained as LeRobot does by default (everything, dropout on).
         #[arg(long, value_delimiter = ',', default_values_t = vec!["tiny".to_string(), "mid".to_string()])]
         config: Vec<String>,
         /// Batch size.
@@ -391,6 +394,8 @@ const FIXTURE_VLM_CONFIG: &str =
     include_str!("../../covla-policies/tests/data/smolvla_tiny/vlm_config.json");
 const LEROBOT_TRAIN_STEP_PY: &str = include_str!("../../../scripts/bench/lerobot_train_step.py");
 const LEROBOT_COMMON_PY: &str = include_str!("../../../scripts/bench/lerobot_common.py");
+const LEROBOT_XVLA_TRAIN_STEP_PY: &str =
+    include_str!("../../../scripts/bench/lerobot_xvla_train_step.py");
 
 fn parse_json(text: &str, what: &str) -> anyhow::Result<serde_json::Value> {
     serde_json::from_str(text).with_context(|| format!("parsing {what}"))
@@ -400,6 +405,47 @@ fn parse_json(text: &str, what: &str) -> anyhow::Result<serde_json::Value> {
 /// the tiny fixture's.
 fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
     use serde_json::json;
+    if let Some(size) = name.strip_prefix("xvla-") {
+        use covla_policies::xvla::presets::{XVlaFeatures, xvla_tiny};
+        let mut f = XVlaFeatures::libero(32);
+        f.action_dim = None;
+        let mut c = serde_json::to_value(xvla_tiny(&f)?)?;
+        match size {
+            "tiny" => {}
+            "mid" => {
+                // Two 128x128 views, DaViT 32/64/128, a 2-layer 128-wide BART, a 4-block
+                // 256-wide transformer, chunk 30.
+                for cam in ["observation.images.image", "observation.images.image2"] {
+                    c["input_features"][cam]["shape"] = json!([3, 128, 128]);
+                }
+                let v = &mut c["florence_config"]["vision_config"];
+                *v = json!({
+                    "depths": [1, 1, 1], "patch_size": [7, 3, 3], "patch_stride": [4, 2, 2],
+                    "patch_padding": [3, 1, 1], "patch_prenorm": [false, true, true],
+                    "embed_dim": [32, 64, 128], "num_heads": [1, 2, 4], "num_groups": [1, 2, 4],
+                    "window_size": 4, "projection_dim": 128
+                });
+                let t = &mut c["florence_config"]["text_config"];
+                t["d_model"] = json!(128);
+                t["encoder_layers"] = json!(2);
+                t["encoder_attention_heads"] = json!(4);
+                t["encoder_ffn_dim"] = json!(512);
+                t["max_position_embeddings"] = json!(256);
+                c["hidden_size"] = json!(256);
+                c["depth"] = json!(4);
+                c["num_heads"] = json!(4);
+                c["len_soft_prompts"] = json!(8);
+                c["dim_time"] = json!(32);
+                c["chunk_size"] = json!(30);
+                c["n_action_steps"] = json!(30);
+            }
+            other => anyhow::bail!("unknown bench config `xvla-{other}` (xvla-tiny, xvla-mid)"),
+        }
+        c["type"] = json!("xvla");
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&c)?)?;
+        return Ok(());
+    }
     if let Some(rest) = name.strip_prefix("base") {
         use covla_policies::smolvla::presets::{PresetFeatures, smolvla_base};
         let layers = match rest.strip_prefix("-l") {
@@ -440,7 +486,9 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
             v["num_hidden_layers"] = json!(2);
             v["image_size"] = json!(128);
         }
-        other => anyhow::bail!("unknown bench config `{other}` (tiny, mid, base, base-lN)"),
+        other => anyhow::bail!(
+            "unknown bench config `{other}` (tiny, mid, base, base-lN, xvla-tiny, xvla-mid)"
+        ),
     }
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     std::fs::write(dir.join("config.json"), serde_json::to_string_pretty(&cfg)?)?;
@@ -523,6 +571,9 @@ fn bench_covla(
     use covla_policies::train::{AdamW, AdamWConfig, clip_grad_norm};
     // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
     let _ = std::fs::write("/proc/self/clear_refs", "5");
+    if policy_type(dir)? == "xvla" {
+        return bench_covla_xvla(dir, b, steps, warmup, device);
+    }
     let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
     let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
     let mut p = SmolVlaPolicy::new(cfg, vlm, device)?;
@@ -573,6 +624,106 @@ fn bench_covla(
     })
 }
 
+/// A random X-VLA batch of `b` samples (views in [0, 1], grippers in {0, 1}, tokens at the
+/// config's length), written to `dir/batch.safetensors` for LeRobot's side.
+fn xvla_bench_batch(
+    p: &covla_policies::xvla::XVlaPolicy,
+    b: i64,
+    dir: &Path,
+) -> anyhow::Result<Vec<(String, tch::Tensor)>> {
+    use tch::{Kind, Tensor};
+    tch::manual_seed(0);
+    let c = &p.config;
+    let cpu = tch::Device::Cpu;
+    let mut out = Vec::new();
+    for (k, f) in c.input_features.0.iter() {
+        let mut shape = vec![b];
+        shape.extend(f.shape.iter().map(|&d| d as i64));
+        let t = if k.starts_with("observation.images.") {
+            Tensor::f_rand(shape.as_slice(), (Kind::Float, cpu))?
+        } else {
+            Tensor::f_randn(shape.as_slice(), (Kind::Float, cpu))?
+        };
+        out.push((k.clone(), t));
+    }
+    let vocab = p.florence_config.text.vocab_size;
+    let len = c.tokenizer_max_length as i64;
+    out.push((
+        "observation.language.tokens".into(),
+        Tensor::f_randint_low(3, vocab, [b, len], (Kind::Int64, cpu))?,
+    ));
+    let dim = p.action_space.real_dim();
+    let a = Tensor::f_randn([b, c.chunk_size, dim], (Kind::Float, cpu))?.f_mul_scalar(0.1)?;
+    let mut a = a;
+    for &g in p.action_space.bce_grippers() {
+        let bit = a.f_select(-1, g)?.f_gt(0.0)?.f_to_kind(Kind::Float)?;
+        a.f_select(-1, g)?.f_copy_(&bit)?;
+    }
+    let _ = &mut a;
+    out.push(("action".into(), a));
+    tch::Tensor::write_safetensors(&out, dir.join("batch.safetensors"))?;
+    Ok(out)
+}
+
+/// One X-VLA training step as LeRobot's `update_policy` runs it: train mode (dropout on),
+/// every parameter trainable, clipping, AdamW with `XVLAAdamWConfig`'s groups.
+fn bench_covla_xvla(
+    dir: &Path,
+    b: i64,
+    steps: usize,
+    warmup: usize,
+    device: Device,
+) -> anyhow::Result<BenchResult> {
+    use covla_policies::train::{AdamW, TrainSettings, TrainablePolicy, clip_grad_norm};
+    use covla_policies::xvla::XVlaPolicy;
+    let cfg = covla_policies::xvla::XVlaConfig::from_file(&dir.join("config.json"))?;
+    let mut p = XVlaPolicy::new(cfg, device)?;
+    let batch: covla_policies::smolvla::Batch = xvla_bench_batch(&p, b, dir)?
+        .into_iter()
+        .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
+        .collect::<anyhow::Result<_>>()?;
+    let adamw = TrainSettings::xvla(&p.config, 1).adamw;
+    let mut opt = AdamW::new(adamw);
+    let mut times = Vec::new();
+    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    let now = || {
+        if let Device::Cuda(i) = device {
+            tch::Cuda::synchronize(i as i64);
+        }
+        std::time::Instant::now()
+    };
+    for i in 0..warmup + steps {
+        let t0 = now();
+        p.store.zero_grad();
+        let loss = p.training_loss(&batch, None)?;
+        let t1 = now();
+        loss.f_backward()?;
+        let t2 = now();
+        let params = p.store.trainable();
+        clip_grad_norm(&params, adamw.grad_clip_norm)?;
+        opt.step_grouped(&params, adamw.lr, |n| p.optim_group(n))?;
+        if i >= warmup {
+            let t3 = now();
+            times.push((t3 - t0).as_secs_f64());
+            phases[0].push((t1 - t0).as_secs_f64());
+            phases[1].push((t2 - t1).as_secs_f64());
+            phases[2].push((t3 - t2).as_secs_f64());
+        }
+    }
+    let [f, bw, o] = phases.map(|v| median(v) * 1e3);
+    println!(
+        "  covla median phases: forward {f:.2} ms, backward {bw:.2} ms, clip + AdamW {o:.2} ms"
+    );
+    let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    let _ = &mut p;
+    Ok(BenchResult {
+        params: p.num_parameters(),
+        trainable,
+        median_s: median(times),
+        peak_rss_mib: peak_rss_mib(),
+    })
+}
+
 fn bench_lerobot(
     python: &Path,
     dir: &Path,
@@ -583,8 +734,13 @@ fn bench_lerobot(
     // The script imports lerobot_common from its own folder: both go beside the configs.
     let scripts = dir.join("lerobot-bench");
     std::fs::create_dir_all(&scripts).with_context(|| format!("creating {}", scripts.display()))?;
-    let script = scripts.join("lerobot_train_step.py");
-    std::fs::write(&script, LEROBOT_TRAIN_STEP_PY)?;
+    let (name, text) = if policy_type(dir)? == "xvla" {
+        ("lerobot_xvla_train_step.py", LEROBOT_XVLA_TRAIN_STEP_PY)
+    } else {
+        ("lerobot_train_step.py", LEROBOT_TRAIN_STEP_PY)
+    };
+    let script = scripts.join(name);
+    std::fs::write(&script, text)?;
     std::fs::write(scripts.join("lerobot_common.py"), LEROBOT_COMMON_PY)?;
     let out = std::process::Command::new(python)
         .arg(&script)

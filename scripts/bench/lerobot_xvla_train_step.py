@@ -1,0 +1,86 @@
+#!/usr/bin/env python3
+"""LeRobot 0.6.1 X-VLA training-step benchmark on the CPU: the counterpart of
+`covla policy bench --config xvla-...`.
+
+Builds `XVLAPolicy` (random init, LeRobot's default: every parameter trains) from a folder
+holding `config.json` (what `covla policy bench` writes), loads the batch it wrote
+(`batch.safetensors`), and times `policy.forward(batch)` (train mode: dropout on) +
+`loss.backward()` + `clip_grad_norm_(trainable, grad_clip_norm)` + the `XVLAAdamWConfig`
+optimiser's step (the vlm group at 0.1x) + `zero_grad()`, the body of `lerobot-train`'s
+`update_policy` without AMP. Prints the median step time over `--steps` after `--warmup`
+untimed steps, and the peak RSS of the process.
+
+    python scripts/bench/lerobot_xvla_train_step.py --config-dir DIR [--steps 20] \
+        [--warmup 3] [--threads 2] [--json]
+"""
+
+import argparse
+import json
+import os
+import resource
+import statistics
+import time
+
+import torch
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--config-dir", required=True)
+    ap.add_argument("--batch", help="default: CONFIG_DIR/batch.safetensors")
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", action="store_true", help="print one JSON line")
+    a = ap.parse_args()
+
+    torch.set_num_threads(a.threads)
+    from safetensors.torch import load_file
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    cfg = PreTrainedConfig.from_pretrained(a.config_dir)
+    cfg.device = "cpu"
+    torch.manual_seed(0)
+    policy = XVLAPolicy(cfg)
+    policy.train()
+    batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"))
+    params = policy.get_optim_params()
+    opt = cfg.get_optimizer_preset().build(params)
+    trainable = [p for p in params.values()]
+    times, fwd, bwd, upd = [], [], [], []
+    for i in range(a.warmup + a.steps):
+        t0 = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        t1 = time.perf_counter()
+        loss.backward()
+        t2 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(trainable, cfg.optimizer_grad_clip_norm)
+        opt.step()
+        opt.zero_grad()
+        if i >= a.warmup:
+            t3 = time.perf_counter()
+            times.append(t3 - t0)
+            fwd.append(t1 - t0)
+            bwd.append(t2 - t1)
+            upd.append(t3 - t2)
+    res = {
+        "params": sum(p.numel() for p in policy.parameters()),
+        "trainable": sum(p.numel() for p in trainable),
+        "median_step_s": statistics.median(times),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "median_forward_s": statistics.median(fwd),
+        "median_backward_s": statistics.median(bwd),
+        "median_clip_adamw_s": statistics.median(upd),
+    }
+    if a.json:
+        print(json.dumps(res))
+    else:
+        print(f"median step {res['median_step_s'] * 1e3:.2f} ms, peak RSS {res['peak_rss_mib']:.1f} MiB, "
+              f"{res['params']} params ({res['trainable']} trainable), {res['threads']} threads")
+
+
+if __name__ == "__main__":
+    main()
