@@ -128,6 +128,7 @@ pub fn train(a: &Args) -> anyhow::Result<()> {
         cfg.runs.push(covla_runtime::config::RunConfig {
             label: None,
             strategy: covla_fed::StrategyConfig::Centralized,
+            robust: Default::default(),
         });
     }
     run_cfg(&cfg, a)

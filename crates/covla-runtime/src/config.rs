@@ -269,12 +269,33 @@ pub struct RunConfig {
     pub label: Option<String>,
     /// The strategy and its settings.
     pub strategy: StrategyConfig,
+    /// Byzantine-robust aggregation in front of the strategy (`{ rule = "median" }`,
+    /// `{ rule = "trimmed_mean", beta = 0.1 }`, `{ rule = "clip", radius = 10.0 }`,
+    /// `{ rule = "krum", byzantine = 1 }`; default none).
+    #[serde(default, skip_serializing_if = "is_none_rule")]
+    pub robust: covla_fed::robust::RobustRule,
+}
+
+fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
+    *r == covla_fed::robust::RobustRule::None
 }
 
 impl RunConfig {
-    /// The label, or the strategy's name.
+    /// The label, or the strategy's name (with the robust rule when there is one).
     pub fn label(&self) -> String {
-        self.label.clone().unwrap_or_else(|| self.strategy.name().to_owned())
+        self.label.clone().unwrap_or_else(|| match self.robust {
+            covla_fed::robust::RobustRule::None => self.strategy.name().to_owned(),
+            r => format!("{}+{}", self.strategy.name(), r.name()),
+        })
+    }
+
+    /// The server half of the run's strategy, behind its robust rule.
+    pub fn server(
+        &self,
+        init: &covla_fed::ParamSet,
+        clients: &[covla_fed::ClientInfo],
+    ) -> std::result::Result<Box<dyn covla_fed::ServerStrategy>, covla_fed::FedError> {
+        covla_fed::robust::RobustServer::wrap(self.strategy.server(init, clients)?, self.robust)
     }
 
     /// The adapters this run trains: `model.lora`, with SoRA gates only where the strategy
@@ -409,6 +430,9 @@ impl ExperimentConfig {
             if let StrategyConfig::CoVla(c) = &r.strategy {
                 c.validate().map_err(|e| RuntimeError::Config(format!("{origin}: {e}")))?;
             }
+            r.robust
+                .validate()
+                .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             self.validate_lora(r)
                 .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
         }
@@ -588,6 +612,31 @@ mod tests {
         assert_eq!(t.runs.len(), 5);
         let back = ExperimentConfig::from_toml(&t.to_toml().unwrap(), "t").unwrap();
         assert_eq!(back, t);
+    }
+
+    #[test]
+    fn runs_take_a_robust_rule() {
+        let mut c = ExperimentConfig::preset("tabletop-spatial").unwrap();
+        let text = c.to_toml().unwrap().replace(
+            "[[runs]]\nstrategy = { name = \"fedavg\" }",
+            "[[runs]]\nstrategy = { name = \"fedavg\" }\nrobust = { rule = \"trimmed_mean\", beta = 0.2 }",
+        );
+        let toml_runs = format!(
+            "{}\n[[runs]]\nstrategy = {{ name = \"fedavg\" }}\nrobust = {{ rule = \"median\" }}\n",
+            text
+        );
+        let back = ExperimentConfig::from_toml(&toml_runs, "t").unwrap();
+        let r = back.runs.last().unwrap();
+        assert_eq!(r.robust, covla_fed::robust::RobustRule::Median);
+        assert_eq!(r.label(), "fedavg+median");
+        c.runs = back.runs.clone();
+        let again = ExperimentConfig::from_toml(&c.to_toml().unwrap(), "t").unwrap();
+        assert_eq!(again.runs, back.runs);
+        for bad in [r#"{ rule = "trimmed_mean", beta = 0.7 }"#, r#"{ rule = "mean_of_medians" }"#] {
+            let text =
+                format!("{text}\n[[runs]]\nstrategy = {{ name = \"fedavg\" }}\nrobust = {bad}\n");
+            assert!(ExperimentConfig::from_toml(&text, "t").is_err(), "{bad}");
+        }
     }
 
     #[test]

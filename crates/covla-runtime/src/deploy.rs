@@ -344,11 +344,8 @@ pub fn serve_experiment(
     )));
     let rounds = cfg.federation.rounds;
     let local_steps = cfg.federation.local_steps;
-    let mut coord = Coordinator {
-        server: run.strategy.server(&server_init, &infos)?,
-        local_steps,
-        min_clients,
-    };
+    let mut coord =
+        Coordinator { server: run.server(&server_init, &infos)?, local_steps, min_clients };
 
     let ckpt_dir = run_dir.join("checkpoint");
     let metrics_path = run_dir.join("metrics.jsonl");

@@ -557,7 +557,7 @@ fn run_one(
             num_samples: covla_policies::train::BatchSource::num_samples(s),
         })
         .collect();
-    let server = run.strategy.server(&server_init, &infos)?;
+    let server = run.server(&server_init, &infos)?;
     let mut nodes: Vec<ClientNode> = nodes
         .into_iter()
         .enumerate()

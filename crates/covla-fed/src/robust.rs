@@ -1,0 +1,286 @@
+//! Byzantine-robust aggregation in front of any server strategy: each round's uploads are
+//! clipped around the current global model or replaced by a robust estimate before the
+//! strategy's own aggregation sees them.
+//!
+//! Rules (Flower's names where it ships one):
+//! - `clip` (norm clipping around z, as DP-FedAvg and "FedAvg with clipping"): an upload x_i
+//!   becomes z + (x_i − z)·min(1, C/‖x_i − z‖); a client can move the mean by at most C/N.
+//! - `trimmed_mean` (FedTrimmedAvg): per coordinate, the mean after dropping the ⌊β·n⌋ largest
+//!   and smallest values.
+//! - `median` (FedMedian): per coordinate, the median (mean of the two middle values for even n).
+//! - `krum` (Krum, Blanchard et al. 2017): the upload whose summed squared distance to its
+//!   n − f − 2 nearest others is smallest.
+//!
+//! The estimate rules (`trimmed_mean`, `median`, `krum`) give every upload of the round the
+//! estimate, so the strategy's (sample-weighted) mean of them is the estimate itself: weights
+//! stop mattering, as in Flower's implementations.
+//!
+//! What each does to Co-VLA (uploads s_i = x̂_i + u_i, scaled duals; at a plain-mean fixed
+//! point x̂_i = z, u_i = −w_i∇f_i(z)/ρ and Σ_i u_i = 0, the minimiser of Σ_i w_i f_i):
+//! - `clip` keeps that fixed point whenever every honest ‖u_i‖ = ‖w_i∇f_i(z*)‖/ρ ≤ C; a
+//!   Byzantine client then shifts z by at most C/N per round, and its effect on the fixed point
+//!   is bounded by C/N in the same way.
+//! - `median` / `trimmed_mean` replace Σ u_i = 0 by "the coordinate-wise median (trimmed mean)
+//!   of u_i is 0": the fixed point is the z where the median (trimmed mean) of the client
+//!   gradients w_i∇f_i(z) vanishes per coordinate, a robust stationary point that differs from
+//!   the pooled optimum when clients are heterogeneous, and stays bounded with fewer than half
+//!   (β·n) Byzantine clients.
+//! - `krum` makes z one client's s_i each round: the iterates follow the most central client.
+//!   `tests/robust.rs` measures each on ten convex clients with one Byzantine.
+
+use covla_params::{Data, ParamSet, ParamSpec};
+use serde::{Deserialize, Serialize};
+
+use crate::{
+    AggregateReport, Broadcast, ClientInfo, FedError, ServerStrategy, StrategyState, Upload,
+    check_uploads,
+};
+
+/// A robust aggregation rule.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "rule", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RobustRule {
+    /// The strategy's own mean.
+    #[default]
+    None,
+    /// Norm clipping of each upload around the global model.
+    Clip {
+        /// Radius C.
+        radius: f64,
+    },
+    /// Coordinate-wise trimmed mean.
+    TrimmedMean {
+        /// Fraction β trimmed at each end, in [0, 0.5).
+        beta: f64,
+    },
+    /// Coordinate-wise median.
+    Median,
+    /// Krum.
+    Krum {
+        /// Byzantine clients tolerated, f (needs n > f + 2 uploads).
+        byzantine: usize,
+    },
+}
+
+impl RobustRule {
+    /// Checks the rule's parameters.
+    pub fn validate(&self) -> Result<(), FedError> {
+        let bad = |m: String| Err(FedError::Config(format!("robust aggregation: {m}")));
+        match *self {
+            Self::Clip { radius } if !(radius.is_finite() && radius > 0.0) => {
+                bad(format!("clip radius {radius} must be positive and finite"))
+            }
+            Self::TrimmedMean { beta } if !(0.0..0.5).contains(&beta) => {
+                bad(format!("trimmed_mean beta {beta} must be in [0, 0.5)"))
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// Short name for reports.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Clip { .. } => "clip",
+            Self::TrimmedMean { .. } => "trimmed_mean",
+            Self::Median => "median",
+            Self::Krum { .. } => "krum",
+        }
+    }
+}
+
+/// A server strategy with a robust rule applied to every round's uploads.
+pub struct RobustServer {
+    inner: Box<dyn ServerStrategy>,
+    rule: RobustRule,
+}
+
+impl RobustServer {
+    /// Wraps `inner` (with [`RobustRule::None`] it behaves exactly as `inner`).
+    pub fn new(inner: Box<dyn ServerStrategy>, rule: RobustRule) -> Result<Self, FedError> {
+        rule.validate()?;
+        Ok(Self { inner, rule })
+    }
+
+    /// Wraps `inner` unless the rule is `None`.
+    pub fn wrap(
+        inner: Box<dyn ServerStrategy>,
+        rule: RobustRule,
+    ) -> Result<Box<dyn ServerStrategy>, FedError> {
+        if rule == RobustRule::None {
+            return Ok(inner);
+        }
+        Ok(Box::new(Self::new(inner, rule)?))
+    }
+}
+
+fn flat(p: &ParamSet) -> Vec<f64> {
+    let mut v = Vec::with_capacity(p.numel());
+    for (_, t) in p.iter() {
+        v.extend(t.data().to_f64_vec());
+    }
+    v
+}
+
+/// Writes `values` (the concatenation of every tensor) into a copy of `like`, each tensor in
+/// its own dtype.
+fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
+    let mut out = like.clone();
+    let mut at = 0;
+    for (name, t) in out.iter_mut() {
+        let n = t.numel();
+        let d = Data::from_f64(t.dtype(), &values[at..at + n]);
+        t.set_data(name, d)?;
+        at += n;
+    }
+    Ok(out)
+}
+
+fn median_of(v: &mut [f64]) -> f64 {
+    let n = v.len();
+    v.sort_by(f64::total_cmp);
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+fn trimmed_mean_of(v: &mut [f64], beta: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let k = (beta * v.len() as f64).floor() as usize;
+    let kept = &v[k..v.len() - k];
+    kept.iter().sum::<f64>() / kept.len().max(1) as f64
+}
+
+fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
+}
+
+impl RobustServer {
+    fn transform(&self, uploads: &mut [(usize, Upload)]) -> Result<(), FedError> {
+        let n = uploads.len();
+        if n == 0 {
+            return Ok(());
+        }
+        let specs: Vec<ParamSpec> =
+            uploads.iter().map(|(i, _)| self.inner.upload_spec(*i)).collect::<Result<_, _>>()?;
+        if specs.windows(2).any(|w| w[0] != w[1]) {
+            return Err(FedError::Config(format!(
+                "robust rule `{}` needs every client to upload the same layout ({} does not: \
+                 FLoRA's stacked ranks or per-client ranks)",
+                self.rule.name(),
+                self.inner.name()
+            )));
+        }
+        for (_, up) in uploads.iter_mut() {
+            let p = std::mem::take(&mut up.params);
+            up.params = p.into_order(&specs[0], "")?;
+        }
+        let xs: Vec<Vec<f64>> = uploads.iter().map(|(_, u)| flat(&u.params)).collect();
+        let dim = xs[0].len();
+        let estimate: Vec<f64> = match self.rule {
+            RobustRule::None => return Ok(()),
+            RobustRule::Clip { radius } => {
+                let z = self.inner.global().into_order(&specs[0], " (global model)")?;
+                let z = flat(&z);
+                for ((_, up), x) in uploads.iter_mut().zip(&xs) {
+                    let norm = sq_dist(x, &z).sqrt();
+                    if norm > radius {
+                        let s = radius / norm;
+                        let clipped: Vec<f64> =
+                            x.iter().zip(&z).map(|(xi, zi)| zi + (xi - zi) * s).collect();
+                        up.params = unflat(&up.params, &clipped)?;
+                        up.metrics.insert("robust_clip_scale".into(), s);
+                    }
+                }
+                return Ok(());
+            }
+            RobustRule::Median | RobustRule::TrimmedMean { .. } => {
+                let mut col = vec![0.0; n];
+                (0..dim)
+                    .map(|j| {
+                        for (c, x) in col.iter_mut().zip(&xs) {
+                            *c = x[j];
+                        }
+                        match self.rule {
+                            RobustRule::TrimmedMean { beta } => trimmed_mean_of(&mut col, beta),
+                            _ => median_of(&mut col),
+                        }
+                    })
+                    .collect()
+            }
+            RobustRule::Krum { byzantine } => {
+                if n < byzantine + 3 {
+                    return Err(FedError::Protocol(format!(
+                        "krum with f = {byzantine} needs at least {} uploads, got {n}",
+                        byzantine + 3
+                    )));
+                }
+                let k = n - byzantine - 2;
+                let mut best = (f64::INFINITY, 0);
+                for i in 0..n {
+                    let mut d: Vec<f64> =
+                        (0..n).filter(|&j| j != i).map(|j| sq_dist(&xs[i], &xs[j])).collect();
+                    d.sort_by(f64::total_cmp);
+                    let score: f64 = d[..k].iter().sum();
+                    if score < best.0 {
+                        best = (score, i);
+                    }
+                }
+                xs[best.1].clone()
+            }
+        };
+        for (_, up) in uploads.iter_mut() {
+            up.params = unflat(&up.params, &estimate)?;
+        }
+        Ok(())
+    }
+}
+
+impl ServerStrategy for RobustServer {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    fn num_clients(&self) -> usize {
+        self.inner.num_clients()
+    }
+
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.inner.client_info(client)
+    }
+
+    fn round(&self) -> u64 {
+        self.inner.round()
+    }
+
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
+        self.inner.broadcast(client)
+    }
+
+    fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
+        self.inner.upload_spec(client)
+    }
+
+    /// Validates every upload (known clients, round, layout, finite values) before the rule
+    /// reads them; the inner strategy validates again and commits only on success.
+    fn aggregate(
+        &mut self,
+        mut uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        check_uploads(self.inner.as_ref(), &uploads)?;
+        self.transform(&mut uploads)?;
+        let mut report = self.inner.aggregate(uploads)?;
+        report.metrics.insert(format!("robust_{}", self.rule.name()), 1.0);
+        Ok(report)
+    }
+
+    fn global(&self) -> ParamSet {
+        self.inner.global()
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        self.inner.state()
+    }
+
+    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
+        self.inner.restore(state)
+    }
+}
