@@ -41,3 +41,40 @@ def build(policy_dir, vlm_config_path, **overrides):
     patch_hub(vlm_config_path)
     torch.manual_seed(0)
     return SmolVLAPolicy(load_config(policy_dir, **overrides))
+
+
+def time_steps(policy, batch, opt, trainable, clip_norm, steps, warmup):
+    """`lerobot-train`'s update_policy body without AMP, `warmup + steps` times: forward,
+    backward, clip_grad_norm_, opt.step, zero_grad. Returns the result fields both benchmark
+    scripts print (median step and phases, peak RSS, counts)."""
+    import resource
+    import statistics
+    import time
+
+    times, fwd, bwd, upd = [], [], [], []
+    for i in range(warmup + steps):
+        t0 = time.perf_counter()
+        loss, _ = policy.forward(batch)
+        t1 = time.perf_counter()
+        loss.backward()
+        t2 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(trainable, clip_norm)
+        opt.step()
+        opt.zero_grad()
+        if i >= warmup:
+            t3 = time.perf_counter()
+            times.append(t3 - t0)
+            fwd.append(t1 - t0)
+            bwd.append(t2 - t1)
+            upd.append(t3 - t2)
+    return {
+        "params": sum(p.numel() for p in policy.parameters()),
+        "trainable": sum(p.numel() for p in trainable),
+        "median_step_s": statistics.median(times),
+        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "median_forward_s": statistics.median(fwd),
+        "median_backward_s": statistics.median(bwd),
+        "median_clip_adamw_s": statistics.median(upd),
+    }

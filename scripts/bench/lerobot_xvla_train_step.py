@@ -17,11 +17,12 @@ untimed steps, and the peak RSS of the process.
 import argparse
 import json
 import os
-import resource
-import statistics
-import time
+import sys
 
 import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from lerobot_common import time_steps  # noqa: E402
 
 
 def main():
@@ -48,33 +49,7 @@ def main():
     params = policy.get_optim_params()
     opt = cfg.get_optimizer_preset().build(params)
     trainable = [p for p in params.values()]
-    times, fwd, bwd, upd = [], [], [], []
-    for i in range(a.warmup + a.steps):
-        t0 = time.perf_counter()
-        loss, _ = policy.forward(batch)
-        t1 = time.perf_counter()
-        loss.backward()
-        t2 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(trainable, cfg.optimizer_grad_clip_norm)
-        opt.step()
-        opt.zero_grad()
-        if i >= a.warmup:
-            t3 = time.perf_counter()
-            times.append(t3 - t0)
-            fwd.append(t1 - t0)
-            bwd.append(t2 - t1)
-            upd.append(t3 - t2)
-    res = {
-        "params": sum(p.numel() for p in policy.parameters()),
-        "trainable": sum(p.numel() for p in trainable),
-        "median_step_s": statistics.median(times),
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-        "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "median_forward_s": statistics.median(fwd),
-        "median_backward_s": statistics.median(bwd),
-        "median_clip_adamw_s": statistics.median(upd),
-    }
+    res = time_steps(policy, batch, opt, trainable, cfg.optimizer_grad_clip_norm, a.steps, a.warmup)
     if a.json:
         print(json.dumps(res))
     else:

@@ -568,7 +568,7 @@ fn bench_covla(
     device: Device,
 ) -> anyhow::Result<BenchResult> {
     use covla_policies::smolvla::TrainMode;
-    use covla_policies::train::{AdamW, AdamWConfig, clip_grad_norm};
+    use covla_policies::train::AdamWConfig;
     // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     if policy_type(dir)? == "xvla" {
@@ -583,6 +583,23 @@ fn bench_covla(
         .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
         .collect::<anyhow::Result<_>>()?;
     let adamw = AdamWConfig::from_smolvla(&p.config);
+    let params = p.store.numel();
+    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params)
+}
+
+/// `warmup + steps` training steps of `p` on `batch` as `lerobot-train`'s `update_policy` runs
+/// them (forward in train mode, backward, clipping, AdamW with the policy's groups); the
+/// median step and phases of the timed ones, and the peak RSS.
+fn timed_steps<P: covla_policies::train::TrainablePolicy>(
+    p: &mut P,
+    batch: &covla_policies::smolvla::Batch,
+    adamw: covla_policies::train::AdamWConfig,
+    steps: usize,
+    warmup: usize,
+    device: Device,
+    params: usize,
+) -> anyhow::Result<BenchResult> {
+    use covla_policies::train::{AdamW, clip_grad_norm};
     let mut opt = AdamW::new(adamw);
     let mut times = Vec::new();
     let mut phases = [Vec::new(), Vec::new(), Vec::new()];
@@ -595,14 +612,14 @@ fn bench_covla(
     };
     for i in 0..warmup + steps {
         let t0 = now();
-        p.store.zero_grad();
-        let out = p.forward(&batch, None, None)?;
+        p.store_mut().zero_grad();
+        let loss = p.training_loss(batch, None)?;
         let t1 = now();
-        out.loss.f_backward()?;
+        loss.f_backward()?;
         let t2 = now();
-        let params = p.store.trainable();
-        clip_grad_norm(&params, adamw.grad_clip_norm)?;
-        opt.step(&params, adamw.lr)?;
+        let vars = p.store().trainable();
+        clip_grad_norm(&vars, adamw.grad_clip_norm)?;
+        opt.step_grouped(&vars, adamw.lr, |n| p.optim_group(n))?;
         if i >= warmup {
             let t3 = now();
             times.push((t3 - t0).as_secs_f64());
@@ -615,13 +632,8 @@ fn bench_covla(
     println!(
         "  covla median phases: forward {f:.2} ms, backward {b:.2} ms, clip + AdamW {o:.2} ms"
     );
-    let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
-    Ok(BenchResult {
-        params: p.store.numel(),
-        trainable,
-        median_s: median(times),
-        peak_rss_mib: peak_rss_mib(),
-    })
+    let trainable = p.store().trainable().iter().map(|(_, t)| t.numel()).sum();
+    Ok(BenchResult { params, trainable, median_s: median(times), peak_rss_mib: peak_rss_mib() })
 }
 
 /// A random X-VLA batch of `b` samples (views in [0, 1], grippers in {0, 1}, tokens at the
@@ -674,7 +686,7 @@ fn bench_covla_xvla(
     warmup: usize,
     device: Device,
 ) -> anyhow::Result<BenchResult> {
-    use covla_policies::train::{AdamW, TrainSettings, TrainablePolicy, clip_grad_norm};
+    use covla_policies::train::TrainSettings;
     use covla_policies::xvla::XVlaPolicy;
     let cfg = covla_policies::xvla::XVlaConfig::from_file(&dir.join("config.json"))?;
     let mut p = XVlaPolicy::new(cfg, device)?;
@@ -683,45 +695,8 @@ fn bench_covla_xvla(
         .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
         .collect::<anyhow::Result<_>>()?;
     let adamw = TrainSettings::xvla(&p.config, 1).adamw;
-    let mut opt = AdamW::new(adamw);
-    let mut times = Vec::new();
-    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
-    let now = || {
-        if let Device::Cuda(i) = device {
-            tch::Cuda::synchronize(i as i64);
-        }
-        std::time::Instant::now()
-    };
-    for i in 0..warmup + steps {
-        let t0 = now();
-        p.store.zero_grad();
-        let loss = p.training_loss(&batch, None)?;
-        let t1 = now();
-        loss.f_backward()?;
-        let t2 = now();
-        let params = p.store.trainable();
-        clip_grad_norm(&params, adamw.grad_clip_norm)?;
-        opt.step_grouped(&params, adamw.lr, |n| p.optim_group(n))?;
-        if i >= warmup {
-            let t3 = now();
-            times.push((t3 - t0).as_secs_f64());
-            phases[0].push((t1 - t0).as_secs_f64());
-            phases[1].push((t2 - t1).as_secs_f64());
-            phases[2].push((t3 - t2).as_secs_f64());
-        }
-    }
-    let [f, bw, o] = phases.map(|v| median(v) * 1e3);
-    println!(
-        "  covla median phases: forward {f:.2} ms, backward {bw:.2} ms, clip + AdamW {o:.2} ms"
-    );
-    let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
-    let _ = &mut p;
-    Ok(BenchResult {
-        params: p.num_parameters(),
-        trainable,
-        median_s: median(times),
-        peak_rss_mib: peak_rss_mib(),
-    })
+    let params = p.num_parameters();
+    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params)
 }
 
 fn bench_lerobot(

@@ -35,6 +35,29 @@ pub fn param_group(name: &str) -> &'static str {
         .map_or("other", |(g, _)| g)
 }
 
+/// Counts per group in `table`'s order, then `adapters` and `other`; empty groups left out.
+fn count_groups(
+    store: &crate::nn::ParamStore,
+    table: &[(&str, &[&str])],
+    group_of: impl Fn(&str) -> &'static str,
+) -> Vec<GroupCount> {
+    let order: Vec<&str> = table.iter().map(|(g, _)| *g).chain(["adapters", "other"]).collect();
+    let mut groups = Vec::new();
+    for g in order {
+        let (mut params, mut tensors) = (0, 0);
+        for (n, p) in store.iter() {
+            if group_of(n) == g {
+                params += p.tensor.numel();
+                tensors += 1;
+            }
+        }
+        if tensors > 0 {
+            groups.push(GroupCount { group: g.to_string(), params, tensors });
+        }
+    }
+    groups
+}
+
 /// Element counts of one group.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct GroupCount {
@@ -81,20 +104,7 @@ pub struct ParamInfo {
 /// (the factors plus one gate of size r per adapted layer, whether or not the policy has gates
 /// yet). The policy's trainable flags and config are restored before returning.
 pub fn param_info(policy: &mut SmolVlaPolicy) -> ParamInfo {
-    let mut groups: Vec<GroupCount> = Vec::new();
-    let order: Vec<&str> = GROUPS.iter().map(|(g, _)| *g).chain(["adapters", "other"]).collect();
-    for g in order {
-        let (mut params, mut tensors) = (0, 0);
-        for (n, p) in policy.store.iter() {
-            if param_group(n) == g {
-                params += p.tensor.numel();
-                tensors += 1;
-            }
-        }
-        if tensors > 0 {
-            groups.push(GroupCount { group: g.to_string(), params, tensors });
-        }
-    }
+    let groups = count_groups(&policy.store, GROUPS, param_group);
     let adapter_total: usize =
         groups.iter().filter(|g| g.group == "adapters").map(|g| g.params).sum();
     let base_total = policy.store.numel() - adapter_total;
@@ -233,22 +243,10 @@ pub fn xvla_param_group(name: &str) -> &'static str {
 pub fn xvla_param_info(policy: &mut crate::xvla::XVlaPolicy) -> ParamInfo {
     use crate::xvla::XVlaTrainMode;
     use crate::xvla::florence::TEMPORAL_TABLE;
-    let counted = |n: &str| n != TEMPORAL_TABLE;
-    let mut groups: Vec<GroupCount> = Vec::new();
-    let order: Vec<&str> =
-        XVLA_GROUPS.iter().map(|(g, _)| *g).chain(["adapters", "other"]).collect();
-    for g in order {
-        let (mut params, mut tensors) = (0, 0);
-        for (n, p) in policy.store.iter() {
-            if counted(n) && xvla_param_group(n) == g {
-                params += p.tensor.numel();
-                tensors += 1;
-            }
-        }
-        if tensors > 0 {
-            groups.push(GroupCount { group: g.to_string(), params, tensors });
-        }
-    }
+    // The cosine table is a buffer, not a parameter.
+    let groups = count_groups(&policy.store, XVLA_GROUPS, |n| {
+        if n == TEMPORAL_TABLE { "buffer" } else { xvla_param_group(n) }
+    });
     let adapter_total: usize =
         groups.iter().filter(|g| g.group == "adapters").map(|g| g.params).sum();
     let base_total = policy.num_parameters() - adapter_total;

@@ -13,6 +13,7 @@ pub mod lora;
 pub mod nn;
 pub mod pretrained;
 pub mod processor;
+pub mod queue;
 pub mod runner;
 pub mod smolvla;
 pub mod st_torch;

@@ -1,7 +1,7 @@
 //! `SmolVLAPolicy`: batch preparation, the padding-aware loss, action-chunk queueing, and the
 //! LeRobot policy folder (`config.json` + `model.safetensors`).
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use covla_params::ParamSet;
@@ -64,7 +64,7 @@ pub struct SmolVlaPolicy {
     /// The network.
     pub model: VlaFlowMatching,
     config_json: Option<String>,
-    queue: VecDeque<Tensor>,
+    queue: crate::queue::ActionQueue,
 }
 
 impl SmolVlaPolicy {
@@ -73,7 +73,7 @@ impl SmolVlaPolicy {
         let mut store = ParamStore::new(device, Kind::Float);
         let model = VlaFlowMatching::new(&mut store, &config, &vlm_config)?;
         let mut p =
-            Self { config, vlm_config, store, model, config_json: None, queue: VecDeque::new() };
+            Self { config, vlm_config, store, model, config_json: None, queue: Default::default() };
         p.set_train_mode(TrainMode::Config);
         Ok(p)
     }
@@ -339,14 +339,11 @@ impl SmolVlaPolicy {
     /// `select_action`: the next action (B, action_dim), re-planning a chunk when the queue of
     /// n_action_steps actions is empty.
     pub fn select_action(&mut self, batch: &Batch, noise: Option<&Tensor>) -> Result<Tensor> {
-        if self.queue.is_empty() {
-            let chunk = self.predict_action_chunk(batch, noise)?;
-            let steps = (self.config.n_action_steps as i64).min(chunk.size()[1]);
-            for i in 0..steps {
-                self.queue.push_back(chunk.f_select(1, i)?);
-            }
-        }
-        self.queue.pop_front().ok_or_else(|| PolicyError::Config("n_action_steps is 0".into()))
+        let n = self.config.n_action_steps;
+        let mut queue = std::mem::take(&mut self.queue);
+        let a = queue.next(n, || self.predict_action_chunk(batch, noise));
+        self.queue = queue;
+        a
     }
 
     /// Actions left in the queue.

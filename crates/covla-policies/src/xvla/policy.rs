@@ -2,7 +2,6 @@
 //! training loss, the re-noising sampler, the action queue, and the LeRobot policy folder
 //! (`config.json` + `model.safetensors`, the old vendored Florence-2 layout remapped on load).
 
-use std::collections::VecDeque;
 use std::path::Path;
 
 use covla_params::ParamSet;
@@ -97,7 +96,7 @@ pub struct XVlaPolicy {
     pub transformer: SoftPromptedTransformer,
     /// The action space.
     pub action_space: ActionSpace,
-    queue: VecDeque<Tensor>,
+    queue: crate::queue::ActionQueue,
 }
 
 impl XVlaPolicy {
@@ -125,7 +124,7 @@ impl XVlaPolicy {
             vlm,
             transformer,
             action_space,
-            queue: VecDeque::new(),
+            queue: Default::default(),
         };
         p.apply_dtype()?;
         p.set_train_mode(XVlaTrainMode::Config);
@@ -566,14 +565,11 @@ impl XVlaPolicy {
     /// `select_action`: the next action (B, real width), re-planning when the queue of
     /// n_action_steps actions is empty.
     pub fn select_action(&mut self, batch: &Batch, x1: Option<&Tensor>) -> Result<Tensor> {
-        if self.queue.is_empty() {
-            let chunk = self.predict_action_chunk(batch, x1)?;
-            let steps = (self.config.n_action_steps as i64).min(chunk.size()[1]);
-            for i in 0..steps {
-                self.queue.push_back(chunk.f_select(1, i)?);
-            }
-        }
-        self.queue.pop_front().ok_or_else(|| PolicyError::Config("n_action_steps is 0".into()))
+        let n = self.config.n_action_steps;
+        let mut queue = std::mem::take(&mut self.queue);
+        let a = queue.next(n, || self.predict_action_chunk(batch, x1));
+        self.queue = queue;
+        a
     }
 
     /// Actions left in the queue.

@@ -39,7 +39,10 @@ impl XVlaFeatures {
     }
 }
 
-fn features(f: &XVlaFeatures) -> (Vec<(String, Feature)>, Vec<(String, Feature)>) {
+/// Named features in config order.
+type Features = Vec<(String, Feature)>;
+
+fn features(f: &XVlaFeatures) -> (Features, Features) {
     let mut inp: Vec<(String, Feature)> = f
         .cameras
         .iter()
@@ -63,12 +66,12 @@ fn build(f: &XVlaFeatures, mut fields: serde_json::Map<String, Value>) -> Result
         fields.entry("action_mode").or_insert("auto".into());
     }
     let mut v = Value::Object(fields);
-    v["input_features"] = serde_json::to_value(Ordered(inp)).map_err(cfg)?;
-    v["output_features"] = serde_json::to_value(Ordered(out)).map_err(cfg)?;
+    v["input_features"] = serde_json::to_value(Ordered(inp)).map_err(|e| cfg(&e))?;
+    v["output_features"] = serde_json::to_value(Ordered(out)).map_err(|e| cfg(&e))?;
     XVlaConfig::from_json(&v.to_string(), "preset")
 }
 
-fn cfg(e: serde_json::Error) -> PolicyError {
+fn cfg(e: &serde_json::Error) -> PolicyError {
     PolicyError::Config(e.to_string())
 }
 
