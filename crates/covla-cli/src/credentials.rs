@@ -59,31 +59,37 @@ fn issue(
     } else if !server_url.starts_with("http://") {
         bail!("--server-url {server_url}: expected https://host:port (or http:// on loopback)");
     }
-    let mut registry = if registry_path.exists() {
-        RegistryFile::load(registry_path)?
-    } else {
-        RegistryFile::default()
+    // Under the registry's lock, so that concurrent issues queue instead of dropping entries.
+    let mut wrote_secret = false;
+    let result = RegistryFile::update_locked(registry_path, |registry| -> anyhow::Result<usize> {
+        if registry.clients.iter().any(|e| e.id == client_id) {
+            bail!("client {client_id:?} is already in {}", registry_path.display());
+        }
+        let (credential, entry) =
+            covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
+        registry.clients.push(entry);
+        // The whole registry must still be one the server accepts.
+        TokenRegistry::new(registry).with_context(|| format!("{}", registry_path.display()))?;
+        let text = toml::to_string(&credential).context("serialising the credential")?;
+        write_secret_new(out, text.as_bytes())?;
+        wrote_secret = true;
+        Ok(registry.clients.len())
+    });
+    let count = match result {
+        Ok(n) => n,
+        Err(e) => {
+            // A credential the server will never accept is worse than none.
+            if wrote_secret {
+                let _ = std::fs::remove_file(out);
+            }
+            return Err(e);
+        }
     };
-    if registry.clients.iter().any(|e| e.id == client_id) {
-        bail!("client {client_id:?} is already in {}", registry_path.display());
-    }
-    let (credential, entry) =
-        covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
-    registry.clients.push(entry);
-    // The whole registry must still be one the server accepts.
-    TokenRegistry::new(&registry).with_context(|| format!("{}", registry_path.display()))?;
-    let text = toml::to_string(&credential).context("serialising the credential")?;
-    write_secret_new(out, text.as_bytes())?;
-    if let Err(e) = registry.save(registry_path) {
-        // A credential the server will never accept is worse than none.
-        let _ = std::fs::remove_file(out);
-        return Err(e.into());
-    }
     println!(
         "issued a token for {client_id:?}: credential {} (keep it secret), registry {} ({} client(s))",
         out.display(),
         registry_path.display(),
-        registry.clients.len()
+        count
     );
     Ok(())
 }

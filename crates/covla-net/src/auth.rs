@@ -78,6 +78,36 @@ impl RegistryFile {
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         write_toml(path, self)
     }
+
+    /// Reads the registry at `path` (empty when absent), lets `f` change it, and saves it, all
+    /// under an exclusive lock on `path.lock`: concurrent `covla credentials issue` runs queue
+    /// instead of losing each other's entries. The save is durable (temporary file fsynced,
+    /// renamed, directory fsynced) before the lock is released; nothing is saved if `f` fails.
+    pub fn update_locked<R, E: From<NetError>>(
+        path: &Path,
+        f: impl FnOnce(&mut RegistryFile) -> Result<R, E>,
+    ) -> Result<R, E> {
+        let io = |p: &Path| {
+            let p = p.to_path_buf();
+            move |source| NetError::Io { path: p, source }
+        };
+        let mut lock_path = path.as_os_str().to_owned();
+        lock_path.push(".lock");
+        let lock_path = PathBuf::from(lock_path);
+        let lock = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(io(&lock_path))?;
+        // Released when `lock` is dropped, after the save below.
+        lock.lock().map_err(io(&lock_path))?;
+        let mut registry = if path.exists() { Self::load(path)? } else { Self::default() };
+        let out = f(&mut registry)?;
+        write_toml_durable(path, &registry)?;
+        drop(lock);
+        Ok(out)
+    }
 }
 
 /// Validated registry used by the auth layer: token hashes to client ids.
@@ -271,9 +301,70 @@ fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// [`write_toml`] that survives a crash: a temporary name unique to this process and call,
+/// fsynced before the rename, and the directory fsynced after it.
+fn write_toml_durable<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let text = toml::to_string(value)
+        .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(format!(".tmp-{}-{}", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
+    let tmp = PathBuf::from(tmp);
+    let io = |source| NetError::Io { path: path.to_path_buf(), source };
+    let mut file = std::fs::File::create(&tmp).map_err(io)?;
+    file.write_all(text.as_bytes()).map_err(io)?;
+    file.sync_all().map_err(io)?;
+    drop(file);
+    std::fs::rename(&tmp, path).map_err(io)?;
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn concurrent_updates_keep_every_entry() {
+        let dir = std::env::temp_dir().join(format!("covla-registry-lock-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("registry.toml");
+        let _ = std::fs::remove_file(&path);
+        let threads: Vec<_> = (0..8)
+            .map(|i| {
+                let path = path.clone();
+                std::thread::spawn(move || {
+                    RegistryFile::update_locked(&path, |r| {
+                        // Read-modify-write with a pause in the middle: without the lock the
+                        // writers overwrite each other.
+                        std::thread::sleep(std::time::Duration::from_millis(5));
+                        r.clients.push(RegistryEntry {
+                            id: format!("site-{i}"),
+                            token_sha256: token_sha256(&format!("t{i}")),
+                        });
+                        Ok::<_, NetError>(())
+                    })
+                    .unwrap();
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        let r = RegistryFile::load(&path).unwrap();
+        assert_eq!(r.clients.len(), 8, "{:?}", r.clients);
+        TokenRegistry::new(&r).unwrap();
+        // A failing update saves nothing.
+        let e = RegistryFile::update_locked(&path, |r| {
+            r.clients.clear();
+            Err::<(), _>(NetError::Credential("refused".into()))
+        });
+        assert!(e.is_err());
+        assert_eq!(RegistryFile::load(&path).unwrap().clients.len(), 8);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn sha256_matches_the_published_vector() {
