@@ -215,17 +215,22 @@ fn write_outputs(outs: Vec<(String, tch::Tensor)>, out: &Path) -> anyhow::Result
     Ok(())
 }
 
+fn print_info(info: &covla_policies::info::ParamInfo, json: bool) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(info)?);
+    } else {
+        print!("{}", info.to_text());
+    }
+    Ok(())
+}
+
 pub fn run(p: &Policy) -> anyhow::Result<()> {
     match p {
         Policy::Info { dir, adapter, lora_rank, json, .. } if policy_type(dir)? == "xvla" => {
             let mut policy = load_xvla(dir, adapter.as_ref(), Device::Cpu)?;
             policy.add_lora(&LoraConfig::new(*lora_rank, LoraTargets::AllLinear))?;
             let info = covla_policies::info::xvla_param_info(&mut policy);
-            if *json {
-                println!("{}", serde_json::to_string_pretty(&info)?);
-            } else {
-                print!("{}", info.to_text());
-            }
+            print_info(&info, *json)?;
         }
         Policy::Forward { policy, adapter, inputs, out, device, .. }
             if policy_type(policy)? == "xvla" =>
@@ -241,11 +246,7 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                 policy.add_lora(&LoraConfig::new(*lora_rank, LoraTargets::LeRobotDefault))?;
             }
             let info = covla_policies::info::param_info(&mut policy);
-            if *json {
-                println!("{}", serde_json::to_string_pretty(&info)?);
-            } else {
-                print!("{}", info.to_text());
-            }
+            print_info(&info, *json)?;
         }
         Policy::Forward { policy, adapter, vlm_config, inputs, out, device } => {
             let device = parse_device(device)?;

@@ -126,17 +126,7 @@ impl SmolVlaPolicy {
     /// Every base variable (no adapters) in the order PyTorch's safetensors writes them:
     /// by dtype (widest first), then by name.
     pub fn state_dict(&self) -> Result<ParamSet> {
-        let set = self.store.to_paramset(|n, _| !is_adapter_key(n))?;
-        // Roles implied by the names, so that no covla metadata enters LeRobot's file.
-        let mut plain = ParamSet::new();
-        for (n, t) in set.iter() {
-            let role = covla_params::Role::infer(n);
-            plain.push(
-                n,
-                covla_params::Tensor::new(n, t.shape().to_vec(), role, t.data().clone())?,
-            )?;
-        }
-        Ok(sort_like_safetensors(&plain))
+        lerobot_state_dict(&self.store)
     }
 
     /// Sets which variables train.
@@ -377,6 +367,18 @@ fn dtype_rank(d: covla_params::DType) -> u8 {
         covla_params::DType::F32 => 1,
         covla_params::DType::F64 => 2,
     }
+}
+
+/// Every base variable of `store` (no adapters) as LeRobot's `model.safetensors` holds it: roles
+/// implied by the names (so no covla metadata enters the file), in safetensors' order.
+pub fn lerobot_state_dict(store: &ParamStore) -> Result<ParamSet> {
+    let set = store.to_paramset(|n, _| !is_adapter_key(n))?;
+    let mut plain = ParamSet::new();
+    for (n, t) in set.iter() {
+        let role = covla_params::Role::infer(n);
+        plain.push(n, covla_params::Tensor::new(n, t.shape().to_vec(), role, t.data().clone())?)?;
+    }
+    Ok(sort_like_safetensors(&plain))
 }
 
 /// Reorders a set as the safetensors writer lays tensors out: dtype descending, then name.

@@ -15,7 +15,7 @@ use super::soft_transformer::{ActionInputs, SoftPromptedTransformer, as_kind};
 use crate::nn::{Device, Kind, Linear, ParamStore, Tensor};
 use crate::smolvla::ops::resize_with_pad;
 use crate::smolvla::policy::{
-    ACTION, Batch, OBS_STATE, OBS_TOKENS, is_adapter_key, read_safetensors, sort_like_safetensors,
+    ACTION, Batch, OBS_STATE, OBS_TOKENS, is_adapter_key, read_safetensors,
 };
 use crate::{PolicyError, Result};
 
@@ -222,16 +222,7 @@ impl XVlaPolicy {
 
     /// Every base variable (no adapters) in safetensors' order.
     pub fn state_dict(&self) -> Result<ParamSet> {
-        let set = self.store.to_paramset(|n, _| !is_adapter_key(n))?;
-        let mut plain = ParamSet::new();
-        for (n, t) in set.iter() {
-            let role = covla_params::Role::infer(n);
-            plain.push(
-                n,
-                covla_params::Tensor::new(n, t.shape().to_vec(), role, t.data().clone())?,
-            )?;
-        }
-        Ok(sort_like_safetensors(&plain))
+        crate::smolvla::policy::lerobot_state_dict(&self.store)
     }
 
     /// Parameters as LeRobot counts them (`named_parameters`: the buffer aside, the tied
