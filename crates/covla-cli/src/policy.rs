@@ -215,6 +215,14 @@ fn write_outputs(outs: Vec<(String, tch::Tensor)>, out: &Path) -> anyhow::Result
     Ok(())
 }
 
+fn print_init(out: &Path, (params, trainable): (usize, usize), t0: std::time::Instant) {
+    println!(
+        "wrote {} ({params} parameters, {trainable} trainable by default, {:.1} s)",
+        out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+}
+
 fn print_info(info: &covla_policies::info::ParamInfo, json: bool) -> anyhow::Result<()> {
     if json {
         println!("{}", serde_json::to_string_pretty(info)?);
@@ -290,20 +298,8 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                     covla_policies::xvla::presets::xvla_default(&f)?
                 };
                 let t0 = std::time::Instant::now();
-                let tmp = out.with_extension(format!("tmp-{}", std::process::id()));
-                let info = init_random_folder(&tmp, config, *seed)?;
-                if out.exists() {
-                    std::fs::remove_dir_all(out)
-                        .with_context(|| format!("replacing {}", out.display()))?;
-                }
-                std::fs::rename(&tmp, out).with_context(|| format!("writing {}", out.display()))?;
-                println!(
-                    "wrote {} ({} parameters, {} trainable by default, {:.1} s)",
-                    out.display(),
-                    info.0,
-                    info.1,
-                    t0.elapsed().as_secs_f64()
-                );
+                let info = init_random_folder(out, config, *seed)?;
+                print_init(out, info, t0);
                 return Ok(());
             }
             if like != "smolvla_base" {
@@ -324,13 +320,7 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             let (config, vlm) = smolvla_base(&f, *layers)?;
             let t0 = std::time::Instant::now();
             let info = covla_policies::pretrained::init_random_folder(out, config, vlm, *seed)?;
-            println!(
-                "wrote {} ({} parameters, {} trainable by default, {:.1} s)",
-                out.display(),
-                info.0,
-                info.1,
-                t0.elapsed().as_secs_f64()
-            );
+            print_init(out, info, t0);
         }
         Policy::Bench {
             config,

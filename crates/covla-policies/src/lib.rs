@@ -24,4 +24,4 @@ mod util;
 pub mod xvla;
 
 pub use error::{PolicyError, Result};
-pub use util::write_atomic;
+pub use util::{write_atomic, write_dir_atomic};

@@ -162,44 +162,30 @@ pub fn save_policy_dir(
     tokenizer: &TokenizerFiles,
     processors: &PolicyProcessors,
 ) -> Result<()> {
-    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| PolicyError::io(parent, e))?;
-    let name = dir.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| PolicyError::io(&tmp, e))?;
-    policy.save_weights(&tmp)?;
-    // The folder is self-contained: its VLM_SUBDIR holds the VLM's config, tokenizer and
-    // processor files, and model.safetensors every weight. LeRobot resolves `vlm_model_name`
-    // and a relative `tokenizer_name` against its working directory, so both name VLM_SUBDIR
-    // by the absolute path the folder will have, and `load_vlm_weights` is off (LeRobot would
-    // otherwise look for VLM weights there before loading model.safetensors over them). covla
-    // prefers the folder's own VLM_SUBDIR, so a moved folder still opens in covla.
-    let final_vlm = std::path::absolute(dir).map_err(|e| PolicyError::io(dir, e))?.join(VLM_SUBDIR);
-    let final_vlm = final_vlm.display().to_string();
-    let mut config = policy.config.clone();
-    config.vlm_model_name = final_vlm.clone();
-    config.load_vlm_weights = false;
-    let cfg_json = tmp.join("config.json");
-    std::fs::write(&cfg_json, config.to_json()?).map_err(|e| PolicyError::io(&cfg_json, e))?;
-    processors.save_naming_tokenizer(&tmp, Some(&final_vlm))?;
-    let vlm = tmp.join(VLM_SUBDIR);
-    tokenizer.write(&vlm)?;
-    let cfg_path = vlm.join("config.json");
-    std::fs::write(&cfg_path, policy.vlm_config.to_hf_json()?)
-        .map_err(|e| PolicyError::io(&cfg_path, e))?;
-    write_processor_configs(&vlm, &policy.vlm_config)?;
-    if dir.exists() {
-        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        std::fs::rename(dir, &old).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::remove_dir_all(&old).map_err(|e| PolicyError::io(&old, e))?;
-    } else {
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-    }
-    Ok(())
+    crate::write_dir_atomic(dir, |tmp| {
+        policy.save_weights(tmp)?;
+        // The folder is self-contained: its VLM_SUBDIR holds the VLM's config, tokenizer and
+        // processor files, and model.safetensors every weight. LeRobot resolves `vlm_model_name`
+        // and a relative `tokenizer_name` against its working directory, so both name VLM_SUBDIR
+        // by the absolute path the folder will have, and `load_vlm_weights` is off (LeRobot would
+        // otherwise look for VLM weights there before loading model.safetensors over them). covla
+        // prefers the folder's own VLM_SUBDIR, so a moved folder still opens in covla.
+        let final_vlm =
+            std::path::absolute(dir).map_err(|e| PolicyError::io(dir, e))?.join(VLM_SUBDIR);
+        let final_vlm = final_vlm.display().to_string();
+        let mut config = policy.config.clone();
+        config.vlm_model_name = final_vlm.clone();
+        config.load_vlm_weights = false;
+        let cfg_json = tmp.join("config.json");
+        std::fs::write(&cfg_json, config.to_json()?).map_err(|e| PolicyError::io(&cfg_json, e))?;
+        processors.save_naming_tokenizer(tmp, Some(&final_vlm))?;
+        let vlm = tmp.join(VLM_SUBDIR);
+        tokenizer.write(&vlm)?;
+        let cfg_path = vlm.join("config.json");
+        std::fs::write(&cfg_path, policy.vlm_config.to_hf_json()?)
+            .map_err(|e| PolicyError::io(&cfg_path, e))?;
+        write_processor_configs(&vlm, &policy.vlm_config)
+    })
 }
 
 /// Writes a random-weight policy folder of `config` and `vlm` (weights drawn from `seed` as

@@ -116,11 +116,12 @@ pub fn xvla_default(f: &XVlaFeatures) -> Result<XVlaConfig> {
 }
 
 /// Writes a random-weight X-VLA folder (`config.json`, `model.safetensors`) that covla and
-/// LeRobot 0.6.1 open; weights drawn from `seed`. Returns (parameters, trainable).
+/// LeRobot 0.6.1 open, replacing `dir` atomically; weights drawn from `seed`. Returns
+/// (parameters, trainable).
 pub fn init_random_folder(dir: &Path, config: XVlaConfig, seed: u64) -> Result<(usize, usize)> {
     let mut p = XVlaPolicy::new(config, Device::Cpu)?;
     p.reinit_seeded(seed)?;
-    p.save(dir)?;
+    crate::write_dir_atomic(dir, |tmp| p.save(tmp))?;
     let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
     Ok((p.num_parameters(), trainable))
 }
