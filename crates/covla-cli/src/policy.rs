@@ -623,7 +623,7 @@ fn timed_steps<P: covla_policies::train::TrainablePolicy>(
     println!(
         "  covla median phases: forward {f:.2} ms, backward {b:.2} ms, clip + AdamW {o:.2} ms"
     );
-    let trainable = p.store().trainable().iter().map(|(_, t)| t.numel()).sum();
+    let trainable = p.store().trainable_numel();
     Ok(BenchResult { params, trainable, median_s: median(times), peak_rss_mib: peak_rss_mib() })
 }
 

@@ -25,7 +25,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let env_cfg = EnvConfig::default();
     let (policy, tok) = tiny_tabletop_policy(env_cfg.resolution, 0, Device::Cpu)?;
     let params = policy.store.numel();
-    let trainable: usize = policy.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    let trainable = policy.store.trainable_numel();
     let mut p = TabletopSmolVla::new(policy, tok)?;
 
     let tasks: Vec<_> = Suite::ALL.iter().flat_map(|s| s.tasks()).collect();

@@ -111,9 +111,7 @@ pub fn param_info(policy: &mut SmolVlaPolicy) -> ParamInfo {
 
     let saved: Vec<String> = policy.store.trainable_names();
     let saved_freeze = policy.config.freeze_vision_encoder;
-    let trainable = |p: &SmolVlaPolicy| -> usize {
-        p.store.iter().filter(|(_, v)| v.trainable).map(|(_, v)| v.tensor.numel()).sum()
-    };
+    let trainable = |p: &SmolVlaPolicy| p.store.trainable_numel();
     let mut modes = Vec::new();
     let mut push = |mode: &str, description: &str, trainable: usize, total: usize| {
         modes.push(ModeCount {
@@ -252,9 +250,7 @@ pub fn xvla_param_info(policy: &mut crate::xvla::XVlaPolicy) -> ParamInfo {
     let base_total = policy.num_parameters() - adapter_total;
     let saved = policy.store.trainable_names();
     let saved_config = policy.config.clone();
-    let trainable = |p: &crate::xvla::XVlaPolicy| -> usize {
-        p.store.iter().filter(|(_, v)| v.trainable).map(|(_, v)| v.tensor.numel()).sum()
-    };
+    let trainable = |p: &crate::xvla::XVlaPolicy| p.store.trainable_numel();
     let mut modes = Vec::new();
     let mut push = |mode: &str, description: &str, trainable: usize, total: usize| {
         modes.push(ModeCount {

@@ -211,7 +211,7 @@ pub fn init_random_folder(
     )?;
     let tokenizer = TokenizerFiles::from_json(crate::tokenizer::byte_level_json()?);
     save_policy_dir(dir, &policy, &tokenizer, &processors)?;
-    let trainable = policy.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    let trainable = policy.store.trainable_numel();
     Ok((policy.store.numel(), trainable))
 }
 

@@ -187,6 +187,11 @@ impl ParamStore {
             .collect()
     }
 
+    /// Elements of the trainable variables.
+    pub fn trainable_numel(&self) -> usize {
+        self.entries.iter().filter(|(_, p)| p.trainable).map(|(_, p)| p.tensor.numel()).sum()
+    }
+
     /// Clears the gradients of every variable.
     pub fn zero_grad(&mut self) {
         for (_, p) in &mut self.entries {

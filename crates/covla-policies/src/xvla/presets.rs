@@ -122,6 +122,6 @@ pub fn init_random_folder(dir: &Path, config: XVlaConfig, seed: u64) -> Result<(
     let mut p = XVlaPolicy::new(config, Device::Cpu)?;
     p.reinit_seeded(seed)?;
     crate::write_dir_atomic(dir, |tmp| p.save(tmp))?;
-    let trainable = p.store.trainable().iter().map(|(_, t)| t.numel()).sum();
+    let trainable = p.store.trainable_numel();
     Ok((p.num_parameters(), trainable))
 }
