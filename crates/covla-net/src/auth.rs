@@ -45,7 +45,7 @@ impl ClientCredential {
         read_toml(path)
     }
 
-    /// Writes the credential as TOML (to a temporary sibling, then renamed).
+    /// Writes the credential as TOML (to a fsynced temporary sibling, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         write_toml(path, self)
     }
@@ -74,7 +74,7 @@ impl RegistryFile {
         read_toml(path)
     }
 
-    /// Writes the registry as TOML (to a temporary sibling, then renamed).
+    /// Writes the registry as TOML (to a fsynced temporary sibling, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         write_toml(path, self)
     }
@@ -104,7 +104,7 @@ impl RegistryFile {
         lock.lock().map_err(io(&lock_path))?;
         let mut registry = if path.exists() { Self::load(path)? } else { Self::default() };
         let out = f(&mut registry)?;
-        write_toml_durable(path, &registry)?;
+        write_toml(path, &registry)?;
         drop(lock);
         Ok(out)
     }
@@ -290,20 +290,9 @@ fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, NetError>
         .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })
 }
 
+/// Writes `value` as TOML so that a crash leaves the old file or the new one: a temporary name
+/// unique to this process and call, fsynced before the rename, the directory fsynced after it.
 fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
-    let text = toml::to_string(value)
-        .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
-    let io = |source| NetError::Io { path: path.to_path_buf(), source };
-    std::fs::write(&tmp, text).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
-}
-
-/// [`write_toml`] that survives a crash: a temporary name unique to this process and call,
-/// fsynced before the rename, and the directory fsynced after it.
-fn write_toml_durable<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
     use std::io::Write;
     use std::sync::atomic::{AtomicU64, Ordering};
     static NEXT: AtomicU64 = AtomicU64::new(0);
