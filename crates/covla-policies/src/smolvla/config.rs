@@ -56,6 +56,13 @@ impl<V> Ordered<V> {
     }
 }
 
+impl Ordered<Feature> {
+    /// Keys of the features of type `kind` (`VISUAL`, `STATE`, ...), in order.
+    pub fn keys_of_type(&self, kind: &str) -> Vec<String> {
+        self.0.iter().filter(|(_, f)| f.kind == kind).map(|(k, _)| k.clone()).collect()
+    }
+}
+
 /// One input or output feature of a LeRobot policy.
 #[derive(Debug, Clone, PartialEq, Deserialize, Serialize)]
 pub struct Feature {
@@ -292,12 +299,7 @@ impl SmolVlaConfig {
 
     /// Camera keys in config order.
     pub fn image_features(&self) -> Vec<String> {
-        self.input_features
-            .0
-            .iter()
-            .filter(|(_, f)| f.kind == "VISUAL")
-            .map(|(k, _)| k.clone())
-            .collect()
+        self.input_features.keys_of_type("VISUAL")
     }
 
     /// Real action width (the `action` output feature).

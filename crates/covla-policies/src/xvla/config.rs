@@ -295,12 +295,7 @@ impl XVlaConfig {
 
     /// Camera keys in config order (empty cameras included once validated).
     pub fn image_features(&self) -> Vec<String> {
-        self.input_features
-            .0
-            .iter()
-            .filter(|(_, f)| f.kind == "VISUAL")
-            .map(|(k, _)| k.clone())
-            .collect()
+        self.input_features.keys_of_type("VISUAL")
     }
 
     /// Width of the `action` output feature, if declared.

@@ -11,7 +11,7 @@ use super::action_hub::ActionSpace;
 use super::bart::{EMBED_TOKENS, SHARED};
 use super::config::{FlorenceConfig, XVlaConfig};
 use super::florence::{Florence, TEMPORAL_TABLE, VlmOutputs};
-use super::soft_transformer::{ActionInputs, SoftPromptedTransformer, as_kind};
+use super::soft_transformer::{ActionInputs, SoftPromptedTransformer};
 use crate::nn::{Device, Kind, Linear, ParamStore, Tensor};
 use crate::smolvla::ops::resize_with_pad;
 use crate::smolvla::policy::{
@@ -328,20 +328,16 @@ impl XVlaPolicy {
         let b = imgs[0].size()[0];
         let n = imgs.len() as i64;
         let stacked = Tensor::f_stack(&imgs, 1)?;
-        let mut mask = Tensor::f_ones([b, n], (Kind::Bool, stacked.device()))?;
-        let total = (self.config.views() as i64).max(n);
-        if total > n {
-            let mut shape = stacked.size();
-            shape[1] = total - n;
-            let pad = Tensor::f_zeros(&shape, (stacked.kind(), stacked.device()))?;
-            let stacked = Tensor::f_cat(&[stacked, pad], 1)?;
-            mask = Tensor::f_cat(
-                &[mask, Tensor::f_zeros([b, total - n], (Kind::Bool, stacked.device()))?],
-                1,
-            )?;
+        let mask = Tensor::f_ones([b, n], (Kind::Bool, stacked.device()))?;
+        let missing = (self.config.views() as i64).max(n) - n;
+        if missing == 0 {
             return Ok((stacked, mask));
         }
-        Ok((stacked, mask))
+        let mut shape = stacked.size();
+        shape[1] = missing;
+        let pad = Tensor::f_zeros(&shape, (stacked.kind(), stacked.device()))?;
+        let no = Tensor::f_zeros([b, missing], (Kind::Bool, stacked.device()))?;
+        Ok((Tensor::f_cat(&[stacked, pad], 1)?, Tensor::f_cat(&[mask, no], 1)?))
     }
 
     /// `_prepare_state`: the last step's state padded or truncated to dim_proprio ((B, 0)
@@ -464,18 +460,18 @@ impl XVlaPolicy {
         let inputs = self.model_inputs(batch)?;
         let targets = self.prepare_action_targets(batch)?;
         let kind = self.kind();
-        let image = as_kind(&inputs.image_input, kind)?;
-        let proprio = as_kind(&inputs.proprio, kind)?;
-        let action = as_kind(&targets, kind)?;
+        let image = inputs.image_input.f_to_kind(kind)?;
+        let proprio = inputs.proprio.f_to_kind(kind)?;
+        let action = targets.f_to_kind(kind)?;
         let vlm = self.vlm.forward_vlm(&inputs.input_ids, &image, &inputs.image_mask, train)?;
         let b = inputs.input_ids.size()[0];
         let dev = action.device();
         let t = match t {
-            Some(t) => as_kind(&t.f_to_device(dev)?, kind)?,
+            Some(t) => t.f_to_device(dev)?.f_to_kind(kind)?,
             None => Self::stratified_time(&Tensor::f_rand([1], (kind, dev))?, b)?,
         };
         let noise = match noise {
-            Some(n) => as_kind(&n.f_to_device(dev)?, kind)?,
+            Some(n) => n.f_to_device(dev)?.f_to_kind(kind)?,
             None => action.f_randn_like()?,
         };
         let tv = t.f_view([-1, 1, 1])?;
@@ -516,8 +512,8 @@ impl XVlaPolicy {
         let _g = tch::no_grad_guard();
         let inputs = self.model_inputs(batch)?;
         let kind = self.kind();
-        let image = as_kind(&inputs.image_input, kind)?;
-        let proprio = as_kind(&inputs.proprio, kind)?;
+        let image = inputs.image_input.f_to_kind(kind)?;
+        let proprio = inputs.proprio.f_to_kind(kind)?;
         let vlm = self.vlm.forward_vlm(&inputs.input_ids, &image, &inputs.image_mask, false)?;
         let b = inputs.input_ids.size()[0];
         let dev = image.device();
@@ -530,7 +526,7 @@ impl XVlaPolicy {
                         x.size()
                     )));
                 }
-                as_kind(&x.f_to_device(dev)?, kind)?
+                x.f_to_device(dev)?.f_to_kind(kind)?
             }
             None => Tensor::f_randn(shape, (kind, dev))?,
         };

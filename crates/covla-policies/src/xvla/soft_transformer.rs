@@ -2,7 +2,7 @@
 //! projected VLM streams, learned positions, per-domain soft prompts, pre-LN blocks.
 
 use super::config::XVlaConfig;
-use crate::nn::{Init, Kind, LayerNorm, Linear, ParamStore, Tensor};
+use crate::nn::{Init, LayerNorm, Linear, ParamStore, Tensor};
 use crate::{PolicyError, Result};
 
 const LN_EPS: f64 = 1e-5;
@@ -341,9 +341,4 @@ impl SoftPromptedTransformer {
         }
         out
     }
-}
-
-/// Ensures a tensor is float for the time embedding's kind.
-pub(crate) fn as_kind(t: &Tensor, kind: Kind) -> Result<Tensor> {
-    Ok(if t.kind() == kind { t.shallow_clone() } else { t.f_to_kind(kind)? })
 }
