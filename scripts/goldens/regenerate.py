@@ -20,7 +20,10 @@ Subcommands:
   check-folder POLICY_DIR         LeRobot opens a covla-written policy folder with no patch;
                                   its loss and action chunk equal `covla policy forward`'s
   check-xvla-folder POLICY_DIR    the same for an X-VLA folder (`covla policy init --like
-                                  xvla_tiny`): loss terms, prediction, generated chunk
+                                  xvla_tiny`, or trained: then through its saved processors):
+                                  loss terms, prediction, generated chunk
+  xvla-pipeline POLICY_DIR OUT    LeRobot's saved X-VLA pre/post-processors on a raw
+                                  observation, end to end (xvla_pipeline/README.md)
 
 Everything runs on CPU in float32 and is deterministic (the seeds are those the fixture READMEs
 document).
@@ -2083,9 +2086,26 @@ def cmd_check_xvla_folder(args) -> int:
         batch[key] = torch.rand(b, c, h, w, generator=g)
     if cfg.robot_state_feature is not None:
         batch["observation.state"] = torch.randn(b, cfg.robot_state_feature.shape[0], generator=g)
-    vocab = policy.model.vlm.config.text_config.vocab_size
-    batch["observation.language.tokens"] = torch.randint(0, vocab, (b, 7), generator=g)
-    batch["domain_id"] = torch.randint(0, cfg.num_domains, (b,), generator=g)
+    if (d / "policy_preprocessor.json").is_file():
+        # A trained folder: LeRobot's own saved pipeline (tokenizer from the folder, image to
+        # float, ImageNet, domain id, normaliser) turns a raw observation into the batch.
+        import lerobot.policies.xvla.processor_xvla  # noqa: F401  (registers the xvla steps)
+        from lerobot.processor import PolicyProcessorPipeline
+        from lerobot.processor.converters import (policy_action_to_transition,
+                                                  transition_to_policy_action)
+        pre = PolicyProcessorPipeline.from_pretrained(str(d), config_filename="policy_preprocessor.json")
+        PolicyProcessorPipeline.from_pretrained(
+            str(d), config_filename="policy_postprocessor.json",
+            to_transition=policy_action_to_transition, to_output=transition_to_policy_action)
+        obs = dict(batch)
+        obs["task"] = ["put the red block in the bowl"] * b
+        batch = {k: v for k, v in pre(obs).items() if torch.is_tensor(v)}
+        print(f"processors {[type(s).__name__ for s in pre.steps]}; tokens "
+              f"{tuple(batch['observation.language.tokens'].shape)}")
+    else:
+        vocab = policy.model.vlm.config.text_config.vocab_size
+        batch["observation.language.tokens"] = torch.randint(0, vocab, (b, 7), generator=g)
+        batch["domain_id"] = torch.randint(0, cfg.num_domains, (b,), generator=g)
     adim = cfg.output_features["action"].shape[0]
     batch["action"] = torch.randn(b, cfg.chunk_size, adim, generator=g) * 0.1
     grippers = {"ee6d": (9, 19), "joint": (6, 13)}.get(cfg.action_mode.lower(), ())
@@ -2126,6 +2146,70 @@ def cmd_check_xvla_folder(args) -> int:
         if rel > args.rtol:
             raise GoldenError(f"`{k}` differs: relative L2 {rel:.3e} > {args.rtol}")
     print(f"LeRobot {versions().get('lerobot')} opened {d} unpatched; worst relative L2 {worst:.3e}")
+    return 0
+
+
+def cmd_xvla_pipeline(args) -> int:
+    """Copies a trained covla X-VLA folder (processors with dataset stats, its own tokenizer)
+    into OUT_DIR/policy and writes OUT_DIR/pipeline.safetensors: a raw observation (u8 HWC
+    images, state; the task in the metadata), the x1 of sampling, every tensor LeRobot's saved
+    preprocessor makes of it (`pre.*`), and the actions of pre -> generate(x1) -> saved
+    postprocessor (`actions`). covla's runner must reproduce both from the raw observation."""
+    require_lerobot()
+    import torch
+    from safetensors.torch import save_file
+    import lerobot.policies.xvla.processor_xvla  # noqa: F401  (registers the xvla steps)
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
+
+    out = Path(args.out_dir)
+    dst = out / "policy"
+    if dst.exists():
+        shutil.rmtree(dst)
+    shutil.copytree(args.policy_dir, dst)
+    # The copy's tokenizer step names the copy's own tokenizer (covla prefers it anyway).
+    pre_path = dst / "policy_preprocessor.json"
+    doc = json.loads(pre_path.read_text())
+    for step in doc["steps"]:
+        if step["registry_name"] == "tokenizer_processor":
+            step["config"]["tokenizer_name"] = str((dst / "tokenizer").resolve())
+    pre_path.write_text(json.dumps(doc, indent=2))
+    policy = XVLAPolicy.from_pretrained(str(dst))
+    policy.eval()
+    pre = PolicyProcessorPipeline.from_pretrained(str(dst), config_filename="policy_preprocessor.json")
+    post = PolicyProcessorPipeline.from_pretrained(
+        str(dst), config_filename="policy_postprocessor.json",
+        to_transition=policy_action_to_transition, to_output=transition_to_policy_action)
+    cfg = policy.config
+    g = torch.Generator().manual_seed(args.seed)
+    b = 2
+    raw, obs = {}, {}
+    for key, feat in cfg.image_features.items():
+        c, h, w = feat.shape
+        img = torch.randint(0, 256, (b, h, w, c), generator=g, dtype=torch.uint8)
+        raw[f"raw.{key}"] = img
+        # LeRobot's env preprocessing: HWC u8 -> CHW float / 255.
+        obs[key] = img.permute(0, 3, 1, 2).contiguous().float() / 255.0
+    sd = cfg.robot_state_feature.shape[0]
+    raw["raw.observation.state"] = torch.randn(b, sd, generator=g)
+    obs["observation.state"] = raw["raw.observation.state"].clone()
+    task = args.task
+    obs["task"] = [task] * b
+    batch = pre(obs)
+    x1 = torch.randn(b, cfg.chunk_size, policy.model.dim_action, generator=g)
+    with torch.no_grad():
+        mi = policy._build_model_inputs(batch)
+        actions = post(xvla_generate_explicit(policy.model, mi, x1, cfg.num_denoising_steps, {}))
+    tensors = dict(raw)
+    tensors["x1"] = x1
+    tensors["actions"] = actions
+    for k, v in batch.items():
+        if torch.is_tensor(v):
+            tensors[f"pre.{k}"] = v.to(torch.uint8) if v.dtype == torch.bool else v
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(out / "pipeline.safetensors"),
+              metadata={"task": task, "lerobot": versions().get("lerobot", "?")})
+    print(f"wrote {out}/pipeline.safetensors: {sorted(tensors)}")
     return 0
 
 
@@ -2195,6 +2279,14 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--atol", type=float, default=1e-5)
     p.set_defaults(fn=cmd_check_folder)
+
+    p = sub.add_parser("xvla-pipeline",
+                       help="golden of LeRobot's saved X-VLA processors on a raw observation")
+    p.add_argument("policy_dir", help="a trained covla X-VLA folder (with processors)")
+    p.add_argument("out_dir")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", default="put the red block in the bowl")
+    p.set_defaults(fn=cmd_xvla_pipeline)
 
     p = sub.add_parser("check-xvla-folder",
                        help="LeRobot opens a covla-written X-VLA folder unpatched; same numbers")

@@ -2,7 +2,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use covla_policies::lora::{LoraConfig, LoraTargets};
+use covla_policies::lora::{LoraConfig, LoraModel, LoraTargets};
 use covla_policies::nn::Device;
 use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 

@@ -63,9 +63,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             args.registry.display()
         );
     }
-    let loaded = covla_policies::pretrained::load_policy_dir(&args.policy, device)
+    let loaded = covla_policies::vla::load_policy_dir(&args.policy, device)
         .with_context(|| format!("loading policy {}", args.policy.display()))?;
-    let mut policy = PolicyRunner::new(loaded.policy, loaded.tokenizer)?;
+    let mut policy = PolicyRunner::new(loaded.policy, loaded.tokenizer)?.with_steps(loaded.steps);
     if let Some(p) = loaded.processors {
         policy = policy.with_processors(p);
     }
@@ -145,10 +145,10 @@ impl Served {
 /// The service description from the policy's config: every camera with its HWC shape, the
 /// state and action widths, the chunk and the actions returned per call.
 fn describe(policy: &PolicyRunner, name: &str) -> anyhow::Result<PolicyDescription> {
-    let config = &policy.policy.config;
+    let p = &policy.policy;
     let mut images = Vec::new();
-    for key in config.image_features() {
-        let shape = config.input_features.get(&key).map(|f| f.shape.clone()).unwrap_or_default();
+    for key in p.image_features() {
+        let shape = p.input_features().get(&key).map(|f| f.shape.clone()).unwrap_or_default();
         let [c, h, w] = shape[..] else {
             bail!("policy camera {key}: shape {shape:?} is not [channels, height, width]");
         };
@@ -159,8 +159,8 @@ fn describe(policy: &PolicyRunner, name: &str) -> anyhow::Result<PolicyDescripti
         let (height, width) = (dim(h)?, dim(w)?);
         images.push(ImageSpec { key, height, width, channels: 3 });
     }
-    let chunk = u32::try_from(config.chunk_size).context("chunk_size")?;
-    let steps = u32::try_from(config.n_action_steps).context("n_action_steps")?.min(chunk);
+    let chunk = u32::try_from(p.chunk_size()).context("chunk_size")?;
+    let steps = u32::try_from(p.n_action_steps()).context("n_action_steps")?.min(chunk);
     Ok(PolicyDescription {
         name: name.to_owned(),
         images,

@@ -15,6 +15,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use covla_policies::lora::LoraModel;
 use covla_policies::nn::Device;
 use covla_policies::smolvla::{SmolVlaPolicy, VlmConfig};
 

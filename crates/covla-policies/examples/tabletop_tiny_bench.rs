@@ -12,8 +12,9 @@ use std::time::Instant;
 
 use covla_policies::nn::{self, Device, Kind, Tensor};
 use covla_policies::smolvla::policy::{ACTION, ACTION_IS_PAD};
-use covla_policies::tabletop::{TabletopSmolVla, tiny_tabletop_policy};
+use covla_policies::tabletop::{TabletopVla, tiny_tabletop_policy};
 use covla_policies::train::{InMemoryBatches, SmolVlaTrainer, TrainSettings};
+use covla_policies::vla::VlaPolicy;
 use covla_tabletop::{Env, EnvConfig, Observation, Policy, PolicyInput, Suite};
 
 fn run() -> Result<(), Box<dyn std::error::Error>> {
@@ -26,7 +27,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     let (policy, tok) = tiny_tabletop_policy(env_cfg.resolution, 0, Device::Cpu)?;
     let params = policy.store.numel();
     let trainable = policy.store.trainable_numel();
-    let mut p = TabletopSmolVla::new(policy, tok)?;
+    let mut p = TabletopVla::new(policy, tok)?;
 
     let tasks: Vec<_> = Suite::ALL.iter().flat_map(|s| s.tasks()).collect();
     let mut envs = Vec::new();
@@ -60,9 +61,7 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
     })?;
     // The model call alone, on a prepared batch (no image conversion or tokenisation).
     let batch16 = p.batch(&inputs)?;
-    let c = &p.runner.policy.config;
-    let noise =
-        Tensor::randn([16, c.chunk_size, c.max_action_dim], (Kind::Float, tch::Device::Cpu));
+    let noise = Tensor::randn(p.runner.policy.noise_shape(16), (Kind::Float, tch::Device::Cpu));
     let model_only = median_ms(reps, || {
         let _ = p.runner.policy.predict_action_chunk(&batch16, Some(&noise))?;
         Ok(())
@@ -74,19 +73,15 @@ fn run() -> Result<(), Box<dyn std::error::Error>> {
 
     // Training at batch 8.
     let mut batch = p.batch(&inputs[..8])?;
-    let c = &p.runner.policy.config;
-    batch.insert(
-        ACTION.into(),
-        Tensor::randn([8, c.chunk_size, 3], (Kind::Float, tch::Device::Cpu)),
-    );
-    batch.insert(
-        ACTION_IS_PAD.into(),
-        Tensor::zeros([8, c.chunk_size], (Kind::Bool, tch::Device::Cpu)),
-    );
-    let mut settings = TrainSettings::smolvla(c, 1000);
+    let chunk = p.runner.policy.chunk_size();
+    batch.insert(ACTION.into(), Tensor::randn([8, chunk, 3], (Kind::Float, tch::Device::Cpu)));
+    batch.insert(ACTION_IS_PAD.into(), Tensor::zeros([8, chunk], (Kind::Bool, tch::Device::Cpu)));
+    let VlaPolicy::SmolVla(policy) = p.runner.policy else {
+        return Err("the tabletop tiny policy is a SmolVLA".into());
+    };
+    let mut settings = TrainSettings::smolvla(&policy.config, 1000);
     settings.schedule = None;
-    let mut tr =
-        SmolVlaTrainer::new(p.runner.policy, InMemoryBatches::new(vec![batch], 8), settings);
+    let mut tr = SmolVlaTrainer::new(policy, InMemoryBatches::new(vec![batch], 8), settings);
     for _ in 0..2 {
         tr.train_step(1.0, None)?;
     }

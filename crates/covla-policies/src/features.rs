@@ -1,4 +1,5 @@
-//! A LeRobot dataset's features mapped onto a pretrained SmolVLA's, as LeRobot fine-tunes one:
+//! A LeRobot dataset's features mapped onto a pretrained SmolVLA's or X-VLA's, as LeRobot
+//! fine-tunes one:
 //!
 //! - each dataset camera, renamed through the rename map (`observation.images.image` ->
 //!   `observation.images.camera1`), must be one of the policy's cameras; it keeps the
@@ -6,7 +7,8 @@
 //!   `resize_imgs_with_padding` anyway);
 //! - the policy's cameras the dataset lacks stay in its inputs (LeRobot keeps a pretrained
 //!   policy's `input_features`) and `empty_cameras` is raised to cover them, so the model
-//!   sees them as LeRobot's empty cameras (−1 images, masked out of attention);
+//!   sees them as LeRobot's empty cameras (−1 images, masked out of attention); X-VLA gives a
+//!   missing view zero features and a false mask by itself;
 //! - `observation.state` and `action` take the dataset's widths, which must fit
 //!   `max_state_dim` / `max_action_dim` (the model zero-pads them);
 //! - a rename map entry naming no dataset camera, two cameras renamed onto one, or a camera
@@ -30,14 +32,81 @@ fn refuse(m: String) -> PolicyError {
     PolicyError::Config(m)
 }
 
+/// A policy config whose features a dataset's can replace.
+pub trait DatasetFeatures: Clone {
+    /// Input features in config order.
+    fn inputs(&self) -> &Ordered<Feature>;
+    /// Output features.
+    fn outputs(&self) -> &Ordered<Feature>;
+    /// Sets both, with `missing` of the policy's cameras absent from the dataset.
+    fn set_features(&mut self, inputs: Ordered<Feature>, outputs: Ordered<Feature>, missing: usize);
+    /// Widest state the model takes.
+    fn max_state_dim(&self) -> i64;
+    /// Widest action the model predicts.
+    fn max_action_dim(&self) -> i64;
+}
+
+impl DatasetFeatures for SmolVlaConfig {
+    fn inputs(&self) -> &Ordered<Feature> {
+        &self.input_features
+    }
+
+    fn outputs(&self) -> &Ordered<Feature> {
+        &self.output_features
+    }
+
+    fn set_features(
+        &mut self,
+        inputs: Ordered<Feature>,
+        outputs: Ordered<Feature>,
+        missing: usize,
+    ) {
+        self.input_features = inputs;
+        self.output_features = outputs;
+        self.empty_cameras = self.empty_cameras.max(missing);
+    }
+
+    fn max_state_dim(&self) -> i64 {
+        self.max_state_dim
+    }
+
+    fn max_action_dim(&self) -> i64 {
+        self.max_action_dim
+    }
+}
+
+impl DatasetFeatures for crate::xvla::XVlaConfig {
+    fn inputs(&self) -> &Ordered<Feature> {
+        &self.input_features
+    }
+
+    fn outputs(&self) -> &Ordered<Feature> {
+        &self.output_features
+    }
+
+    /// A missing view stays in the inputs: X-VLA pads it with zero features, masked.
+    fn set_features(&mut self, inputs: Ordered<Feature>, outputs: Ordered<Feature>, _: usize) {
+        self.input_features = inputs;
+        self.output_features = outputs;
+    }
+
+    fn max_state_dim(&self) -> i64 {
+        self.max_state_dim
+    }
+
+    fn max_action_dim(&self) -> i64 {
+        self.max_action_dim
+    }
+}
+
 /// `config` with the dataset `info`'s features mapped onto it (see the module docs);
 /// `origin` names the dataset in errors.
-pub fn fit_to_dataset(
-    config: &SmolVlaConfig,
+pub fn fit_to_dataset<C: DatasetFeatures>(
+    config: &C,
     info: &Info,
     rename: &RenameMap,
     origin: &str,
-) -> Result<SmolVlaConfig> {
+) -> Result<C> {
     let cameras = info.camera_keys();
     for k in rename.keys() {
         if !info.features.contains_key(k) {
@@ -46,7 +115,7 @@ pub fn fit_to_dataset(
             )));
         }
     }
-    let policy_cams = config.image_features();
+    let policy_cams = config.inputs().keys_of_type("VISUAL");
     let mut provided: BTreeMap<String, Feature> = BTreeMap::new();
     for key in &cameras {
         let target = rename.get(key).unwrap_or(key);
@@ -86,7 +155,7 @@ pub fn fit_to_dataset(
     let mut out = config.clone();
     let mut inputs = Vec::new();
     let mut missing = 0;
-    for (key, f) in &config.input_features.0 {
+    for (key, f) in &config.inputs().0 {
         if f.kind == "VISUAL" {
             match provided.get(key) {
                 Some(p) => inputs.push((key.clone(), p.clone())),
@@ -97,11 +166,11 @@ pub fn fit_to_dataset(
             }
         } else if key == OBS_STATE {
             let d = width(OBS_STATE)?;
-            if d as i64 > config.max_state_dim {
+            if d as i64 > config.max_state_dim() {
                 return Err(refuse(format!(
                     "{origin}: `{OBS_STATE}` has {d} values, more than the policy's \
                      max_state_dim {}",
-                    config.max_state_dim
+                    config.max_state_dim()
                 )));
             }
             inputs.push((key.clone(), Feature { kind: f.kind.clone(), shape: vec![d] }));
@@ -110,16 +179,15 @@ pub fn fit_to_dataset(
         }
     }
     let a = width(ACTION)?;
-    if a as i64 > config.max_action_dim {
+    if a as i64 > config.max_action_dim() {
         return Err(refuse(format!(
             "{origin}: `{ACTION}` has {a} values, more than the policy's max_action_dim {}",
-            config.max_action_dim
+            config.max_action_dim()
         )));
     }
-    out.input_features = Ordered(inputs);
-    out.output_features = Ordered(
+    let outputs = Ordered(
         config
-            .output_features
+            .outputs()
             .0
             .iter()
             .map(|(k, f)| {
@@ -132,7 +200,7 @@ pub fn fit_to_dataset(
             })
             .collect(),
     );
-    out.empty_cameras = config.empty_cameras.max(missing);
+    out.set_features(Ordered(inputs), outputs, missing);
     Ok(out)
 }
 

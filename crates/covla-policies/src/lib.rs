@@ -1,4 +1,4 @@
-//! VLA policies on libtorch (tch): SmolVLA faithful to LeRobot 0.6.1, its checkpoints in and
+//! VLA policies on libtorch (tch): SmolVLA and X-VLA faithful to LeRobot 0.6.1, its checkpoints in and
 //! out, and the pieces local federated training needs.
 //!
 //! The engine sits behind [`nn`]; models are written against it, with variable names equal to
@@ -21,6 +21,7 @@ pub mod tabletop;
 pub mod tokenizer;
 pub mod train;
 mod util;
+pub mod vla;
 pub mod xvla;
 
 pub use error::{PolicyError, Result};

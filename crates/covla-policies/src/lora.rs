@@ -1,4 +1,4 @@
-//! LoRA and SoRA adapters on SmolVLA: targets, PEFT adapter folders in and out, merge/unmerge,
+//! LoRA and SoRA adapters on SmolVLA and X-VLA ([`LoraModel`]): targets, PEFT adapter folders in and out, merge/unmerge,
 //! SoRA pruning.
 //!
 //! Inside covla an adapter on the linear layer at path `P` is `P.lora_A.weight` (r, in),
@@ -165,6 +165,8 @@ pub(crate) fn attach(
     cfg: &LoraConfig,
     matches: impl Fn(&str) -> bool,
 ) -> Result<Vec<String>> {
+    // A is drawn from libtorch's global generator.
+    let _g = crate::nn::global_generator_lock();
     let mut done = Vec::new();
     for lin in linears {
         if !matches(lin.path()) {
@@ -180,36 +182,23 @@ pub(crate) fn attach(
     Ok(done)
 }
 
-impl crate::xvla::XVlaPolicy {
-    /// Attaches fresh adapters (`AllLinear`: every nn.Linear of the VLM and the transformer,
-    /// PEFT's "all-linear") and trains the adapters with the soft prompts and the action
-    /// encoder and decoder, as the Co-VLA paper fine-tunes X-VLA.
-    pub fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
-        let m: Matcher = match cfg.targets {
-            LoraTargets::AllLinear => Box::new(|_: &str| true),
-            _ => cfg.targets.matcher()?,
-        };
-        let (store, linears) = self.linears_mut();
-        let done = attach(store, linears, cfg, m)?;
-        self.set_train_mode(crate::xvla::XVlaTrainMode::AdapterAndHeads);
-        Ok(done)
-    }
-}
+/// A model whose linear layers take adapters: SmolVLA and X-VLA. Everything but attaching
+/// (which layers, which variables then train) is the same for both, so it lives here once.
+pub trait LoraModel {
+    /// The variables and every linear layer of the model.
+    fn lora_parts(&mut self) -> (&mut crate::nn::ParamStore, Vec<&mut Linear>);
 
-impl SmolVlaPolicy {
-    /// Attaches fresh adapters to every target layer and makes only adapters trainable;
-    /// returns the adapted module paths.
-    pub fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
-        let m = cfg.targets.matcher()?;
-        let done = attach(&mut self.store, self.model.linears_mut(), cfg, m)?;
-        self.set_train_mode(TrainMode::AdapterOnly);
-        Ok(done)
-    }
+    /// The variables.
+    fn lora_store(&self) -> &crate::nn::ParamStore;
+
+    /// Attaches fresh adapters to every target layer and sets what trains with them; returns
+    /// the adapted module paths.
+    fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>>;
 
     /// Loads a PEFT adapter folder (`adapter_config.json`, `adapter_model.safetensors`):
     /// adapters are attached where the config says and filled; any key the adapters do not
     /// have, or adapter left unfilled, is an error.
-    pub fn load_peft_adapter(&mut self, dir: &Path) -> Result<Vec<String>> {
+    fn load_peft_adapter(&mut self, dir: &Path) -> Result<Vec<String>> {
         let cfg = LoraConfig::from_adapter_config(&dir.join("adapter_config.json"))?;
         let modules = self.add_lora(&cfg)?;
         let path = dir.join("adapter_model.safetensors");
@@ -235,114 +224,188 @@ impl SmolVlaPolicy {
         if !problems.is_empty() {
             return Err(PolicyError::Checkpoint { source_name: src, problems });
         }
-        self.store.load_tensors(&tensors, &src, false)?;
+        self.lora_parts().0.load_tensors(&tensors, &src, false)?;
         Ok(modules)
     }
 
-    fn adapted(&mut self) -> Vec<&mut Linear> {
-        self.model.linears_mut().into_iter().filter(|l| l.lora.is_some()).collect()
-    }
-
     /// Folds every adapter into its base weight.
-    pub fn merge_lora(&mut self) -> Result<()> {
-        self.adapted().into_iter().try_for_each(Linear::merge)
+    fn merge_lora(&mut self) -> Result<()> {
+        adapted(self.lora_parts().1).into_iter().try_for_each(Linear::merge)
     }
 
     /// Takes every merged adapter back out.
-    pub fn unmerge_lora(&mut self) -> Result<()> {
-        self.adapted().into_iter().try_for_each(Linear::unmerge)
+    fn unmerge_lora(&mut self) -> Result<()> {
+        adapted(self.lora_parts().1).into_iter().try_for_each(Linear::unmerge)
     }
 
     /// Writes the adapters as a PEFT folder LeRobot loads. SoRA gates are folded into B and
     /// zero-gate ranks pruned; per-module ranks and alphas go to rank_pattern/alpha_pattern so
     /// that every module keeps its scale s.
-    pub fn save_peft_adapter(&mut self, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
-        let mut set = ParamSet::new();
-        let mut rank_pattern = serde_json::Map::new();
-        let mut alpha_pattern = serde_json::Map::new();
-        let mut targets = Vec::new();
-        let mut entries = Vec::new();
-        for lin in self.adapted() {
-            let Some(l) = &lin.lora else { continue };
-            let _g = tch::no_grad_guard();
-            let (mut a, mut b) = (l.a.shallow_clone(), l.b.shallow_clone());
-            if let Some(g) = &l.gate {
-                let keep = g.f_ne(0.0)?.f_nonzero()?.f_squeeze_dim(1)?;
-                let gk = g.f_index_select(0, &keep)?;
-                a = a.f_index_select(0, &keep)?;
-                b = b
-                    .f_to_kind(Kind::Float)?
-                    .f_index_select(1, &keep)?
-                    .f_mul(&gk.f_unsqueeze(0)?)?
-                    .f_to_kind(l.b.kind())?;
-            }
-            let r = a.size()[0];
-            entries.push((lin.path().to_string(), a, b, r, l.scale));
-        }
-        entries.retain(|e| e.3 > 0);
-        let (dr, ds) = match entries.first() {
-            Some(e) => (e.3, e.4),
-            None => return Err(PolicyError::Config("no adapter to save".into())),
-        };
-        let default_alpha = ds * dr as f64;
-        for (path, a, b, r, s) in entries {
-            if r != dr {
-                rank_pattern.insert(path.clone(), json!(r));
-            }
-            let alpha = s * r as f64;
-            if (alpha - default_alpha).abs() > 1e-12 * default_alpha.abs().max(1.0) {
-                alpha_pattern.insert(path.clone(), json!(alpha));
-            }
-            set.push(
-                format!("{PEFT_PREFIX}{path}.lora_A.weight"),
-                paramset_tensor(&path, &a, Role::LoraA)?,
-            )?;
-            set.push(
-                format!("{PEFT_PREFIX}{path}.lora_B.weight"),
-                paramset_tensor(&path, &b, Role::LoraB)?,
-            )?;
-            targets.push(path);
-        }
-        std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
-        let escaped: Vec<String> = targets.iter().map(|t| regex::escape(t)).collect();
-        let cfg = json!({
-            "alpha_pattern": alpha_pattern,
-            "base_model_name_or_path": base_model_name_or_path,
-            "bias": "none",
-            "fan_in_fan_out": false,
-            "inference_mode": true,
-            "init_lora_weights": true,
-            "lora_alpha": default_alpha,
-            "lora_dropout": 0.0,
-            "modules_to_save": [],
-            "peft_type": "LORA",
-            "r": dr,
-            "rank_pattern": rank_pattern,
-            "target_modules": format!("({})", escaped.join("|")),
-            "task_type": null,
-            "use_dora": false,
-            "use_rslora": false,
-        });
-        let p = dir.join("adapter_config.json");
-        let text =
-            serde_json::to_string_pretty(&cfg).map_err(|e| PolicyError::Config(e.to_string()))?;
-        std::fs::write(&p, text).map_err(|e| PolicyError::io(&p, e))?;
-        let mut meta = std::collections::BTreeMap::new();
-        meta.insert("format".into(), "pt".into());
-        crate::st_torch::save(&set, &meta, &dir.join("adapter_model.safetensors"))?;
-        Ok(())
+    fn save_peft_adapter(&mut self, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
+        save_peft(adapted(self.lora_parts().1), dir, base_model_name_or_path)
     }
 
     /// The adapter variables (A, B, gates) as a parameter set, covla names.
-    pub fn adapter_params(&self) -> Result<ParamSet> {
-        self.store.to_paramset(|n, _| crate::smolvla::policy::is_adapter_key(n))
+    fn adapter_params(&self) -> Result<ParamSet> {
+        self.lora_store().to_paramset(|n, _| crate::smolvla::policy::is_adapter_key(n))
+    }
+}
+
+fn adapted(linears: Vec<&mut Linear>) -> Vec<&mut Linear> {
+    linears.into_iter().filter(|l| l.lora.is_some()).collect()
+}
+
+impl LoraModel for crate::xvla::XVlaPolicy {
+    fn lora_parts(&mut self) -> (&mut crate::nn::ParamStore, Vec<&mut Linear>) {
+        self.linears_mut()
     }
 
+    fn lora_store(&self) -> &crate::nn::ParamStore {
+        &self.store
+    }
+
+    /// `AllLinear`: every nn.Linear of the VLM and the transformer (PEFT's "all-linear"); the
+    /// adapters train with the soft prompts and the action encoder and decoder, as the Co-VLA
+    /// paper fine-tunes X-VLA.
+    fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
+        let m: Matcher = match cfg.targets {
+            LoraTargets::AllLinear => Box::new(|_: &str| true),
+            _ => cfg.targets.matcher()?,
+        };
+        let (store, linears) = self.linears_mut();
+        let done = attach(store, linears, cfg, m)?;
+        self.set_train_mode(crate::xvla::XVlaTrainMode::AdapterAndHeads);
+        Ok(done)
+    }
+}
+
+impl LoraModel for SmolVlaPolicy {
+    fn lora_parts(&mut self) -> (&mut crate::nn::ParamStore, Vec<&mut Linear>) {
+        (&mut self.store, self.model.linears_mut())
+    }
+
+    fn lora_store(&self) -> &crate::nn::ParamStore {
+        &self.store
+    }
+
+    /// Only the adapters train.
+    fn add_lora(&mut self, cfg: &LoraConfig) -> Result<Vec<String>> {
+        let m = cfg.targets.matcher()?;
+        let done = attach(&mut self.store, self.model.linears_mut(), cfg, m)?;
+        self.set_train_mode(TrainMode::AdapterOnly);
+        Ok(done)
+    }
+}
+
+impl SmolVlaPolicy {
     /// Casts every variable but the SoRA gates to bf16 (or back to f32).
     pub fn cast_weights(&mut self, dtype: DType) -> Result<()> {
         let kind = crate::nn::kind_of_dtype(dtype);
         self.store.cast(kind, |n| n.ends_with(".lora_gate"))
     }
+
+    /// Leaves frozen the adapters whose output only reaches the prefix's final hidden state,
+    /// which the flow-matching loss never reads: the VLM's last text layer feeds the action
+    /// expert through its keys and values alone, so adapters on its q/o projections and MLP
+    /// get no gradient (PyTorch leaves them at their initial value, B = 0; the proximal step of
+    /// Co-VLA and FedProx needs a gradient on every trainable tensor). They stay attached, so a
+    /// saved adapter has PEFT's "all linear" layout.
+    pub fn freeze_prefix_only_adapters(&mut self) {
+        const TEXT: &str = "model.vlm_with_expert.vlm.model.text_model.layers.";
+        let layer = |n: &str| -> Option<(usize, String)> {
+            let rest = n.strip_prefix(TEXT)?;
+            let (i, tail) = rest.split_once('.')?;
+            Some((i.parse().ok()?, tail.to_owned()))
+        };
+        let last = self.store.iter().filter_map(|(n, _)| layer(n).map(|(i, _)| i)).max();
+        self.store.set_trainable_where(|n, prm| {
+            let dead = crate::smolvla::policy::is_adapter_key(n)
+                && layer(n).is_some_and(|(i, tail)| {
+                    Some(i) == last
+                        && !(tail.starts_with("self_attn.k_proj.")
+                            || tail.starts_with("self_attn.v_proj."))
+                });
+            prm.trainable && !dead
+        });
+    }
+}
+
+/// [`LoraModel::save_peft_adapter`] over the adapted layers.
+fn save_peft(layers: Vec<&mut Linear>, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
+    let mut set = ParamSet::new();
+    let mut rank_pattern = serde_json::Map::new();
+    let mut alpha_pattern = serde_json::Map::new();
+    let mut targets = Vec::new();
+    let mut entries = Vec::new();
+    for lin in layers {
+        let Some(l) = &lin.lora else { continue };
+        let _g = tch::no_grad_guard();
+        let (mut a, mut b) = (l.a.shallow_clone(), l.b.shallow_clone());
+        if let Some(g) = &l.gate {
+            let keep = g.f_ne(0.0)?.f_nonzero()?.f_squeeze_dim(1)?;
+            let gk = g.f_index_select(0, &keep)?;
+            a = a.f_index_select(0, &keep)?;
+            b = b
+                .f_to_kind(Kind::Float)?
+                .f_index_select(1, &keep)?
+                .f_mul(&gk.f_unsqueeze(0)?)?
+                .f_to_kind(l.b.kind())?;
+        }
+        let r = a.size()[0];
+        entries.push((lin.path().to_string(), a, b, r, l.scale));
+    }
+    entries.retain(|e| e.3 > 0);
+    let (dr, ds) = match entries.first() {
+        Some(e) => (e.3, e.4),
+        None => return Err(PolicyError::Config("no adapter to save".into())),
+    };
+    let default_alpha = ds * dr as f64;
+    for (path, a, b, r, s) in entries {
+        if r != dr {
+            rank_pattern.insert(path.clone(), json!(r));
+        }
+        let alpha = s * r as f64;
+        if (alpha - default_alpha).abs() > 1e-12 * default_alpha.abs().max(1.0) {
+            alpha_pattern.insert(path.clone(), json!(alpha));
+        }
+        set.push(
+            format!("{PEFT_PREFIX}{path}.lora_A.weight"),
+            paramset_tensor(&path, &a, Role::LoraA)?,
+        )?;
+        set.push(
+            format!("{PEFT_PREFIX}{path}.lora_B.weight"),
+            paramset_tensor(&path, &b, Role::LoraB)?,
+        )?;
+        targets.push(path);
+    }
+    std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
+    let escaped: Vec<String> = targets.iter().map(|t| regex::escape(t)).collect();
+    let cfg = json!({
+        "alpha_pattern": alpha_pattern,
+        "base_model_name_or_path": base_model_name_or_path,
+        "bias": "none",
+        "fan_in_fan_out": false,
+        "inference_mode": true,
+        "init_lora_weights": true,
+        "lora_alpha": default_alpha,
+        "lora_dropout": 0.0,
+        "modules_to_save": [],
+        "peft_type": "LORA",
+        "r": dr,
+        "rank_pattern": rank_pattern,
+        "target_modules": format!("({})", escaped.join("|")),
+        "task_type": null,
+        "use_dora": false,
+        "use_rslora": false,
+    });
+    let p = dir.join("adapter_config.json");
+    let text =
+        serde_json::to_string_pretty(&cfg).map_err(|e| PolicyError::Config(e.to_string()))?;
+    std::fs::write(&p, text).map_err(|e| PolicyError::io(&p, e))?;
+    let mut meta = std::collections::BTreeMap::new();
+    meta.insert("format".into(), "pt".into());
+    crate::st_torch::save(&set, &meta, &dir.join("adapter_model.safetensors"))?;
+    Ok(())
 }
 
 /// Soft-threshold-free pruning helper for tests and servers: the number of nonzero gate

@@ -398,22 +398,35 @@ impl PolicyProcessors {
         stats: &covla_data::meta::Stats,
         tokenizer: Option<TokenizerStep>,
     ) -> Result<Self> {
-        let norm_map = config
-            .normalization_mapping
+        Self::from_features(
+            &config.input_features,
+            &config.output_features,
+            &config.normalization_mapping,
+            stats,
+            tokenizer,
+        )
+    }
+
+    /// Any policy's processors: the normaliser over every input and output feature with the
+    /// modes of `norm_map` (feature type -> mode), the unnormaliser over the outputs.
+    pub fn from_features(
+        inputs: &Ordered<Feature>,
+        outputs: &Ordered<Feature>,
+        norm_map: &Ordered<String>,
+        stats: &covla_data::meta::Stats,
+        tokenizer: Option<TokenizerStep>,
+    ) -> Result<Self> {
+        let norm_map = norm_map
             .0
             .iter()
             .map(|(k, m)| Ok((k.clone(), NormMode::parse(m)?)))
             .collect::<Result<Vec<_>>>()?;
-        let mut all = config.input_features.0.clone();
-        all.extend(config.output_features.0.iter().cloned());
+        let mut all = inputs.0.clone();
+        all.extend(outputs.0.iter().cloned());
         Ok(Self {
             normalizer: Normalizer::from_dataset_stats(all, norm_map.clone(), stats)?,
             tokenizer,
-            unnormalizer: Normalizer::from_dataset_stats(
-                config.output_features.0.clone(),
-                norm_map,
-                stats,
-            )?,
+            unnormalizer: Normalizer::from_dataset_stats(outputs.0.clone(), norm_map, stats)?,
         })
     }
 
@@ -427,6 +440,18 @@ impl PolicyProcessors {
     /// (a policy folder names its own tokenizer by absolute path, which LeRobot resolves from
     /// any working directory).
     pub fn save_naming_tokenizer(&self, dir: &Path, tokenizer_name: Option<&str>) -> Result<()> {
+        self.save_pipelines(dir, tokenizer_name, ModelSteps::SmolVla)
+    }
+
+    /// [`Self::save_naming_tokenizer`] with `steps`' own steps in LeRobot's pipeline order for
+    /// that policy (SmolVLA: newline before the tokenizer; X-VLA: image to float, ImageNet
+    /// normalisation and domain id after it).
+    pub fn save_pipelines(
+        &self,
+        dir: &Path,
+        tokenizer_name: Option<&str>,
+        steps: ModelSteps,
+    ) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
         let device = serde_json::json!({"registry_name": "device_processor",
             "config": {"device": "cpu", "float_dtype": null}});
@@ -434,20 +459,32 @@ impl PolicyProcessors {
             serde_json::json!({"registry_name": "rename_observations_processor",
                 "config": {"rename_map": {}}}),
             serde_json::json!({"registry_name": "to_batch_processor", "config": {}}),
-            serde_json::json!({"registry_name": "smolvla_new_line_processor", "config": {}}),
         ];
+        if steps == ModelSteps::SmolVla {
+            pre.push(
+                serde_json::json!({"registry_name": "smolvla_new_line_processor", "config": {}}),
+            );
+        }
         if let Some(t) = &self.tokenizer {
             let mut cfg = serde_json::json!({
                 "max_length": t.max_length,
                 "task_key": "task",
                 "padding_side": "right",
-                "padding": match t.padding { PadTo::Longest => "longest", PadTo::MaxLength => "max_length" },
+                "padding": t.padding.name(),
                 "truncation": true,
             });
             if let Some(n) = tokenizer_name.or(t.tokenizer_name.as_deref()) {
                 cfg["tokenizer_name"] = serde_json::Value::from(n);
             }
             pre.push(serde_json::json!({"registry_name": "tokenizer_processor", "config": cfg}));
+        }
+        if let ModelSteps::XVla { domain_id } = steps {
+            pre.push(serde_json::json!({"registry_name": "xvla_image_to_float",
+                "config": {"image_keys": null, "validate_range": true}}));
+            pre.push(serde_json::json!({"registry_name": "xvla_imagenet_normalize",
+                "config": {"image_keys": null}}));
+            pre.push(serde_json::json!({"registry_name": "xvla_add_domain_id",
+                "config": {"domain_id": domain_id}}));
         }
         pre.push(device.clone());
         let norm_file =
@@ -477,5 +514,79 @@ impl PolicyProcessors {
             crate::util::write_atomic(&dir.join(format!("{name}.json")), text.as_bytes())?;
         }
         Ok(())
+    }
+}
+
+/// Prefix of the camera keys LeRobot's X-VLA image steps act on.
+const OBS_IMAGES_PREFIX: &str = "observation.images.";
+
+/// Largest domain id a pipeline may name (X-VLA's tables have `num_domains` rows; the model
+/// checks the id against them).
+const MAX_DOMAIN_ID: i64 = 1 << 20;
+
+/// The policy-specific steps of a preprocessor pipeline around the shared ones (rename, batch,
+/// tokenizer, device, normaliser).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ModelSteps {
+    /// SmolVLA: the newline rule before the tokenizer (applied by the tokenizer itself).
+    #[default]
+    SmolVla,
+    /// X-VLA: images to [0, 1], ImageNet normalisation, and `domain_id` (B,) int64 added.
+    XVla {
+        /// The embodiment's domain (LeRobot's default 0).
+        domain_id: i64,
+    },
+}
+
+impl ModelSteps {
+    /// Applies the steps to a batch (tokenised, on its device). The normaliser, which covla
+    /// runs on the host before this, leaves X-VLA's images alone (their mode is IDENTITY), so
+    /// the order matches LeRobot's.
+    pub fn apply(&self, batch: &mut Batch) -> Result<()> {
+        let ModelSteps::XVla { domain_id } = *self else { return Ok(()) };
+        let keys: Vec<String> =
+            batch.keys().filter(|k| k.starts_with(OBS_IMAGES_PREFIX)).cloned().collect();
+        let mut rows = None;
+        for k in keys {
+            let img = &batch[&k];
+            rows = Some((img.size()[0], img.device()));
+            let n = crate::xvla::policy::imagenet_normalize(img)?;
+            batch.insert(k, n);
+        }
+        let (b, dev) = match rows {
+            Some(r) => r,
+            None => match batch.values().next() {
+                Some(t) => (t.size().first().copied().unwrap_or(1), t.device()),
+                None => return Ok(()),
+            },
+        };
+        batch.insert("domain_id".into(), Tensor::f_full([b], domain_id, (Kind::Int64, dev))?);
+        Ok(())
+    }
+
+    /// The steps of a saved `policy_preprocessor.json`: X-VLA's when it has
+    /// `xvla_add_domain_id` (its `domain_id`), SmolVLA's otherwise.
+    pub fn from_pipeline(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| PolicyError::io(path, e))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| json_err(path, e.to_string()))?;
+        let steps = v.get("steps").and_then(|s| s.as_array()).cloned().unwrap_or_default();
+        let name = |s: &serde_json::Value| {
+            s.get("registry_name").and_then(|r| r.as_str()).unwrap_or_default().to_owned()
+        };
+        let Some(step) = steps.iter().find(|s| name(s) == "xvla_add_domain_id") else {
+            if steps.iter().any(|s| name(s).starts_with("xvla_")) {
+                return Ok(Self::XVla { domain_id: 0 });
+            }
+            return Ok(Self::SmolVla);
+        };
+        let id = match step.pointer("/config/domain_id") {
+            None => 0,
+            Some(d) => d.as_i64().ok_or_else(|| json_err(path, "domain_id is not an integer"))?,
+        };
+        if !(0..=MAX_DOMAIN_ID).contains(&id) {
+            return Err(json_err(path, format!("domain_id {id} is out of range")));
+        }
+        Ok(Self::XVla { domain_id: id })
     }
 }

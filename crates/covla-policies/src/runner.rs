@@ -3,14 +3,17 @@
 //!
 //! Per query: each of the policy's cameras as u8 HWC -> float [0, 1] CHW (LeRobot's env
 //! preprocessing), the state (`observation.state`, the config's width), the instruction ->
-//! newline rule + tokenizer; then the normaliser, `predict_action_chunk` with per-slot seeded
-//! noise, the unnormaliser, and the first `n_action_steps` actions of the real action width.
+//! newline rule (SmolVLA) + tokenizer; then the normaliser, the policy's own steps (X-VLA:
+//! ImageNet normalisation, domain id), `predict_action_chunk` with per-slot seeded noise, the
+//! unnormaliser, and the first `n_action_steps` actions of the real action width. SmolVLA and
+//! X-VLA run through the same code ([`VlaPolicy`]).
 
 use crate::nn::{Kind, Tensor};
-use crate::processor::{Normalizer, PolicyProcessors};
+use crate::processor::{ModelSteps, Normalizer, PolicyProcessors};
+use crate::smolvla::Batch;
 use crate::smolvla::policy::{OBS_STATE, OBS_TOKEN_MASK, OBS_TOKENS};
-use crate::smolvla::{Batch, SmolVlaPolicy};
 use crate::tokenizer::LanguageTokenizer;
+use crate::vla::VlaPolicy;
 use crate::{PolicyError, Result};
 use covla_tabletop::rng::SplitMix64;
 
@@ -44,23 +47,27 @@ pub struct RawQuery<'a> {
 #[derive(Debug)]
 pub struct PolicyRunner {
     /// The model.
-    pub policy: SmolVlaPolicy,
+    pub policy: VlaPolicy,
     /// The language tokenizer.
     pub tokenizer: LanguageTokenizer,
     /// Input normaliser (state); `None` leaves inputs as they are.
     pub normalizer: Option<Normalizer>,
     /// Output unnormaliser (actions); `None` leaves actions as predicted.
     pub unnormalizer: Option<Normalizer>,
+    /// The pipeline's own steps (X-VLA's ImageNet normalisation and domain id).
+    pub steps: ModelSteps,
     noise: Vec<SplitMix64>,
     state_dim: usize,
     action_dim: usize,
 }
 
 impl PolicyRunner {
-    /// Wraps `policy`; its config gives the state and action widths.
-    pub fn new(policy: SmolVlaPolicy, tokenizer: LanguageTokenizer) -> Result<Self> {
-        let c = &policy.config;
-        let state_dim = match c.input_features.get(OBS_STATE) {
+    /// Wraps `policy`; its config gives the state and action widths. X-VLA starts with
+    /// domain 0 (see [`Self::with_steps`]).
+    pub fn new(policy: impl Into<VlaPolicy>, tokenizer: LanguageTokenizer) -> Result<Self> {
+        let policy = policy.into();
+        let steps = policy.arch().steps(0);
+        let state_dim = match policy.input_features().get(OBS_STATE) {
             Some(f) => match f.shape.as_slice() {
                 [d] => *d,
                 s => {
@@ -71,11 +78,11 @@ impl PolicyRunner {
             },
             None => 0,
         };
-        let action_dim = c.action_dim()?;
-        if c.n_action_steps == 0 {
+        let action_dim = policy.action_dim()?;
+        if policy.n_action_steps() == 0 {
             return Err(PolicyError::Config("n_action_steps is 0".into()));
         }
-        if c.image_features().is_empty() {
+        if policy.image_features().is_empty() {
             return Err(PolicyError::Config("the policy has no camera".into()));
         }
         Ok(Self {
@@ -83,6 +90,7 @@ impl PolicyRunner {
             tokenizer,
             normalizer: None,
             unnormalizer: None,
+            steps,
             noise: Vec::new(),
             state_dim,
             action_dim,
@@ -93,6 +101,12 @@ impl PolicyRunner {
     pub fn with_processors(mut self, p: PolicyProcessors) -> Self {
         self.normalizer = Some(p.normalizer);
         self.unnormalizer = Some(p.unnormalizer);
+        self
+    }
+
+    /// Uses a policy folder's own pipeline steps (X-VLA: its saved domain id).
+    pub fn with_steps(mut self, steps: ModelSteps) -> Self {
+        self.steps = steps;
         self
     }
 
@@ -111,9 +125,9 @@ impl PolicyRunner {
     /// says), state (B, state_dim), tokens (B, T) int64 and mask (B, T) bool, normalised when a
     /// normaliser is set; on the policy's device.
     pub fn batch_raw(&self, queries: &[RawQuery<'_>]) -> Result<Batch> {
-        let dev = self.policy.store.device().tch();
+        let dev = self.policy.store().device().tch();
         let mut batch = Batch::new();
-        for key in self.policy.config.image_features() {
+        for key in self.policy.image_features() {
             let found: Vec<Option<&RawImage<'_>>> =
                 queries.iter().map(|q| q.images.iter().find(|i| i.key == key)).collect();
             if found.iter().all(Option::is_none) {
@@ -177,14 +191,15 @@ impl PolicyRunner {
         if let Some(n) = &self.normalizer {
             n.normalize(&mut batch)?;
         }
+        self.steps.apply(&mut batch)?;
         Ok(batch)
     }
 
-    /// Noise (B, chunk, max_action_dim) ~ N(0, 1) from each slot's episode generator, so a
+    /// Noise ([`VlaPolicy::noise_shape`]) ~ N(0, 1) from each slot's episode generator, so a
     /// slot's rollout depends on its episode seed only.
     fn noise(&mut self, queries: &[RawQuery<'_>]) -> Result<Tensor> {
-        let c = &self.policy.config;
-        let per = (c.chunk_size * c.max_action_dim) as usize;
+        let shape = self.policy.noise_shape(queries.len() as i64);
+        let per = (shape[1] * shape[2]) as usize;
         let mut v = Vec::with_capacity(per * queries.len());
         for q in queries {
             let rng = self
@@ -193,12 +208,8 @@ impl PolicyRunner {
                 .ok_or_else(|| PolicyError::Input(format!("slot {} was never reset", q.slot)))?;
             v.extend((0..per).map(|_| rng.normal()));
         }
-        let t = Tensor::f_from_slice(&v)?.f_reshape([
-            queries.len() as i64,
-            c.chunk_size,
-            c.max_action_dim,
-        ])?;
-        Ok(t.f_to_device(self.policy.store.device().tch())?)
+        let t = Tensor::f_from_slice(&v)?.f_reshape(shape)?;
+        Ok(t.f_to_device(self.policy.store().device().tch())?)
     }
 
     /// Starts a new episode on `slot`: its sampling noise restarts from `episode_seed`.
@@ -222,7 +233,7 @@ impl PolicyRunner {
             Some(u) => u.unnormalize_action(&chunk)?,
             None => chunk,
         };
-        let steps = (self.policy.config.n_action_steps as i64).min(chunk.size()[1]);
+        let steps = (self.policy.n_action_steps() as i64).min(chunk.size()[1]);
         let chunk = chunk
             .f_narrow(1, 0, steps)?
             .f_to_kind(Kind::Float)?

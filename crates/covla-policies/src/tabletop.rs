@@ -1,5 +1,5 @@
-//! SmolVLA on covla's tabletop benchmark: a [`covla_tabletop::Policy`] driving a
-//! [`SmolVlaPolicy`], the tiny from-scratch config the benchmark trains, and its word-level
+//! SmolVLA and X-VLA on covla's tabletop benchmark: a [`covla_tabletop::Policy`] driving a
+//! [`VlaPolicy`], the tiny from-scratch SmolVLA config the benchmark trains, and its word-level
 //! tokenizer over the benchmark's instructions.
 //!
 //! Per query: top and wrist u8 HWC images -> float [0, 1] CHW (`observation.images.top`,
@@ -16,6 +16,7 @@ use crate::smolvla::config::{Feature, TextConfig, VisionConfig};
 use crate::smolvla::policy::OBS_STATE;
 use crate::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy, VlmConfig};
 use crate::tokenizer::{LanguageTokenizer, PadTo, word_level_json};
+use crate::vla::VlaPolicy;
 use crate::{PolicyError, Result};
 
 /// The policy input key of the top camera.
@@ -127,32 +128,32 @@ pub fn tiny_tabletop_policy(
     Ok((policy, tokenizer))
 }
 
-/// SmolVLA as a tabletop [`Policy`]: one `predict_action_chunk` per `act_batch` call, through
-/// the same [`PolicyRunner`] that serves a remote simulator.
+/// A SmolVLA or X-VLA as a tabletop [`Policy`]: one `predict_action_chunk` per `act_batch`
+/// call, through the same [`PolicyRunner`] that serves a remote simulator.
 #[derive(Debug)]
-pub struct TabletopSmolVla {
+pub struct TabletopVla {
     /// The model with its tokenizer, processors and per-slot noise.
     pub runner: PolicyRunner,
     /// Policy camera keys of the tabletop's top and wrist cameras.
     cameras: [String; 2],
 }
 
-impl TabletopSmolVla {
+impl TabletopVla {
     /// Wraps a policy whose features are the tabletop's (two cameras under [`TOP_IMAGE`] and
     /// [`WRIST_IMAGE`], a [`STATE_DIM`] state, an [`ACTION_DIM`] action).
-    pub fn new(policy: SmolVlaPolicy, tokenizer: LanguageTokenizer) -> Result<Self> {
+    pub fn new(policy: impl Into<VlaPolicy>, tokenizer: LanguageTokenizer) -> Result<Self> {
         Self::renamed(policy, tokenizer, &Default::default())
     }
 
     /// [`Self::new`] for a policy whose cameras have other names: `rename` maps the tabletop's
     /// keys ([`TOP_IMAGE`], [`WRIST_IMAGE`]) onto the policy's, as in training.
     pub fn renamed(
-        policy: SmolVlaPolicy,
+        policy: impl Into<VlaPolicy>,
         tokenizer: LanguageTokenizer,
         rename: &crate::features::RenameMap,
     ) -> Result<Self> {
-        let c = &policy.config;
-        let cams = c.image_features();
+        let policy = policy.into();
+        let cams = policy.image_features();
         let key = |k: &str| rename.get(k).cloned().unwrap_or_else(|| k.to_owned());
         let cameras = [key(TOP_IMAGE), key(WRIST_IMAGE)];
         if !cams.iter().any(|k| cameras.contains(k)) {
@@ -161,16 +162,16 @@ impl TabletopSmolVla {
                 cameras[0], cameras[1]
             )));
         }
-        let state = c.input_features.get(OBS_STATE).and_then(|f| f.shape.first().copied());
+        let state = policy.input_features().get(OBS_STATE).and_then(|f| f.shape.first().copied());
         if state.is_some_and(|d| d != STATE_DIM) {
             return Err(PolicyError::Config(format!(
                 "the policy's state has {state:?} values, the tabletop {STATE_DIM}"
             )));
         }
-        if c.action_dim()? != ACTION_DIM {
+        let action_dim = policy.action_dim()?;
+        if action_dim != ACTION_DIM {
             return Err(PolicyError::Config(format!(
-                "the policy's action has {} values, the tabletop {ACTION_DIM}",
-                c.action_dim()?
+                "the policy's action has {action_dim} values, the tabletop {ACTION_DIM}"
             )));
         }
         Ok(Self { runner: PolicyRunner::new(policy, tokenizer)?, cameras })
@@ -179,6 +180,12 @@ impl TabletopSmolVla {
     /// Uses a policy folder's saved normaliser and unnormaliser.
     pub fn with_processors(mut self, p: PolicyProcessors) -> Self {
         self.runner = self.runner.with_processors(p);
+        self
+    }
+
+    /// Uses a policy folder's own pipeline steps (X-VLA's domain id).
+    pub fn with_steps(mut self, steps: crate::processor::ModelSteps) -> Self {
+        self.runner = self.runner.with_steps(steps);
         self
     }
 
@@ -246,9 +253,9 @@ fn boxed(e: PolicyError) -> covla_tabletop::PolicyError {
     covla_tabletop::PolicyError::Source(Box::new(e))
 }
 
-impl Policy for TabletopSmolVla {
+impl Policy for TabletopVla {
     fn name(&self) -> String {
-        "smolvla".into()
+        self.runner.policy.name().into()
     }
 
     fn reset(
@@ -276,11 +283,11 @@ impl Policy for TabletopSmolVla {
 
 pub use crate::pretrained::{VLM_SUBDIR, save_policy_dir};
 
-/// Loads a policy folder as a tabletop [`Policy`] (see [`crate::pretrained::load_policy_dir`]
-/// for how its VLM is found), with its processors when saved.
-pub fn load_policy_dir(dir: &std::path::Path, device: Device) -> Result<TabletopSmolVla> {
-    let p = crate::pretrained::load_policy_dir(dir, device)?;
-    let t = TabletopSmolVla::new(p.policy, p.tokenizer)?;
+/// Loads a policy folder of either kind as a tabletop [`Policy`] (see
+/// [`crate::vla::load_policy_dir`]), with its processors and steps when saved.
+pub fn load_policy_dir(dir: &std::path::Path, device: Device) -> Result<TabletopVla> {
+    let p = crate::vla::load_policy_dir(dir, device)?;
+    let t = TabletopVla::new(p.policy, p.tokenizer)?.with_steps(p.steps);
     Ok(match p.processors {
         Some(pr) => t.with_processors(pr),
         None => t,

@@ -37,6 +37,14 @@ impl PadTo {
             Some(o) => Err(PolicyError::Config(format!("pad_language_to `{o}`"))),
         }
     }
+
+    /// LeRobot's spelling (`longest`, `max_length`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Longest => "longest",
+            Self::MaxLength => "max_length",
+        }
+    }
 }
 
 /// Token ids and attention mask of a batch, as plain vectors (every row has the same length).
@@ -75,6 +83,8 @@ pub struct LanguageTokenizer {
     pad_id: u32,
     max_length: usize,
     padding: PadTo,
+    /// SmolVLA's `NewLineTaskProcessorStep` runs before the tokenizer; X-VLA has none.
+    newline: bool,
 }
 
 impl std::fmt::Debug for LanguageTokenizer {
@@ -155,7 +165,14 @@ impl LanguageTokenizer {
             pad_type_id: 0,
             pad_token,
         }));
-        Ok(Self { inner, origin: origin.into(), pad_id, max_length, padding })
+        Ok(Self { inner, origin: origin.into(), pad_id, max_length, padding, newline: true })
+    }
+
+    /// The tokenizer with SmolVLA's newline rule on (the default) or off (X-VLA's pipeline
+    /// tokenises the task as it is).
+    pub fn with_newline_rule(mut self, on: bool) -> Self {
+        self.newline = on;
+        self
     }
 
     /// Vocabulary size including added tokens (the embedding table needs at least this many rows).
@@ -211,9 +228,12 @@ impl LanguageTokenizer {
         })
     }
 
-    /// LeRobot's language preprocessing of a batch of tasks: newline rule, tokenizer,
+    /// LeRobot's language preprocessing of a batch of tasks: newline rule (when on), tokenizer,
     /// truncation and right padding.
     pub fn encode_tasks(&self, tasks: &[&str]) -> Result<Encoded> {
+        if !self.newline {
+            return self.encode_raw(tasks);
+        }
         let with_nl: Vec<Cow<'_, str>> = tasks.iter().map(|t| with_newline(t)).collect();
         let refs: Vec<&str> = with_nl.iter().map(|c| c.as_ref()).collect();
         self.encode_raw(&refs)

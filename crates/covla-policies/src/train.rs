@@ -360,18 +360,13 @@ impl TrainablePolicy for crate::xvla::XVlaPolicy {
 
     /// LeRobot's draws in its order, from `rng`: one uniform for the stratified times, the
     /// noise (B, chunk, dim_action), then a seed for libtorch's generator, which the dropout
-    /// masks of this step draw from.
+    /// masks of this step draw from (under [`crate::nn::global_generator_lock`], so steps on
+    /// other threads do not interleave; their forwards run one at a time).
     fn training_loss(&self, batch: &Batch, rng: Option<&mut SplitMix64>) -> Result<Tensor> {
-        let Some(rng) = rng else { return Ok(self.forward(batch, None, None, true)?.loss) };
-        let targets = self.prepare_action_targets(batch)?;
-        let s = targets.size();
-        let dev = self.store.device().tch();
-        let u = Tensor::f_from_slice(&[rng.next_f32()])?.f_to_device(dev)?;
-        let t = crate::xvla::XVlaPolicy::stratified_time(&u, s[0])?;
-        let noise: Vec<f32> = (0..targets.numel()).map(|_| rng.normal()).collect();
-        let noise = Tensor::f_from_slice(&noise)?.f_reshape(&s)?.f_to_device(dev)?;
-        crate::nn::manual_seed(rng.next_u64() >> 1);
-        Ok(self.forward(batch, Some(&t), Some(&noise), true)?.loss)
+        match rng {
+            Some(rng) => self.drawn_loss(batch, rng, true),
+            None => Ok(self.forward(batch, None, None, true)?.loss),
+        }
     }
 
     /// `XVLAAdamWConfig`: names containing "vlm" at 0.1× learning rate and weight decay (the
@@ -389,6 +384,28 @@ impl TrainablePolicy for crate::xvla::XVlaPolicy {
         } else {
             (1.0, 1.0)
         }
+    }
+}
+
+impl crate::xvla::XVlaPolicy {
+    /// The loss with LeRobot's draws in its order from `rng` (see
+    /// [`TrainablePolicy::training_loss`]); `train` switches dropout on.
+    pub fn drawn_loss(&self, batch: &Batch, rng: &mut SplitMix64, train: bool) -> Result<Tensor> {
+        let targets = self.prepare_action_targets(batch)?;
+        let s = targets.size();
+        let dev = self.store.device().tch();
+        let u = Tensor::f_from_slice(&[rng.next_f32()])?.f_to_device(dev)?;
+        let t = Self::stratified_time(&u, s[0])?;
+        let noise: Vec<f32> = (0..targets.numel()).map(|_| rng.normal()).collect();
+        let noise = Tensor::f_from_slice(&noise)?.f_reshape(&s)?.f_to_device(dev)?;
+        let dropout_seed = rng.next_u64() >> 1;
+        if !train {
+            return Ok(self.forward(batch, Some(&t), Some(&noise), false)?.loss);
+        }
+        // Dropout draws happen in the forward only (backward replays the saved masks).
+        let _g = crate::nn::global_generator_lock();
+        crate::nn::manual_seed(dropout_seed);
+        Ok(self.forward(batch, Some(&t), Some(&noise), true)?.loss)
     }
 }
 
@@ -421,6 +438,9 @@ pub type SmolVlaTrainer<S> = Trainer<SmolVlaPolicy, S>;
 
 /// An X-VLA client's local solver.
 pub type XVlaTrainer<S> = Trainer<crate::xvla::XVlaPolicy, S>;
+
+/// The local solver of either policy (what the runtime trains).
+pub type VlaTrainer<S> = Trainer<crate::vla::VlaPolicy, S>;
 
 /// A federated client's local solver around a policy.
 #[derive(Debug)]

@@ -9,6 +9,7 @@ mod common;
 
 use common::*;
 use covla_policies::info::param_info;
+use covla_policies::lora::LoraModel;
 use covla_policies::smolvla::TrainMode;
 
 #[test]

@@ -5,7 +5,7 @@
 mod common;
 
 use common::*;
-use covla_policies::lora::{LoraConfig, LoraTargets};
+use covla_policies::lora::{LoraConfig, LoraModel, LoraTargets};
 use covla_policies::train::{AdamW, AdamWConfig, clip_grad_norm};
 
 const TOL: f64 = 1e-6;

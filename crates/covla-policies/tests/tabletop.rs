@@ -5,7 +5,7 @@
 use covla_policies::nn::Device;
 use covla_policies::processor::{NormMode, Normalizer, PolicyProcessors, Stats};
 use covla_policies::smolvla::Feature;
-use covla_policies::tabletop::{TabletopSmolVla, tiny_tabletop_policy};
+use covla_policies::tabletop::{TabletopVla, tiny_tabletop_policy};
 use covla_tabletop::{
     Action, EnvConfig, EvalConfig, Policy, PolicyInput, Suite, TaskInfo, evaluate, evaluate_tasks,
 };
@@ -56,13 +56,13 @@ fn eval_config(batch_size: usize) -> EvalConfig {
     }
 }
 
-fn policy(seed: u64) -> Recording<TabletopSmolVla> {
+fn policy(seed: u64) -> Recording<TabletopVla> {
     // Tests run in parallel threads; one intra-op thread each avoids oversubscribing 2 cores.
     covla_policies::nn::set_num_threads(1);
     let (p, tok) =
         tiny_tabletop_policy(EnvConfig::default().resolution, seed, Device::Cpu).unwrap();
     Recording {
-        inner: TabletopSmolVla::new(p, tok).unwrap(),
+        inner: TabletopVla::new(p, tok).unwrap(),
         chunks: Vec::new(),
         batch_sizes: Vec::new(),
     }
@@ -138,7 +138,7 @@ fn unnormaliser_and_normaliser_are_applied() {
     }
     let pre = Normalizer::new(features.clone(), map.clone(), 1e-8, stats).unwrap();
     let post = Normalizer::new(features, map, 1e-8, stats2).unwrap();
-    let mut p = TabletopSmolVla::new(pol, tok).unwrap().with_processors(PolicyProcessors {
+    let mut p = TabletopVla::new(pol, tok).unwrap().with_processors(PolicyProcessors {
         normalizer: pre,
         tokenizer: None,
         unnormalizer: post,

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use covla_fed::{LocalJob, LocalTrainer, StrategyConfig, sim::Federation};
 use covla_params::Role;
-use covla_policies::lora::{LoraConfig, LoraTargets};
+use covla_policies::lora::{LoraConfig, LoraModel, LoraTargets};
 use covla_policies::nn::Device;
 use covla_policies::smolvla::Batch;
 use covla_policies::train::{InMemoryBatches, TrainSettings, TrainablePolicy, XVlaTrainer};

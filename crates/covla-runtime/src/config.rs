@@ -111,10 +111,15 @@ pub enum DataSource {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelConfig {
-    /// `tiny`: the benchmark's tiny SmolVLA (hidden 64, 4 text layers, 2 vision layers),
-    /// trained from scratch, its features taken from the dataset (used without `init`).
+    /// The architecture trained from scratch when there is no `init`, its features taken from
+    /// the dataset: `tiny`, the benchmark's tiny SmolVLA (hidden 64, 4 text layers, 2 vision
+    /// layers), or `xvla-tiny`, a tiny X-VLA (two DaViT stages of 16/32 channels, a one-layer
+    /// 32-wide BART, a 2-block 32-wide soft-prompted transformer; LeRobot's processors).
     pub preset: String,
-    /// A SmolVLA policy folder (covla's or LeRobot's, e.g. one `covla policy init` wrote or
+    /// X-VLA's domain (embodiment) id of every client's data (`xvla_add_domain_id`), below the
+    /// policy's `num_domains`; unset: the `init` folder's saved id, else 0.
+    pub domain_id: Option<i64>,
+    /// A SmolVLA or X-VLA policy folder (covla's or LeRobot's, e.g. one `covla policy init` wrote or
     /// `runs/tabletop-spatial/runs/centralized/policy`) or a hub id in the Hugging Face cache
     /// (`lerobot/smolvla_base`): every run starts from its architecture and weights, with the
     /// dataset's features mapped onto its own. Nothing is downloaded.
@@ -135,6 +140,7 @@ impl Default for ModelConfig {
     fn default() -> Self {
         Self {
             preset: "tiny".into(),
+            domain_id: None,
             init: None,
             rename_map: Default::default(),
             train_expert_only: None,
@@ -143,6 +149,9 @@ impl Default for ModelConfig {
         }
     }
 }
+
+/// The architectures `model.preset` names.
+pub const MODEL_PRESETS: [&str; 2] = ["tiny", "xvla-tiny"];
 
 /// LoRA adapters (PEFT's semantics: ΔW = alpha/rank · B·A, B starting at zero).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -384,6 +393,11 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
         "LoRA/SoRA fine-tuning of a trained tabletop policy (model.init) on the object suite, 10 clients: Co-VLA lora and sora, FLoRA, FlexLoRA, FedAvg",
     ),
     (
+        "tabletop-xvla",
+        include_str!("../presets/tabletop-xvla.toml"),
+        "the main job with the tiny X-VLA (LeRobot's X-VLA processors): tabletop spatial suite, 10 clients, Co-VLA vs FedAvg vs centralized",
+    ),
+    (
         "libero-paper-lora",
         include_str!("../presets/libero-paper-lora.toml"),
         "libero-paper with the paper's LoRA fine-tuning: rank 64 on all linear layers, lr 1e-3, Co-VLA lora/sora, FLoRA, FlexLoRA, FedAvg, DiLoCo",
@@ -457,8 +471,15 @@ impl ExperimentConfig {
         if self.runtime.devices.is_empty() {
             return bad("runtime.devices is empty".into());
         }
-        if self.model.preset != "tiny" {
-            return bad(format!("model.preset `{}` is unknown (known: tiny)", self.model.preset));
+        if !MODEL_PRESETS.contains(&self.model.preset.as_str()) {
+            return bad(format!(
+                "model.preset `{}` is unknown (known: {})",
+                self.model.preset,
+                MODEL_PRESETS.join(", ")
+            ));
+        }
+        if let Some(d) = self.model.domain_id.filter(|d| *d < 0) {
+            return bad(format!("model.domain_id must be >= 0, got {d}"));
         }
         Ok(())
     }

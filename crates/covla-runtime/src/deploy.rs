@@ -50,8 +50,7 @@ use covla_net::{
 };
 use covla_params::st::{self, Limits};
 use covla_policies::nn::{self, Device};
-use covla_policies::tabletop::save_policy_dir;
-use covla_policies::train::SmolVlaTrainer;
+use covla_policies::train::VlaTrainer;
 use covla_report::{MetricsLog, Record};
 
 use crate::RuntimeError;
@@ -424,7 +423,7 @@ pub fn serve_experiment(
     let train_seconds = wall_offset + t_run.elapsed().as_secs_f64();
     let stopped_at = SystemTime::now();
     server.stop();
-    policy.store.assign_paramset(&coord.server.global())?;
+    policy.store_mut().assign_paramset(&coord.server.global())?;
     crate::experiment::finish_lora(
         &mut policy,
         &run_dir.join("adapter"),
@@ -435,12 +434,11 @@ pub fn serve_experiment(
     let with_processors = match &opts.stats {
         Some(path) => {
             let stats = read_stats(path)?;
-            let procs = model.processors(&policy, &stats, true)?;
-            save_policy_dir(&policy_dir, &policy, &model.tokenizer, &procs)?;
+            model.save_policy(&policy_dir, &policy, &stats)?;
             true
         }
         None => {
-            policy.save(&policy_dir)?;
+            policy.save_bare(&policy_dir)?;
             progress(DeployProgress::Phase(format!(
                 "saved the weights only in {} (no --stats: no normalisers)",
                 policy_dir.display()
@@ -688,7 +686,7 @@ pub fn run_client(
     let model = model_setup(cfg)?;
     let data = ClientData::open(
         &opts.data_dir,
-        model.config.chunk_size as usize,
+        model.chunk_size(),
         cfg.data.heldout_fraction,
         cfg.seed,
         None,
@@ -707,7 +705,7 @@ pub fn run_client(
     let total_local = cfg.federation.rounds * cfg.federation.local_steps;
     let mut worker = DeviceWorker {
         device,
-        trainer: SmolVlaTrainer::new(
+        trainer: VlaTrainer::new(
             model.initial_policy(cfg, run, device)?,
             SourceSlot::default(),
             train_settings(cfg, total_local, seed),
@@ -806,7 +804,8 @@ pub fn run_client(
                     tokenizer.clone(),
                     device,
                 )?
-                .renamed(model.rename.clone());
+                .renamed(model.rename.clone())
+                .with_steps(model.steps());
                 let num_samples = covla_policies::train::BatchSource::num_samples(&src);
                 let fresh = ClientNode {
                     id: index,

@@ -11,11 +11,13 @@ use std::time::Instant;
 use covla_data::sampler::SamplerConfig;
 use covla_fed::{ClientInfo, StrategyConfig, StrategyState};
 use covla_params::ParamSet;
-use covla_policies::nn::{self, Device, Kind, Tensor};
-use covla_policies::smolvla::{Batch, SmolVlaConfig, SmolVlaPolicy};
-use covla_policies::tabletop::{TabletopSmolVla, save_policy_dir};
+use covla_policies::lora::LoraModel;
+use covla_policies::nn::{self, Device};
+use covla_policies::smolvla::Batch;
+use covla_policies::tabletop::TabletopVla;
 use covla_policies::tokenizer::LanguageTokenizer;
-use covla_policies::train::{AdamWConfig, CosineWarmup, SmolVlaTrainer, TrainSettings};
+use covla_policies::train::{AdamWConfig, CosineWarmup, TrainSettings, VlaTrainer};
+use covla_policies::vla::VlaPolicy;
 use covla_report::{EventWriter, MetricsLog, Record};
 use covla_tabletop::{EvalReport, RandomPolicy};
 use serde::Serialize;
@@ -167,7 +169,7 @@ pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Re
     let model = ModelSetup::resolve(cfg, tabletop, &root)?;
     let data = ClientData::open(
         &root,
-        model.config.chunk_size as usize,
+        model.chunk_size(),
         cfg.data.heldout_fraction,
         cfg.seed,
         cfg.data.clients,
@@ -214,37 +216,12 @@ pub fn sampler_config(
     }
 }
 
-/// Leaves frozen the adapters whose output only reaches the prefix's final hidden state,
-/// which the flow-matching loss never reads: the VLM's last text layer feeds the action expert
-/// through its keys and values alone, so adapters on its q/o projections and MLP get no
-/// gradient (PyTorch leaves them at their initial value, B = 0; the proximal step of Co-VLA
-/// and FedProx needs a gradient on every trainable tensor). They stay attached, so the saved
-/// adapter has PEFT's "all linear" layout.
-pub(crate) fn freeze_prefix_only_adapters(p: &mut SmolVlaPolicy) {
-    const TEXT: &str = "model.vlm_with_expert.vlm.model.text_model.layers.";
-    let layer = |n: &str| -> Option<(usize, String)> {
-        let rest = n.strip_prefix(TEXT)?;
-        let (i, tail) = rest.split_once('.')?;
-        Some((i.parse().ok()?, tail.to_owned()))
-    };
-    let last = p.store.iter().filter_map(|(n, _)| layer(n).map(|(i, _)| i)).max();
-    p.store.set_trainable_where(|n, prm| {
-        let dead = covla_policies::smolvla::policy::is_adapter_key(n)
-            && layer(n).is_some_and(|(i, tail)| {
-                Some(i) == last
-                    && !(tail.starts_with("self_attn.k_proj.")
-                        || tail.starts_with("self_attn.v_proj."))
-            });
-        prm.trainable && !dead
-    });
-}
-
 /// Redraws every LoRA A from the seed on the host, with a stream per tensor name (PEFT's
 /// kaiming-uniform, U(−1/√in, 1/√in)): `add_lora` draws from libtorch's global generator,
 /// which other threads (or a second model being built) may advance between a `manual_seed`
 /// and the draw, and a server and its clients in other processes must agree on A. B stays
 /// zero and gates one, so the adapted model starts as the base, as in PEFT.
-pub(crate) fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
+pub(crate) fn seed_adapters(p: &mut VlaPolicy, seed: u64) -> Result<()> {
     let adapters = p.adapter_params()?;
     let mut redrawn = ParamSet::new();
     for (name, t) in adapters.iter() {
@@ -269,7 +246,7 @@ pub(crate) fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
             covla_params::Data::from_f64(t.dtype(), &vals),
         )?;
     }
-    p.store.assign_paramset(&redrawn)?;
+    p.store_mut().assign_paramset(&redrawn)?;
     Ok(())
 }
 
@@ -277,14 +254,14 @@ pub(crate) fn seed_adapters(p: &mut SmolVlaPolicy, seed: u64) -> Result<()> {
 /// every client; LoRA A/B and SoRA gates when adapters are on), and for FLoRA, which merges
 /// the clients' stacked adapters into the base every round, also the frozen base weights of
 /// the adapted layers.
-pub fn federated_init(policy: &SmolVlaPolicy, run: &RunConfig) -> Result<(ParamSet, ParamSet)> {
-    let params = policy.store.to_paramset(|_, p| p.trainable)?;
+pub fn federated_init(policy: &VlaPolicy, run: &RunConfig) -> Result<(ParamSet, ParamSet)> {
+    let params = policy.store().to_paramset(|_, p| p.trainable)?;
     let server = if matches!(run.strategy, StrategyConfig::Flora(_)) {
         let bases: std::collections::BTreeSet<String> = covla_fed::lora::modules(&params)?
             .iter()
             .map(covla_fed::lora::LoraModule::base)
             .collect();
-        policy.store.to_paramset(|n, p| p.trainable || bases.contains(n))?
+        policy.store().to_paramset(|n, p| p.trainable || bases.contains(n))?
     } else {
         params.clone()
     };
@@ -293,10 +270,10 @@ pub fn federated_init(policy: &SmolVlaPolicy, run: &RunConfig) -> Result<(ParamS
 
 /// Turns a trained policy whose adapters hold the run's result into the folder's form: the
 /// PEFT adapter saved into `adapter_dir` (SoRA: zero-gated ranks pruned), then the adapters
-/// merged into the base so the policy folder is a plain SmolVLA. Returns metrics for the
+/// merged into the base so the policy folder is a plain SmolVLA or X-VLA. Returns metrics for the
 /// summary (SoRA: the kept ranks); does nothing without adapters.
 pub fn finish_lora(
-    policy: &mut SmolVlaPolicy,
+    policy: &mut VlaPolicy,
     adapter_dir: &Path,
     base_name: &str,
     save_adapter: bool,
@@ -308,7 +285,7 @@ pub fn finish_lora(
     }
     // Gates that trained (the frozen prefix-only adapters keep theirs at 1 and B at 0).
     let trained = policy
-        .store
+        .store()
         .to_paramset(|n, p| p.trainable && covla_policies::smolvla::policy::is_adapter_key(n))?;
     let ranks = covla_policies::lora::gate_ranks(&trained);
     if !ranks.is_empty() {
@@ -336,7 +313,7 @@ pub fn finish_lora(
 }
 
 /// `save_peft_adapter` into a temporary sibling, renamed into place.
-fn save_adapter_atomic(policy: &mut SmolVlaPolicy, dir: &Path, base_name: &str) -> Result<()> {
+fn save_adapter_atomic(policy: &mut VlaPolicy, dir: &Path, base_name: &str) -> Result<()> {
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let name = dir.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
     let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
@@ -350,40 +327,23 @@ fn save_adapter_atomic(policy: &mut SmolVlaPolicy, dir: &Path, base_name: &str) 
     std::fs::rename(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))
 }
 
-/// Deterministic evaluation inputs of one client: a fixed batch with fixed noise and time.
+/// Deterministic evaluation inputs of one client: a fixed batch, and the seed of the noise
+/// and times its loss draws (the same every round).
 struct EvalProbe {
     batch: Batch,
-    noise: Tensor,
-    time: Tensor,
+    seed: u64,
 }
 
-fn probe(src: &DatasetSource, config: &SmolVlaConfig, size: usize, seed: u64) -> Result<EvalProbe> {
-    let batch = src.fixed_batch(size)?;
-    let b = batch
-        .get("action")
-        .map(|a| a.size()[0])
-        .ok_or_else(|| RuntimeError::Config("evaluation batch without `action`".into()))?;
-    let mut rng = covla_tabletop::rng::SplitMix64::new(seed);
-    let n = (b * config.chunk_size * config.max_action_dim) as usize;
-    let noise: Vec<f32> = (0..n).map(|_| rng.normal()).collect();
-    let time: Vec<f32> = (0..b).map(|_| rng.next_f32().powf(1.0 / 1.5) * 0.999 + 0.001).collect();
-    let dev = batch.values().next().map_or(tch::Device::Cpu, Tensor::device);
-    Ok(EvalProbe {
-        noise: Tensor::f_from_slice(&noise)?
-            .f_reshape([b, config.chunk_size, config.max_action_dim])?
-            .f_to_device(dev)?,
-        time: Tensor::f_from_slice(&time)?.f_to_device(dev)?,
-        batch,
-    })
+fn probe(src: &DatasetSource, size: usize, seed: u64) -> Result<EvalProbe> {
+    Ok(EvalProbe { batch: src.fixed_batch(size)?, seed })
 }
 
-fn global_losses(policy: &SmolVlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
-    let _g = tch::no_grad_guard();
+fn global_losses(policy: &VlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
     probes
         .iter()
         .map(|p| {
-            let out = policy.forward(&p.batch, Some(&p.noise), Some(&p.time))?;
-            Ok(out.loss.f_to_kind(Kind::Double)?.f_double_value(&[])?)
+            let mut rng = covla_tabletop::rng::SplitMix64::new(p.seed);
+            Ok(policy.eval_loss(&p.batch, &mut rng)?)
         })
         .collect()
 }
@@ -505,8 +465,7 @@ fn run_one(
         "{label}: {n_clients} client(s), {rounds} rounds x {local_steps} local steps"
     )));
     let seed = cfg.seed;
-    // The initial model: the same for every run of the experiment.
-    nn::manual_seed(seed);
+    // The initial model: the same for every run of the experiment (seeded by initial_policy).
     let make_policy = |device: Device| prep.model.initial_policy(cfg, run, device);
     let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
     let sampler = |client: usize| sampler_config(cfg, &host_norm, client);
@@ -518,7 +477,7 @@ fn run_one(
         let _ = w;
         workers.push(DeviceWorker {
             device: d,
-            trainer: SmolVlaTrainer::new(make_policy(d)?, SourceSlot::default(), settings),
+            trainer: VlaTrainer::new(make_policy(d)?, SourceSlot::default(), settings),
         });
     }
     let (init, server_init) = federated_init(&workers[0].trainer.policy, run)?;
@@ -534,8 +493,9 @@ fn run_one(
             prep.tokenizer.clone(),
             device0,
         )?
-        .renamed(prep.model.rename.clone());
-        probes.push(probe(&src, &prep.model.config, cfg.train.batch_size.max(8), seed ^ c as u64)?);
+        .renamed(prep.model.rename.clone())
+        .with_steps(prep.model.steps());
+        probes.push(probe(&src, cfg.train.batch_size.max(8), seed ^ c as u64)?);
         if !is_centralized(run) {
             nodes.push((c, src));
         }
@@ -548,7 +508,8 @@ fn run_one(
             prep.tokenizer.clone(),
             device0,
         )?
-        .renamed(prep.model.rename.clone());
+        .renamed(prep.model.rename.clone())
+        .with_steps(prep.model.steps());
         nodes.push((0, src));
     }
     let infos: Vec<ClientInfo> = nodes
@@ -694,17 +655,17 @@ fn run_one(
     let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
         RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
     })?;
-    let procs = prep.model.processors(&policy, &stats, true)?;
     let policy_dir = run_dir.join("policy");
-    save_policy_dir(&policy_dir, &policy, &prep.model.tokenizer, &procs)?;
+    prep.model.save_policy(&policy_dir, &policy, &stats)?;
     let finished = round >= rounds;
     let (success_rate, task_success) =
         if finished && cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0 {
             progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
             let procs = prep.model.processors(&policy, &stats, false)?;
             let mut p =
-                TabletopSmolVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
-                    .with_processors(procs);
+                TabletopVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
+                    .with_processors(procs)
+                    .with_steps(prep.model.steps());
             let rep = closed_loop(cfg, &mut p)?;
             let json = serde_json::to_string_pretty(&rep)
                 .map_err(|e| RuntimeError::Report(e.to_string()))?;

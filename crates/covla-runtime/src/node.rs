@@ -14,7 +14,7 @@ use covla_params::ParamSet;
 use covla_params::st::Limits;
 use covla_policies::nn::Device;
 use covla_policies::smolvla::Batch;
-use covla_policies::train::{BatchSource, SmolVlaTrainer};
+use covla_policies::train::{BatchSource, VlaTrainer};
 
 use crate::protocol::{ResultMsg, TaskMsg, decode_broadcast, encode_upload};
 use crate::source::DatasetSource;
@@ -43,7 +43,7 @@ pub struct DeviceWorker {
     /// Device.
     pub device: Device,
     /// The model, its optimiser and the lent source.
-    pub trainer: SmolVlaTrainer<SourceSlot>,
+    pub trainer: VlaTrainer<SourceSlot>,
 }
 
 /// A federated client's persistent state, kept on the host between turns.

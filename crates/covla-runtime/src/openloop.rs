@@ -8,9 +8,9 @@ use std::path::{Path, PathBuf};
 
 use covla_data::sampler::{SamplerConfig, build_batch};
 use covla_policies::nn::{Device, Kind, Tensor};
-use covla_policies::pretrained::load_policy_dir;
 use covla_policies::smolvla::policy::{ACTION, ACTION_IS_PAD, OBS_TOKEN_MASK, OBS_TOKENS};
 use covla_policies::train::batch_from_host;
+use covla_policies::vla::load_policy_dir;
 use serde::Serialize;
 
 use crate::data::ClientData;
@@ -61,12 +61,12 @@ pub fn evaluate(cfg: &OpenLoopConfig) -> Result<Vec<OpenLoopResult>> {
             cfg.policy.display()
         ))
     })?;
-    let action_dim = policy.config.action_dim()?;
+    let action_dim = policy.action_dim()?;
     let mut out = Vec::new();
     for ds_path in &cfg.data {
         let data = ClientData::open(
             ds_path,
-            policy.config.chunk_size as usize,
+            policy.chunk_size().max(0) as usize,
             cfg.heldout_fraction,
             cfg.seed,
             None,
@@ -100,18 +100,18 @@ pub fn evaluate(cfg: &OpenLoopConfig) -> Result<Vec<OpenLoopResult>> {
             batch.insert(OBS_TOKENS.into(), ids.f_to_device(cfg.device.tch())?);
             batch.insert(OBS_TOKEN_MASK.into(), mask.f_to_device(cfg.device.tch())?);
             procs.normalizer.normalize(&mut batch)?;
-            let b = chunk.len() as i64;
-            let c = &policy.config;
-            let mut noise = Vec::with_capacity((b * c.chunk_size * c.max_action_dim) as usize);
+            parts.steps.apply(&mut batch)?;
+            let shape = policy.noise_shape(chunk.len() as i64);
+            let per = shape[1] * shape[2];
+            let mut noise = Vec::with_capacity(chunk.len() * per as usize);
             for &f in chunk {
                 let mut rng = covla_tabletop::rng::SplitMix64::new(
                     covla_tabletop::rng::derive_seed(cfg.seed, &[3, f as u64]),
                 );
-                noise.extend((0..c.chunk_size * c.max_action_dim).map(|_| rng.normal()));
+                noise.extend((0..per).map(|_| rng.normal()));
             }
-            let noise = Tensor::f_from_slice(&noise)?
-                .f_reshape([b, c.chunk_size, c.max_action_dim])?
-                .f_to_device(cfg.device.tch())?;
+            let noise =
+                Tensor::f_from_slice(&noise)?.f_reshape(shape)?.f_to_device(cfg.device.tch())?;
             let pred = policy.predict_action_chunk(&batch, Some(&noise))?;
             let pred = procs.unnormalizer.unnormalize_action(&pred)?;
             let steps = gt.size()[1].min(pred.size()[1]);

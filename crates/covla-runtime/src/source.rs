@@ -1,11 +1,13 @@
 //! A client's training batches: epochs of covla-data's prefetching loader over the client's
-//! frames, normalised on the loader threads, then tokenised and moved to the policy's device.
+//! frames, normalised on the loader threads, then tokenised, moved to the policy's device and
+//! through the policy's own pipeline steps (X-VLA: ImageNet normalisation, domain id).
 
 use std::sync::Arc;
 
 use covla_data::LeRobotDataset;
 use covla_data::sampler::{BatchLoader, SamplerConfig};
 use covla_policies::nn::Device;
+use covla_policies::processor::ModelSteps;
 use covla_policies::smolvla::Batch;
 use covla_policies::smolvla::policy::{OBS_TOKEN_MASK, OBS_TOKENS};
 use covla_policies::tokenizer::LanguageTokenizer;
@@ -26,6 +28,8 @@ pub struct DatasetSource {
     consumed: usize,
     /// Dataset key -> policy key.
     rename: covla_policies::features::RenameMap,
+    /// The policy's own pipeline steps.
+    steps: ModelSteps,
 }
 
 impl std::fmt::Debug for DatasetSource {
@@ -61,12 +65,19 @@ impl DatasetSource {
             epoch,
             consumed: 0,
             rename: Default::default(),
+            steps: ModelSteps::default(),
         })
     }
 
     /// Batches with each dataset feature key in `rename` under its policy key.
     pub fn renamed(mut self, rename: covla_policies::features::RenameMap) -> Self {
         self.rename = rename;
+        self
+    }
+
+    /// Batches through the policy's own pipeline steps.
+    pub fn with_steps(mut self, steps: ModelSteps) -> Self {
+        self.steps = steps;
         self
     }
 
@@ -111,6 +122,7 @@ impl DatasetSource {
         let (ids, mask) = self.tokenizer.tokenize(&tasks)?;
         out.insert(OBS_TOKENS.into(), ids.f_to_device(self.device.tch())?);
         out.insert(OBS_TOKEN_MASK.into(), mask.f_to_device(self.device.tch())?);
+        self.steps.apply(&mut out)?;
         Ok(out)
     }
 }

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 use covla_params::{ParamSet, Role};
+use covla_policies::lora::LoraModel;
 use covla_policies::nn::Device;
 use covla_runtime::config::RunConfig;
 use covla_runtime::experiment::{federated_init, prepare};

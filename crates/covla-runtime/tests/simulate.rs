@@ -124,10 +124,10 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
     let (_, steps, n) = run_shape(&cfg, &prep, run);
     let host = prep.data.host_normalizer(&prep.model.host_modes().unwrap()).unwrap();
     let policy = prep.model.initial_policy(&cfg, run, covla_policies::nn::Device::Cpu).unwrap();
-    let init = policy.store.to_paramset(|_, p| p.trainable).unwrap();
+    let init = policy.store().to_paramset(|_, p| p.trainable).unwrap();
     let mut workers = vec![covla_runtime::node::DeviceWorker {
         device: covla_policies::nn::Device::Cpu,
-        trainer: covla_policies::train::SmolVlaTrainer::new(
+        trainer: covla_policies::train::VlaTrainer::new(
             policy,
             covla_runtime::node::SourceSlot::default(),
             train_settings(&cfg, 4, cfg.seed),

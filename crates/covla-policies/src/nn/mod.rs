@@ -66,3 +66,37 @@ pub fn set_num_threads(n: usize) {
 pub fn manual_seed(seed: u64) {
     tch::manual_seed(seed as i64);
 }
+
+static GLOBAL_GENERATOR: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+thread_local! {
+    /// How many [`GeneratorGuard`]s this thread holds (the lock is reentrant).
+    static GENERATOR_DEPTH: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Held use of libtorch's global generator; see [`global_generator_lock`].
+#[derive(Debug)]
+pub struct GeneratorGuard {
+    _inner: Option<std::sync::MutexGuard<'static, ()>>,
+}
+
+impl Drop for GeneratorGuard {
+    fn drop(&mut self) {
+        GENERATOR_DEPTH.with(|d| d.set(d.get().saturating_sub(1)));
+    }
+}
+
+/// Exclusive use of libtorch's global generator (tch has no per-call generators): whoever
+/// seeds it or draws from it (a model's random initialisation, fresh adapters, X-VLA's dropout
+/// masks of one training step) holds this, so work on other threads cannot interleave with a
+/// seed and its draws. Reentrant on one thread.
+pub fn global_generator_lock() -> GeneratorGuard {
+    let depth = GENERATOR_DEPTH.with(|d| {
+        let v = d.get();
+        d.set(v + 1);
+        v
+    });
+    let inner = (depth == 0)
+        .then(|| GLOBAL_GENERATOR.lock().unwrap_or_else(std::sync::PoisonError::into_inner));
+    GeneratorGuard { _inner: inner }
+}

@@ -70,6 +70,8 @@ pub struct SmolVlaPolicy {
 impl SmolVlaPolicy {
     /// A randomly initialised policy on `device` (f32).
     pub fn new(config: SmolVlaConfig, vlm_config: VlmConfig, device: Device) -> Result<Self> {
+        // The initial values come from libtorch's global generator.
+        let _g = crate::nn::global_generator_lock();
         let mut store = ParamStore::new(device, Kind::Float);
         let model = VlaFlowMatching::new(&mut store, &config, &vlm_config)?;
         let mut p =

@@ -102,6 +102,8 @@ pub struct XVlaPolicy {
 impl XVlaPolicy {
     /// A randomly initialised policy on `device` (cast to bf16 when the config says so).
     pub fn new(config: XVlaConfig, device: Device) -> Result<Self> {
+        // The initial values come from libtorch's global generator.
+        let _g = crate::nn::global_generator_lock();
         let florence_config = config.florence()?;
         let action_space = ActionSpace::build(
             &config.action_mode,
