@@ -148,16 +148,79 @@ def libero_observation(raw, keys):
     return images, state
 
 
+def mat2quat(rmat: np.ndarray) -> np.ndarray:
+    """3x3 rotation matrix to (x, y, z, w), as robosuite's (and LeRobot's X-VLA utils) compute
+    it: the eigenvector of the largest eigenvalue of the symmetric matrix K."""
+    m = np.asarray(rmat, dtype=np.float32)[:3, :3]
+    k = np.array(
+        [
+            [m[0, 0] - m[1, 1] - m[2, 2], 0.0, 0.0, 0.0],
+            [m[0, 1] + m[1, 0], m[1, 1] - m[0, 0] - m[2, 2], 0.0, 0.0],
+            [m[0, 2] + m[2, 0], m[1, 2] + m[2, 1], m[2, 2] - m[0, 0] - m[1, 1], 0.0],
+            [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]],
+        ],
+        dtype=np.float32,
+    ) / 3.0
+    w, v = np.linalg.eigh(k)
+    q = v[[3, 0, 1, 2], np.argmax(w)]
+    if q[0] < 0.0:
+        q = -q
+    return q[[1, 2, 3, 0]]
+
+
+def rotate6d_to_axis_angle(r6d: np.ndarray) -> np.ndarray:
+    """(N, 6) first two rotation-matrix columns -> (N, 3) axis-angle (Gram-Schmidt, then
+    quaternion), as LeRobot's XVLARotation6DToAxisAngleProcessorStep."""
+    a1, a2 = r6d[:, 0:3], r6d[:, 3:6]
+    b1 = a1 / (np.linalg.norm(a1, axis=-1, keepdims=True) + 1e-6)
+    b2 = a2 - np.sum(b1 * a2, axis=-1, keepdims=True) * b1
+    b2 = b2 / (np.linalg.norm(b2, axis=-1, keepdims=True) + 1e-6)
+    b3 = np.cross(b1, b2, axis=-1)
+    mats = np.stack([b1, b2, b3], axis=-1)
+    out = []
+    for m in mats:
+        q = mat2quat(m).astype(np.float64)
+        q[3] = min(max(q[3], -1.0), 1.0)
+        den = math.sqrt(1.0 - q[3] * q[3])
+        out.append(np.zeros(3) if math.isclose(den, 0.0) else q[:3] * 2.0 * math.acos(q[3]) / den)
+    return np.stack(out, axis=0)
+
+
+def xvla_libero_observation(raw, keys, eef_mat):
+    """LeRobot's X-VLA LIBERO env step (make_xvla_libero_pre_post_processors): only the
+    agentview camera (`keys[0]`) rotated 180 degrees; state = [eef pos (3), rot6d (the first two
+    columns of the controller's rotation matrix, 6), 0], zero-padded to 20."""
+    images = {
+        keys[0]: np.ascontiguousarray(raw["agentview_image"][::-1, ::-1]),
+        keys[1]: np.ascontiguousarray(raw["robot0_eye_in_hand_image"]),
+    }
+    m = np.asarray(eef_mat, dtype=np.float32)
+    proprio = np.concatenate([raw["robot0_eef_pos"], m[:3, 0], m[:3, 1], [0.0]]).astype(np.float32)
+    return images, np.concatenate([proprio, np.zeros_like(proprio)])
+
+
+def xvla_libero_actions(chunk: np.ndarray) -> np.ndarray:
+    """(T, >=10) X-VLA ee6d actions -> (T, 7) LIBERO actions: [eef (3), axis-angle of the 6-D
+    rotation (3), gripper +1 above 0.5 else -1] (XVLARotation6DToAxisAngleProcessorStep)."""
+    out = np.concatenate([chunk[:, :3], rotate6d_to_axis_angle(chunk[:, 3:9]), chunk[:, 9:10]], axis=-1)
+    out[:, -1] = np.where(out[:, -1] > 0.5, 1.0, -1.0)
+    return out.astype(np.float32)
+
+
 def evaluate_libero(stub, pb, metadata, info, args) -> None:
     """LIBERO's evaluation loop with the served policy: reset, settle, ask, execute the chunk."""
     import torch
     from libero.libero import benchmark, get_libero_path
     from libero.libero.envs import OffScreenRenderEnv
 
-    if len(info.image_keys) != 2 or info.state_dim != 8 or info.action_dim != 7:
+    # An X-VLA trained on LeRobot's LIBERO data takes the 20-D rot6d state and predicts 20-D
+    # ee6d actions; LeRobot then converts both sides in its X-VLA LIBERO env processors.
+    xvla = info.state_dim == 20 and info.action_dim == 20
+    if len(info.image_keys) != 2 or not (xvla or (info.state_dim == 8 and info.action_dim == 7)):
         sys.exit(
             f"the served policy takes {len(info.image_keys)} images, state {info.state_dim}, "
-            f"action {info.action_dim}; LIBERO gives 2 cameras, state 8 and takes action 7"
+            f"action {info.action_dim}; LIBERO gives 2 cameras, state 8 and takes action 7 "
+            "(or an X-VLA's state 20 and ee6d action 20)"
         )
     keys = [s.key for s in info.image_keys]  # (agentview, wrist), in GetInfo's order
     shapes = {(s.height, s.width) for s in info.image_keys}
@@ -186,8 +249,14 @@ def evaluate_libero(stub, pb, metadata, info, args) -> None:
             stub.Reset(pb.ResetRequest(session=session, seed=seed), metadata=metadata)
             success, step = False, 0
             while step < max_steps and not success:
-                images, state = libero_observation(raw, keys)
+                if xvla:
+                    mat = env.env.robots[0].controller.ee_ori_mat
+                    images, state = xvla_libero_observation(raw, keys, mat)
+                else:
+                    images, state = libero_observation(raw, keys)
                 chunk, _ = infer(stub, pb, metadata, session, images, state, task.language, info)
+                if xvla:
+                    chunk = xvla_libero_actions(chunk)
                 for action in chunk[: info.n_action_steps]:
                     raw, _, done, _ = env.step(action.tolist())
                     step += 1

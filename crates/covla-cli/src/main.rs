@@ -40,7 +40,7 @@ enum Command {
     /// Evaluate a policy.
     #[command(subcommand)]
     Eval(eval::Eval),
-    /// SmolVLA policies: parameter counts, a forward pass on a saved batch.
+    /// SmolVLA and X-VLA policies: parameter counts, a forward pass on a saved batch.
     #[command(subcommand)]
     Policy(policy::Policy),
     /// Benchmarks that print their ratio against a baseline measured in the same run.

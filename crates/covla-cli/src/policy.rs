@@ -169,12 +169,7 @@ fn load(
 
 /// The `type` of a policy folder's `config.json` (`smolvla`, `xvla`, ...).
 fn policy_type(dir: &Path) -> anyhow::Result<String> {
-    let path = dir.join("config.json");
-    let text =
-        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    let v: serde_json::Value =
-        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    Ok(v.get("type").and_then(|t| t.as_str()).unwrap_or("smolvla").to_string())
+    Ok(covla_policies::vla::policy_type(dir)?)
 }
 
 fn load_xvla(

@@ -75,7 +75,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .map_or_else(|| "policy".to_owned(), |n| n.to_string_lossy().to_string());
     let provider = Arc::new(Served::new(policy, &name)?);
     let info = provider.info();
-    let options = ServerOptions { bind: SocketAddr::new(args.bind, args.port), security };
+    let options = ServerOptions::new(SocketAddr::new(args.bind, args.port), security);
     // Two workers are plenty: inference runs one request at a time on a blocking thread.
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)

@@ -1,6 +1,7 @@
 //! `covla server` and three `covla client` processes on loopback over TLS: the deployed run's
 //! global model must be bit-identical to `covla simulate`'s for the same experiment, since
-//! both run the same protocol code on the same data, seeds and aggregation order.
+//! both run the same protocol code on the same data, seeds and aggregation order; for the tiny
+//! SmolVLA (full model) and for the tiny X-VLA fine-tuned with SoRA.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
@@ -27,7 +28,7 @@ fn deployed_run_equals_the_simulation() {
     let (ca, cert, key) = pki(&dir);
     let reg = issue_credentials(&dir, &ca, 3);
     let stats = data.join("meta/stats.json");
-    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data, stats };
+    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data, stats, run: "co_vla".into() };
 
     // A plain run, with an intruder refused on the way.
     let deployed = deploy(&ctx, "deploy", false);
@@ -50,6 +51,62 @@ fn deployed_run_equals_the_simulation() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+#[test]
+fn deployed_xvla_sora_run_equals_the_simulation() {
+    let dir = tempdir("deploy-xvla");
+    let sim_out = dir.join("sim");
+    let exp = dir.join("exp.toml");
+    std::fs::write(
+        &exp,
+        format!(
+            "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+             [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
+             [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\n\n\
+             [model]\npreset = \"xvla-tiny\"\n\
+             lora = {{ rank = 4, alpha = 8.0, targets = \"all_linear\", sora = true }}\n\n\
+             [[runs]]\nlabel = \"co_vla_sora\"\nstrategy = {{ name = \"co_vla\", mode = \"sora\", \
+             rho = 0.1, alpha = 1.8, gate_lambda = 1e-2 }}\n",
+            s(&sim_out)
+        ),
+    )
+    .unwrap();
+    let out = covla(&["simulate", "--config", s(&exp)]);
+    assert!(out.status.success(), "simulate: {}", String::from_utf8_lossy(&out.stderr));
+    let data = sim_out.join("data").join("spatial");
+    let sim_run = sim_out.join("runs/co_vla_sora");
+    let (ca, cert, key) = pki(&dir);
+    let reg = issue_credentials(&dir, &ca, 3);
+    let stats = data.join("meta/stats.json");
+    let ctx =
+        Setup { dir: dir.clone(), exp, reg, cert, key, data, stats, run: "co_vla_sora".into() };
+    let deployed = deploy(&ctx, "deploy", true);
+    // The merged X-VLA and its pruned PEFT adapter, both as the simulation wrote them.
+    assert_same_tensors(
+        &deployed.join("policy/model.safetensors"),
+        &tensors(&sim_run.join("policy/model.safetensors")),
+    );
+    assert_same_tensors(
+        &deployed.join("adapter/adapter_model.safetensors"),
+        &tensors(&sim_run.join("adapter/adapter_model.safetensors")),
+    );
+    assert!(deployed.join("policy/tokenizer/tokenizer.json").is_file());
+    // The deployed folder evaluates closed-loop like any policy folder.
+    let o = covla(&[
+        "eval",
+        "closed-loop",
+        "--policy",
+        s(&deployed.join("policy")),
+        "--suite",
+        "spatial",
+        "--episodes-per-task",
+        "1",
+        "--resolution",
+        "64",
+    ]);
+    assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 struct Setup {
     dir: PathBuf,
     exp: PathBuf,
@@ -58,6 +115,8 @@ struct Setup {
     key: PathBuf,
     data: PathBuf,
     stats: PathBuf,
+    /// The experiment's run to deploy.
+    run: String,
 }
 
 /// A server and three clients (`--task i`, as simulated client i); with `crash_first`,
@@ -69,7 +128,7 @@ fn deploy(ctx: &Setup, tag: &str, crash_first: bool) -> PathBuf {
         "--config",
         s(&ctx.exp),
         "--run",
-        "co_vla",
+        &ctx.run,
         "--bind",
         "127.0.0.1:0",
         "--tls-cert",
@@ -96,7 +155,7 @@ fn deploy(ctx: &Setup, tag: &str, crash_first: bool) -> PathBuf {
             "--config".to_owned(),
             s(&ctx.exp).to_owned(),
             "--run".to_owned(),
-            "co_vla".to_owned(),
+            ctx.run.clone(),
             "--data".to_owned(),
             s(&ctx.data).to_owned(),
             "--task".to_owned(),
@@ -147,5 +206,5 @@ fn deploy(ctx: &Setup, tag: &str, crash_first: bool) -> PathBuf {
     for i in 0..3 {
         assert!(state(i).join("client_state.safetensors").is_file());
     }
-    out.join("runs/co_vla")
+    out.join("runs").join(&ctx.run)
 }

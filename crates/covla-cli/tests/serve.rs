@@ -156,8 +156,27 @@ fn credentials_are_issued_once_with_private_permissions() {
 fn serve_answers_like_the_policy_in_process() {
     let dir = tempdir("serve");
     let policy = policy_dir(&dir);
-    let (ca, cert, key) = common::pki(&dir);
-    let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
+    serve_case(&dir, &policy, 5);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A trained X-VLA folder (covla-policies' xvla_pipeline golden: the tabletop's features,
+/// LeRobot's X-VLA processors, all 10 chunk actions executed) through the same server.
+#[test]
+fn serve_answers_an_xvla_like_the_policy_in_process() {
+    let dir = tempdir("serve-xvla");
+    let policy = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../covla-policies/tests/data/xvla_pipeline/policy");
+    serve_case(&dir, &policy, 10);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Serves `policy` (the tabletop's features: two 64x64 cameras, state 4, action 3, chunk 10,
+/// `steps` executed) and checks it against the folder in-process, input checks and
+/// authentication.
+fn serve_case(dir: &Path, policy: &Path, steps: u32) {
+    let (ca, cert, key) = common::pki(dir);
+    let (cred_path, reg) = common::issue_serve_credential(dir, &ca);
     let (_server, port) = start_server(&[
         "--policy",
         policy.to_str().unwrap(),
@@ -178,7 +197,7 @@ fn serve_answers_like_the_policy_in_process() {
     let info = task.info().clone();
     let mut env = Env::new(task, &EnvConfig::default(), 11).unwrap();
     let obs = env.observe();
-    let mut local = load_policy_dir(&policy, Device::Cpu).unwrap();
+    let mut local = load_policy_dir(policy, Device::Cpu).unwrap();
     local.reset(0, &info, 7).unwrap();
     local.reset(1, &info, 8).unwrap();
     let mut expected = |slot: usize| {
@@ -208,7 +227,7 @@ fn serve_answers_like_the_policy_in_process() {
             .collect();
         assert_eq!(keys, [(TOP_IMAGE, 64, 64, 3), (WRIST_IMAGE, 64, 64, 3)]);
         assert_eq!((described.state_dim, described.action_dim, described.chunk_size), (4, 3, 10));
-        assert_eq!(described.n_action_steps, 5);
+        assert_eq!(described.n_action_steps, steps);
 
         let request = |session: &str| InferRequest {
             session: session.to_owned(),
@@ -225,8 +244,8 @@ fn serve_answers_like_the_policy_in_process() {
         // Interleaved sessions each follow their own seeded noise, as slots 0 and 1 above.
         for (session, want) in [("a", &want_a1), ("b", &want_b1), ("a", &want_a2)] {
             let got = client.infer(request(session)).await.unwrap();
-            assert_eq!((got.steps, got.action_dim), (5, 3));
-            assert_eq!(got.actions.len(), 15);
+            assert_eq!((got.steps, got.action_dim), (steps, 3));
+            assert_eq!(got.actions.len(), 3 * steps as usize);
             assert!(got.actions.iter().all(|v| v.is_finite()), "{:?}", got.actions);
             let diff = got
                 .actions
@@ -263,5 +282,4 @@ fn serve_answers_like_the_policy_in_process() {
         let err = intruder.infer(request("a")).await.unwrap_err();
         assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
     });
-    std::fs::remove_dir_all(&dir).unwrap();
 }

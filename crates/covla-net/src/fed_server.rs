@@ -172,7 +172,7 @@ pub async fn serve_federation(
         .max_encoding_message_size(MESSAGE_LIMIT);
     let auth = AuthLayer::new(Arc::new(registry), "federation");
     let service = tonic::service::interceptor::InterceptedService::new(service, auth);
-    let (incoming, addr) = bind(options.bind).await?;
+    let (incoming, addr) = bind(options.bind, &options.limits).await?;
     let router = builder.add_service(service);
     tracing::info!(%addr, "federation server listening");
     Ok(RunningServer::spawn(addr, move |rx| async move {

@@ -157,7 +157,9 @@ pub use policy::{
     ActionProvider, Actions, CameraImage, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec, Observation,
     PolicyClient, PolicyDescription, ProviderError, serve_policy, validate,
 };
-pub use transport::{RunningServer, ServerOptions, ServerSecurity, is_loopback_host};
+pub use transport::{
+    ConnectionLimits, RunningServer, ServerOptions, ServerSecurity, is_loopback_host,
+};
 
 /// Version of the federation protocol; Join refuses clients speaking another.
 pub const PROTOCOL_VERSION: u32 = 1;

@@ -275,7 +275,7 @@ pub async fn serve_policy<P: ActionProvider>(
         .max_encoding_message_size(max_message_bytes);
     let auth = AuthLayer::new(Arc::new(registry), "policy");
     let service = InterceptedService::new(service, auth);
-    let (incoming, addr) = bind(options.bind).await?;
+    let (incoming, addr) = bind(options.bind, &options.limits).await?;
     let router = builder.add_service(service);
     tracing::info!(%addr, "policy server listening");
     Ok(RunningServer::spawn(addr, move |rx| async move {

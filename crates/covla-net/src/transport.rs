@@ -2,9 +2,17 @@
 
 use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
-use std::time::Duration;
+use std::pin::Pin;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
 
-use tokio::sync::oneshot;
+use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use tokio::net::TcpStream;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
+use tokio_stream::Stream;
+use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 use tonic::transport::{
     Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
 };
@@ -52,6 +60,49 @@ pub struct ServerOptions {
     pub bind: SocketAddr,
     /// TLS or loopback plain text.
     pub security: ServerSecurity,
+    /// What a peer, authenticated or not, may hold open.
+    pub limits: ConnectionLimits,
+}
+
+impl ServerOptions {
+    /// `bind` and `security` with the default [`ConnectionLimits`].
+    pub fn new(bind: SocketAddr, security: ServerSecurity) -> Self {
+        Self { bind, security, limits: ConnectionLimits::default() }
+    }
+}
+
+/// Bounds on connections, checked before any token is (a peer needs none to open a socket).
+/// The defaults follow what gRPC servers facing the internet use (gRPC core's 20 s keepalive
+/// timeout, a few hundred concurrent streams, a handshake deadline of seconds).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ConnectionLimits {
+    /// Open connections at once (TLS handshakes in progress included); more are closed at
+    /// accept, with one log line per second saying how many were refused.
+    pub max_connections: usize,
+    /// A TLS handshake not finished by then is dropped.
+    pub handshake_timeout: Duration,
+    /// HTTP/2 streams (calls) in flight on one connection.
+    pub max_streams_per_connection: u32,
+    /// TCP keepalive probes on idle sockets, so dead peers release their slot.
+    pub tcp_keepalive: Duration,
+    /// HTTP/2 pings every this often; a peer that does not answer within
+    /// [`Self::http2_keepalive_timeout`] is disconnected.
+    pub http2_keepalive_interval: Duration,
+    /// See [`Self::http2_keepalive_interval`].
+    pub http2_keepalive_timeout: Duration,
+}
+
+impl Default for ConnectionLimits {
+    fn default() -> Self {
+        Self {
+            max_connections: 1024,
+            handshake_timeout: Duration::from_secs(10),
+            max_streams_per_connection: 128,
+            tcp_keepalive: Duration::from_secs(60),
+            http2_keepalive_interval: Duration::from_secs(30),
+            http2_keepalive_timeout: Duration::from_secs(20),
+        }
+    }
 }
 
 /// Whether a URL host names this machine only.
@@ -65,12 +116,19 @@ pub fn is_loopback_host(host: &str) -> bool {
 pub(crate) fn server_builder(
     options: &ServerOptions,
 ) -> Result<tonic::transport::Server, NetError> {
+    let l = &options.limits;
     let builder = tonic::transport::Server::builder()
-        .http2_keepalive_interval(Some(Duration::from_secs(30)))
+        .http2_keepalive_interval(Some(l.http2_keepalive_interval))
+        .http2_keepalive_timeout(Some(l.http2_keepalive_timeout))
+        .max_concurrent_streams(Some(l.max_streams_per_connection))
+        // Streams a peer opens and resets before they are accepted (the "rapid reset" flood).
+        .http2_max_pending_accept_reset_streams(Some(l.max_streams_per_connection as usize))
         .tcp_nodelay(true);
     match &options.security {
         ServerSecurity::Tls { cert_pem, key_pem } => {
-            let tls = ServerTlsConfig::new().identity(Identity::from_pem(cert_pem, key_pem));
+            let tls = ServerTlsConfig::new()
+                .identity(Identity::from_pem(cert_pem, key_pem))
+                .timeout(l.handshake_timeout);
             builder.tls_config(tls).map_err(|source| NetError::Transport {
                 context: format!("TLS setup for {}", options.bind),
                 source,
@@ -88,12 +146,135 @@ pub(crate) fn server_builder(
 /// Binds the listening socket; done before serving so that port 0 resolves immediately.
 pub(crate) async fn bind(
     addr: SocketAddr,
-) -> Result<(tonic::transport::server::TcpIncoming, SocketAddr), NetError> {
+    limits: &ConnectionLimits,
+) -> Result<(CappedIncoming, SocketAddr), NetError> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
         .map_err(|source| NetError::Bind { addr, source })?;
     let local = listener.local_addr().map_err(|source| NetError::Bind { addr, source })?;
-    Ok((tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true)), local))
+    let inner = TcpIncoming::from(listener)
+        .with_nodelay(Some(true))
+        .with_keepalive(Some(limits.tcp_keepalive));
+    Ok((CappedIncoming::new(inner, limits.max_connections.max(1)), local))
+}
+
+/// Accepted sockets, at most `max_connections` open at once: each holds a permit until it
+/// closes, and a socket accepted with none left is closed at once.
+pub(crate) struct CappedIncoming {
+    inner: TcpIncoming,
+    permits: Arc<Semaphore>,
+    refused: Arc<AtomicU64>,
+    last_log: Option<Instant>,
+    logged: u64,
+}
+
+impl CappedIncoming {
+    fn new(inner: TcpIncoming, max_connections: usize) -> Self {
+        Self {
+            inner,
+            permits: Arc::new(Semaphore::new(max_connections)),
+            refused: Arc::new(AtomicU64::new(0)),
+            last_log: None,
+            logged: 0,
+        }
+    }
+
+    /// One line per second at most, however fast refusals come.
+    fn log_refusals(&mut self) {
+        let now = Instant::now();
+        if self.last_log.is_some_and(|t| now.duration_since(t) < Duration::from_secs(1)) {
+            return;
+        }
+        let total = self.refused.load(Ordering::Relaxed);
+        tracing::warn!(
+            refused = total - self.logged,
+            total,
+            "connection cap reached: refusing new connections"
+        );
+        self.logged = total;
+        self.last_log = Some(now);
+    }
+}
+
+impl Stream for CappedIncoming {
+    type Item = std::io::Result<CappedStream>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        loop {
+            match Pin::new(&mut self.inner).poll_next(cx) {
+                Poll::Ready(Some(Ok(stream))) => {
+                    match self.permits.clone().try_acquire_owned() {
+                        Ok(permit) => {
+                            return Poll::Ready(Some(Ok(CappedStream { stream, _permit: permit })));
+                        }
+                        Err(_) => {
+                            // Dropping the socket closes it before any byte is read.
+                            drop(stream);
+                            self.refused.fetch_add(1, Ordering::Relaxed);
+                            self.log_refusals();
+                        }
+                    }
+                }
+                Poll::Ready(Some(Err(e))) => return Poll::Ready(Some(Err(e))),
+                Poll::Ready(None) => return Poll::Ready(None),
+                Poll::Pending => return Poll::Pending,
+            }
+        }
+    }
+}
+
+/// An accepted socket holding one of the server's connection permits.
+pub(crate) struct CappedStream {
+    stream: TcpStream,
+    _permit: OwnedSemaphorePermit,
+}
+
+impl Connected for CappedStream {
+    type ConnectInfo = TcpConnectInfo;
+
+    fn connect_info(&self) -> TcpConnectInfo {
+        self.stream.connect_info()
+    }
+}
+
+impl AsyncRead for CappedStream {
+    fn poll_read(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &mut ReadBuf<'_>,
+    ) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.stream).poll_read(cx, buf)
+    }
+}
+
+impl AsyncWrite for CappedStream {
+    fn poll_write(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        buf: &[u8],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.stream).poll_write(cx, buf)
+    }
+
+    fn poll_flush(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.stream).poll_flush(cx)
+    }
+
+    fn poll_shutdown(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<std::io::Result<()>> {
+        Pin::new(&mut self.stream).poll_shutdown(cx)
+    }
+
+    fn poll_write_vectored(
+        mut self: Pin<&mut Self>,
+        cx: &mut Context<'_>,
+        bufs: &[std::io::IoSlice<'_>],
+    ) -> Poll<std::io::Result<usize>> {
+        Pin::new(&mut self.stream).poll_write_vectored(cx, bufs)
+    }
+
+    fn is_write_vectored(&self) -> bool {
+        self.stream.is_write_vectored()
+    }
 }
 
 /// Opens a channel to `url`: `https://` needs `ca_pem` (system roots are not trusted, a
@@ -198,9 +379,11 @@ mod tests {
 
     #[test]
     fn plaintext_off_loopback_is_refused() {
-        let opts = |ip: &str| ServerOptions {
-            bind: format!("{ip}:0").parse().unwrap(),
-            security: ServerSecurity::PlaintextLoopbackOnly,
+        let opts = |ip: &str| {
+            ServerOptions::new(
+                format!("{ip}:0").parse().unwrap(),
+                ServerSecurity::PlaintextLoopbackOnly,
+            )
         };
         assert!(matches!(
             server_builder(&opts("0.0.0.0")),

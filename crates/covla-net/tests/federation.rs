@@ -26,8 +26,7 @@ struct Fed {
 async fn start(config: HubConfig, n: usize) -> Fed {
     let pki = pki();
     let (mut creds, registry) = credentials(n, Some(&pki.ca_path));
-    let options =
-        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
     let hub = Hub::new(config);
     let server = serve_federation(&options, registry, hub.clone()).await.unwrap();
     let url = format!("https://localhost:{}", server.local_addr().port());
@@ -363,10 +362,8 @@ async fn join_checks_version_and_layout() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plaintext_is_loopback_only() {
     let (mut creds, registry) = credentials(1, None);
-    let open = ServerOptions {
-        bind: "0.0.0.0:0".parse().unwrap(),
-        security: ServerSecurity::PlaintextLoopbackOnly,
-    };
+    let open =
+        ServerOptions::new("0.0.0.0:0".parse().unwrap(), ServerSecurity::PlaintextLoopbackOnly);
     let err = serve_federation(&open, registry.clone(), Hub::new(HubConfig::default())).await;
     assert!(matches!(err, Err(NetError::PlaintextNotLoopback { .. })), "{err:?}");
 
@@ -376,10 +373,8 @@ async fn plaintext_is_loopback_only() {
     assert!(matches!(err, NetError::PlaintextNotLoopback { .. }), "{err:?}");
 
     // On loopback, plain text works when asked for.
-    let local = ServerOptions {
-        bind: "127.0.0.1:0".parse().unwrap(),
-        security: ServerSecurity::PlaintextLoopbackOnly,
-    };
+    let local =
+        ServerOptions::new("127.0.0.1:0".parse().unwrap(), ServerSecurity::PlaintextLoopbackOnly);
     let server = serve_federation(&local, registry, Hub::new(HubConfig::default())).await.unwrap();
     creds[0].server_url = format!("http://127.0.0.1:{}", server.local_addr().port());
     let mut client = FedClient::connect(&creds[0], ClientOptions::default()).await.unwrap();
@@ -400,8 +395,7 @@ async fn wait_for_clients_times_out() {
 fn blocking_round_trip_and_heartbeat_lapse() {
     let pki = pki();
     let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
-    let options =
-        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
     // The client heartbeats every second; a 3 s timeout sees it connected until it goes away.
     let config = HubConfig {
         heartbeat_interval: Duration::from_secs(1),

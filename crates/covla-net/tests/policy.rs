@@ -65,8 +65,7 @@ impl ActionProvider for Echo {
 async fn start(max_message: usize) -> (common::Pki, RunningServer, ClientCredential) {
     let pki = pki();
     let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
-    let options =
-        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
     let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
     let server = serve_policy(&options, registry, provider, max_message).await.unwrap();
     creds[0].server_url = format!("https://127.0.0.1:{}", server.local_addr().port());
@@ -175,8 +174,7 @@ async fn wrong_token_is_unauthenticated() {
 async fn sessions_belong_to_their_caller() {
     let pki = pki();
     let (mut creds, registry) = credentials(2, Some(&pki.ca_path));
-    let options =
-        ServerOptions { bind: "127.0.0.1:0".parse().unwrap(), security: pki.security.clone() };
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
     let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
     let server =
         serve_policy(&options, registry, provider, covla_net::DEFAULT_POLICY_MESSAGE_BYTES)
@@ -196,5 +194,58 @@ async fn sessions_belong_to_their_caller() {
     mallory.reset("ep", 7).await.unwrap();
     assert_ne!(mallory.infer(request()).await.unwrap().actions, before);
     assert_eq!(alice.infer(request()).await.unwrap().actions, before);
+    server.shutdown().await.unwrap();
+}
+
+/// Silent sockets that never start TLS, from a peer with no token: beyond the cap they are
+/// closed at accept, within it the handshake deadline closes them, and a real client still
+/// gets through. Bounded: 40 sockets, a few seconds.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silent_connections_cannot_starve_a_client() {
+    use std::time::{Duration, Instant};
+    use tokio::io::AsyncReadExt;
+
+    let pki = pki();
+    let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
+    let mut options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
+    options.limits.max_connections = 8;
+    options.limits.handshake_timeout = Duration::from_millis(700);
+    let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
+    let server = serve_policy(&options, registry, provider, 1 << 20).await.unwrap();
+    let addr = server.local_addr();
+    creds[0].server_url = format!("https://127.0.0.1:{}", addr.port());
+
+    let mut silent = Vec::with_capacity(40);
+    for _ in 0..40 {
+        silent.push(tokio::net::TcpStream::connect(addr).await.unwrap());
+    }
+    // Every silent socket is closed by the server (EOF or reset): the 32 over the cap at
+    // accept, well before the handshake deadline, the first eight at the deadline; none is
+    // left holding a slot.
+    let t0 = Instant::now();
+    let waits: Vec<_> = silent
+        .into_iter()
+        .map(|mut s| {
+            tokio::spawn(async move {
+                let mut b = [0u8; 1];
+                match tokio::time::timeout(Duration::from_secs(5), s.read(&mut b)).await {
+                    Ok(Ok(0) | Err(_)) => Some(t0.elapsed()),
+                    Ok(Ok(n)) => panic!("the server sent {n} bytes to a silent socket"),
+                    Err(_) => None,
+                }
+            })
+        })
+        .collect();
+    let mut closed_at = Vec::new();
+    for w in waits {
+        closed_at.extend(w.await.unwrap());
+    }
+    assert_eq!(closed_at.len(), 40, "silent sockets still open after {:?}", t0.elapsed());
+    let early = closed_at.iter().filter(|t| **t < Duration::from_millis(500)).count();
+    assert!(early >= 32, "only {early} sockets refused at accept: {closed_at:?}");
+    assert!(t0.elapsed() < Duration::from_secs(4), "closing took {:?}", t0.elapsed());
+
+    let mut client = PolicyClient::connect(&creds[0], 1 << 20).await.unwrap();
+    assert_eq!(client.info().await.unwrap().name, "echo");
     server.shutdown().await.unwrap();
 }

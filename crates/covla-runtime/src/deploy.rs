@@ -311,7 +311,7 @@ pub fn serve_experiment(
         ..HubConfig::default()
     };
     let server = BlockingFederationServer::start(
-        &ServerOptions { bind: opts.bind, security: opts.security.clone() },
+        &ServerOptions::new(opts.bind, opts.security.clone()),
         TokenRegistry::new(&registry_file)?,
         hub,
     )?;
