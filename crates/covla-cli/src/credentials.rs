@@ -30,23 +30,71 @@ pub enum Credentials {
         #[arg(long)]
         registry: PathBuf,
     },
+    /// Gives a registered client a new token (same id, same federation slot): writes the new
+    /// credential file and replaces the hash; a running server takes it within seconds, and
+    /// the old token stops working then.
+    Rotate {
+        /// The client's id.
+        #[arg(long)]
+        client_id: String,
+        /// Where the client reaches the server (recorded in the new credential).
+        #[arg(long)]
+        server_url: String,
+        /// PEM of the CA that signed the server certificate.
+        #[arg(long)]
+        ca_cert: Option<PathBuf>,
+        /// The new credential file; never overwritten.
+        #[arg(long)]
+        out: PathBuf,
+        /// The server's registry file (TOML).
+        #[arg(long)]
+        registry: PathBuf,
+    },
+    /// Removes a client from the registry: a running server refuses its token within seconds.
+    /// Its federation slot is not reused.
+    Revoke {
+        /// The client's id.
+        #[arg(long)]
+        client_id: String,
+        /// The server's registry file (TOML).
+        #[arg(long)]
+        registry: PathBuf,
+    },
 }
 
 /// Runs a `covla credentials` subcommand.
 pub fn run(c: &Credentials) -> anyhow::Result<()> {
     match c {
         Credentials::Issue { client_id, server_url, ca_cert, out, registry } => {
-            issue(client_id, server_url, ca_cert.as_deref(), out, registry)
+            issue(client_id, server_url, ca_cert.as_deref(), out, registry, false)
+        }
+        Credentials::Rotate { client_id, server_url, ca_cert, out, registry } => {
+            issue(client_id, server_url, ca_cert.as_deref(), out, registry, true)
+        }
+        Credentials::Revoke { client_id, registry } => {
+            let left = RegistryFile::update_locked(registry, |r| -> anyhow::Result<usize> {
+                if !r.revoke(client_id) {
+                    bail!("client {client_id:?} is not in {}", registry.display());
+                }
+                Ok(r.clients.len())
+            })?;
+            println!(
+                "revoked {client_id:?}: registry {} ({left} client(s) left)",
+                registry.display()
+            );
+            Ok(())
         }
     }
 }
 
+/// Issues a token for a new client, or (`rotate`) a new token for a registered one.
 fn issue(
     client_id: &str,
     server_url: &str,
     ca_cert: Option<&Path>,
     out: &Path,
     registry_path: &Path,
+    rotate: bool,
 ) -> anyhow::Result<()> {
     // Checked early for a clear message; the final link below is what makes it race-free.
     if out.exists() {
@@ -62,12 +110,20 @@ fn issue(
     // Under the registry's lock, so that concurrent issues queue instead of dropping entries.
     let mut wrote_secret = false;
     let result = RegistryFile::update_locked(registry_path, |registry| -> anyhow::Result<usize> {
-        if registry.clients.iter().any(|e| e.id == client_id) {
+        let known = registry.clients.iter().any(|e| e.id == client_id);
+        if known && !rotate {
             bail!("client {client_id:?} is already in {}", registry_path.display());
+        }
+        if !known && rotate {
+            bail!("client {client_id:?} is not in {}", registry_path.display());
         }
         let (credential, entry) =
             covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
-        registry.clients.push(entry);
+        if rotate {
+            registry.rotate(client_id, entry.token_sha256);
+        } else {
+            registry.add(entry);
+        }
         // The whole registry must still be one the server accepts.
         TokenRegistry::new(registry).with_context(|| format!("{}", registry_path.display()))?;
         let text = toml::to_string(&credential).context("serialising the credential")?;
@@ -86,7 +142,8 @@ fn issue(
         }
     };
     println!(
-        "issued a token for {client_id:?}: credential {} (keep it secret), registry {} ({} client(s))",
+        "{} a token for {client_id:?}: credential {} (keep it secret), registry {} ({} client(s))",
+        if rotate { "rotated" } else { "issued" },
         out.display(),
         registry_path.display(),
         count

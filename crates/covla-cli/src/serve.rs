@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 use anyhow::{Context, bail};
 use covla_net::{
     ActionProvider, Actions, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec, Observation,
-    PolicyDescription, ProviderError, RegistryFile, ServerOptions, TokenRegistry,
+    PolicyDescription, ProviderError, ServerOptions, TokenRegistry,
 };
 use covla_policies::PolicyError;
 use covla_policies::nn::Device;
@@ -54,9 +54,10 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let device = Device::parse(&args.device)
         .with_context(|| format!("--device {:?}: expected cpu, cuda or cuda:N", args.device))?;
     let security = args.tls.security(args.bind)?;
-    let registry_file = RegistryFile::load(&args.registry)?;
-    let registry = TokenRegistry::new(&registry_file)
+    // Re-read while serving: `covla credentials revoke/rotate` act without a restart.
+    let registry = TokenRegistry::watch(&args.registry, covla_net::auth::REGISTRY_RELOAD)
         .with_context(|| format!("registry {}", args.registry.display()))?;
+    let n_clients = registry.len();
     if registry.is_empty() {
         bail!(
             "registry {} lists no client: nobody could call; add one with `covla credentials issue`",
@@ -101,7 +102,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             info.action_dim,
             info.chunk_size,
             info.n_action_steps,
-            registry_file.clients.len()
+            n_clients
         );
         std::io::stdout().flush().context("writing to stdout")?;
         // Serve until killed; `server` stays alive (dropping it would stop the service).

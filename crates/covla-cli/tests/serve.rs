@@ -131,7 +131,7 @@ fn credentials_are_issued_once_with_private_permissions() {
     assert!(!String::from_utf8_lossy(&out.stdout).contains(&c.token), "token printed");
     let registry = covla_net::RegistryFile::load(&reg).unwrap();
     let tokens = covla_net::TokenRegistry::new(&registry).unwrap();
-    assert_eq!(tokens.identify(&c.token), Some("site-a"));
+    assert_eq!(tokens.identify(&c.token).as_deref(), Some("site-a"));
     #[cfg(unix)]
     {
         use std::os::unix::fs::PermissionsExt;
@@ -282,4 +282,84 @@ fn serve_case(dir: &Path, policy: &Path, steps: u32) {
         let err = intruder.infer(request("a")).await.unwrap_err();
         assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
     });
+}
+
+/// `covla credentials rotate` and `revoke` against a running `covla serve`: the new token
+/// starts working and the old one stops within the reload interval, without a restart.
+#[test]
+fn rotated_and_revoked_tokens_take_effect_while_serving() {
+    let dir = tempdir("serve-rotate");
+    let policy = policy_dir(&dir);
+    let (ca, cert, key) = common::pki(&dir);
+    let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
+    let (_server, port) = start_server(&[
+        "--policy",
+        policy.to_str().unwrap(),
+        "--port",
+        "0",
+        "--tls-cert",
+        cert.to_str().unwrap(),
+        "--tls-key",
+        key.to_str().unwrap(),
+        "--registry",
+        reg.to_str().unwrap(),
+    ]);
+    let url = format!("https://127.0.0.1:{port}");
+    let load = |p: &Path| {
+        let mut c = ClientCredential::load(p).unwrap();
+        c.server_url = url.clone();
+        c
+    };
+    let old = load(&cred_path);
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+    let accepted = |c: &ClientCredential| {
+        rt.block_on(async {
+            let mut client = PolicyClient::connect(c, DEFAULT_POLICY_MESSAGE_BYTES).await.unwrap();
+            match client.info().await {
+                Ok(_) => true,
+                Err(e) if e.code() == Some(Code::Unauthenticated) => false,
+                Err(e) => panic!("{e}"),
+            }
+        })
+    };
+    let eventually = |what: &str, ok: &dyn Fn() -> bool| {
+        let t0 = std::time::Instant::now();
+        while !ok() {
+            assert!(t0.elapsed() < Duration::from_secs(20), "{what} after {:?}", t0.elapsed());
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    };
+    assert!(accepted(&old));
+
+    let rotated = dir.join("sim-rotated.toml");
+    let out = covla(&[
+        "credentials",
+        "rotate",
+        "--client-id",
+        "sim",
+        "--server-url",
+        &url,
+        "--ca-cert",
+        ca.to_str().unwrap(),
+        "--out",
+        rotated.to_str().unwrap(),
+        "--registry",
+        reg.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let new = load(&rotated);
+    assert_ne!(new.token, old.token);
+    eventually("the rotated token is not accepted", &|| accepted(&new));
+    assert!(!accepted(&old), "the old token still works after the rotation");
+
+    let out = covla(&["credentials", "revoke", "--client-id", "sim", "--registry", s(&reg)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    eventually("the revoked token still works", &|| !accepted(&new));
+    let out = covla(&["credentials", "revoke", "--client-id", "sim", "--registry", s(&reg)]);
+    assert!(!out.status.success(), "revoking twice succeeded");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
 }

@@ -1,6 +1,16 @@
 //! Credentials: bearer tokens, the server's registry of token hashes, and credential files.
+//!
+//! The registry stores SHA-256 hashes of tokens covla issued itself (32 bytes from the OS
+//! CSPRNG): with 256 bits of entropy per token there is no dictionary to precompute, so a salt
+//! would add nothing (salts protect low-entropy passwords); tokens are never chosen by people.
+//! Every entry carries its federation slot, assigned once at issue and never reused, so
+//! revoking or reordering entries moves no one. A running server re-reads the file
+//! ([`TokenRegistry::watch`]), so `covla credentials revoke` and `rotate` take effect without a
+//! restart.
 
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, RwLock};
+use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
@@ -58,11 +68,25 @@ pub struct RegistryEntry {
     pub id: String,
     /// Hex SHA-256 of the client's token.
     pub token_sha256: String,
+    /// The client's federation slot (its index in every strategy). Files written before slots
+    /// existed lack it; such an entry's slot is its position until [`RegistryFile::pin_slots`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub slot: Option<u32>,
 }
+
+/// How often a serving process re-reads its registry file.
+pub const REGISTRY_RELOAD: Duration = Duration::from_secs(2);
+
+/// Most slots a registry may use (a bound on what a hostile file can make a server allocate).
+pub const MAX_SLOTS: u32 = 1 << 16;
 
 /// The server's registry file: `[[clients]]` entries.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct RegistryFile {
+    /// The slot the next issued client gets (slots are never reused, so a revoked client's
+    /// index is not inherited by a newcomer).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub next_slot: Option<u32>,
     /// Every registered client.
     #[serde(default)]
     pub clients: Vec<RegistryEntry>,
@@ -77,6 +101,70 @@ impl RegistryFile {
     /// Writes the registry as TOML (to a fsynced temporary sibling, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         write_toml(path, self)
+    }
+
+    /// Each entry's slot: its own, or its position for entries written before slots.
+    pub fn slot_of(&self, position: usize) -> Option<u32> {
+        let e = self.clients.get(position)?;
+        Some(e.slot.unwrap_or(position as u32))
+    }
+
+    /// Writes every entry's slot into it, so later removals cannot shift anyone.
+    pub fn pin_slots(&mut self) {
+        let next = self.next_slot();
+        for (i, e) in self.clients.iter_mut().enumerate() {
+            e.slot.get_or_insert(i as u32);
+        }
+        self.next_slot = Some(next);
+    }
+
+    /// The slot the next issued client gets.
+    pub fn next_slot(&self) -> u32 {
+        let used = (0..self.clients.len()).filter_map(|i| self.slot_of(i)).map(|s| s + 1).max();
+        used.unwrap_or(0).max(self.next_slot.unwrap_or(0))
+    }
+
+    /// Adds a freshly issued entry under the next slot.
+    pub fn add(&mut self, mut entry: RegistryEntry) {
+        self.pin_slots();
+        let slot = self.next_slot();
+        entry.slot = Some(slot);
+        self.clients.push(entry);
+        self.next_slot = Some(slot + 1);
+    }
+
+    /// Removes `id`'s entry (its slot stays used); false when it is not registered.
+    pub fn revoke(&mut self, id: &str) -> bool {
+        self.pin_slots();
+        let before = self.clients.len();
+        self.clients.retain(|e| e.id != id);
+        before != self.clients.len()
+    }
+
+    /// Replaces `id`'s token hash, keeping its slot; false when it is not registered.
+    pub fn rotate(&mut self, id: &str, token_sha256: String) -> bool {
+        self.pin_slots();
+        match self.clients.iter_mut().find(|e| e.id == id) {
+            Some(e) => {
+                e.token_sha256 = token_sha256;
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Client id of every slot (`None` for a slot whose client was revoked), checked as
+    /// [`TokenRegistry::new`] checks the file.
+    pub fn ids_by_slot(&self) -> Result<Vec<Option<String>>, NetError> {
+        TokenRegistry::new(self)?;
+        let n = (0..self.clients.len()).filter_map(|i| self.slot_of(i)).max().map_or(0, |m| m + 1);
+        let mut out = vec![None; n as usize];
+        for (i, e) in self.clients.iter().enumerate() {
+            if let Some(s) = self.slot_of(i) {
+                out[s as usize] = Some(e.id.clone());
+            }
+        }
+        Ok(out)
     }
 
     /// Reads the registry at `path` (empty when absent), lets `f` change it, and saves it, all
@@ -110,17 +198,70 @@ impl RegistryFile {
     }
 }
 
-/// Validated registry used by the auth layer: token hashes to client ids.
+/// Client ids with the SHA-256 of their tokens.
+type Table = Vec<(String, [u8; 32])>;
+
+/// Validated registry used by the auth layer: token hashes to client ids. Clones share one
+/// table, which [`Self::watch`] replaces when the file changes.
 #[derive(Clone, Debug)]
 pub struct TokenRegistry {
-    entries: Vec<(String, [u8; 32])>,
+    entries: Arc<RwLock<Table>>,
 }
 
 impl TokenRegistry {
-    /// Checks every entry (non-empty unique ids, 64-hex-digit hashes, no repeated hash).
+    /// Checks every entry (non-empty unique ids, 64-hex-digit hashes, no repeated hash, unique
+    /// slots below [`MAX_SLOTS`]).
     pub fn new(file: &RegistryFile) -> Result<Self, NetError> {
+        Ok(Self { entries: Arc::new(RwLock::new(Self::check(file)?)) })
+    }
+
+    /// [`Self::new`] on the file at `path`, then re-read every `every`: a changed file that
+    /// passes the checks replaces the table (revoked tokens stop working, rotated ones start),
+    /// one that does not is logged and ignored (the last good table stays). The watcher
+    /// stops when the last clone of the registry is dropped.
+    pub fn watch(path: &Path, every: Duration) -> Result<Self, NetError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| NetError::Io { path: path.to_path_buf(), source })?;
+        let registry = Self::new(&parse_registry(path, &text)?)?;
+        let weak = Arc::downgrade(&registry.entries);
+        let path = path.to_path_buf();
+        let spawned = std::thread::Builder::new().name("covla-registry-watch".into()).spawn(
+            move || {
+                let mut last = text;
+                loop {
+                    std::thread::sleep(every);
+                    let Some(entries) = weak.upgrade() else { return };
+                    let Ok(now) = std::fs::read_to_string(&path) else {
+                        tracing::warn!(path = %path.display(), "registry unreadable; keeping the last one");
+                        continue;
+                    };
+                    if now == last {
+                        continue;
+                    }
+                    match parse_registry(&path, &now).and_then(|f| Self::check(&f)) {
+                        Ok(table) => {
+                            let n = table.len();
+                            *entries.write().unwrap_or_else(std::sync::PoisonError::into_inner) =
+                                table;
+                            tracing::info!(path = %path.display(), clients = n, "registry reloaded");
+                        }
+                        Err(e) => {
+                            tracing::warn!(path = %path.display(), error = %e, "registry refused; keeping the last one");
+                        }
+                    }
+                    last = now;
+                }
+            },
+        );
+        spawned
+            .map_err(|source| NetError::Io { path: PathBuf::from("registry watcher"), source })?;
+        Ok(registry)
+    }
+
+    fn check(file: &RegistryFile) -> Result<Table, NetError> {
         let mut entries: Vec<(String, [u8; 32])> = Vec::with_capacity(file.clients.len());
-        for entry in &file.clients {
+        let mut slots = std::collections::BTreeSet::new();
+        for (i, entry) in file.clients.iter().enumerate() {
             let bad = |reason: &str| NetError::Registry {
                 client: entry.id.clone(),
                 reason: reason.to_owned(),
@@ -137,20 +278,31 @@ impl TokenRegistry {
             if entries.iter().any(|(_, h)| *h == hash) {
                 return Err(bad("token hash shared with another client"));
             }
+            let slot = entry.slot.unwrap_or(i as u32);
+            if slot >= MAX_SLOTS {
+                return Err(bad(&format!("slot {slot} is not below {MAX_SLOTS}")));
+            }
+            if !slots.insert(slot) {
+                return Err(bad(&format!("slot {slot} shared with another client")));
+            }
             entries.push((entry.id.clone(), hash));
         }
-        Ok(Self { entries })
+        Ok(entries)
+    }
+
+    fn table(&self) -> std::sync::RwLockReadGuard<'_, Table> {
+        self.entries.read().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 
     /// The client id whose token this is, if any.
-    pub fn identify(&self, token: &str) -> Option<&str> {
+    pub fn identify(&self, token: &str) -> Option<String> {
         let hash: [u8; 32] = Sha256::digest(token.as_bytes()).into();
         // Every entry is compared, without early exit, so timing says nothing about which
         // entry (or how much of a hash) matched.
         let mut found = None;
-        for (id, stored) in &self.entries {
+        for (id, stored) in self.table().iter() {
             if bool::from(stored.ct_eq(&hash)) {
-                found = Some(id.as_str());
+                found = Some(id.clone());
             }
         }
         found
@@ -158,13 +310,18 @@ impl TokenRegistry {
 
     /// Number of registered clients.
     pub fn len(&self) -> usize {
-        self.entries.len()
+        self.table().len()
     }
 
     /// Whether no client is registered.
     pub fn is_empty(&self) -> bool {
-        self.entries.is_empty()
+        self.table().is_empty()
     }
+}
+
+fn parse_registry(path: &Path, text: &str) -> Result<RegistryFile, NetError> {
+    toml::from_str(text)
+        .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })
 }
 
 /// The authenticated client id, put into request extensions by the auth layer.
@@ -197,7 +354,7 @@ impl tonic::service::Interceptor for AuthLayer {
             tracing::warn!(service = self.service, ?peer, "refused: unknown credentials");
             return Err(Status::unauthenticated("invalid credentials"));
         };
-        let id = ClientId(id.to_owned());
+        let id = ClientId(id);
         request.extensions_mut().insert(id);
         Ok(request)
     }
@@ -252,7 +409,8 @@ pub fn issue_credential(
     getrandom::fill(&mut secret)
         .map_err(|e| NetError::Credential(format!("OS random generator failed: {e}")))?;
     let token = hex_encode(&secret);
-    let entry = RegistryEntry { id: client_id.to_owned(), token_sha256: token_sha256(&token) };
+    let entry =
+        RegistryEntry { id: client_id.to_owned(), token_sha256: token_sha256(&token), slot: None };
     let credential = ClientCredential {
         client_id: client_id.to_owned(),
         token,
@@ -329,9 +487,10 @@ mod tests {
                         // Read-modify-write with a pause in the middle: without the lock the
                         // writers overwrite each other.
                         std::thread::sleep(std::time::Duration::from_millis(5));
-                        r.clients.push(RegistryEntry {
+                        r.add(RegistryEntry {
                             id: format!("site-{i}"),
                             token_sha256: token_sha256(&format!("t{i}")),
+                            slot: None,
                         });
                         Ok::<_, NetError>(())
                     })
@@ -345,6 +504,9 @@ mod tests {
         let r = RegistryFile::load(&path).unwrap();
         assert_eq!(r.clients.len(), 8, "{:?}", r.clients);
         TokenRegistry::new(&r).unwrap();
+        let mut slots: Vec<u32> = r.clients.iter().map(|e| e.slot.unwrap()).collect();
+        slots.sort_unstable();
+        assert_eq!(slots, (0..8).collect::<Vec<_>>());
         // A failing update saves nothing.
         let e = RegistryFile::update_locked(&path, |r| {
             r.clients.clear();
@@ -378,22 +540,30 @@ mod tests {
         let (b, eb) = issue_credential("site-b", "https://localhost:1", None).unwrap();
         assert_eq!(a.token.len(), 2 * TOKEN_BYTES);
         assert_ne!(a.token, b.token);
-        let reg = TokenRegistry::new(&RegistryFile { clients: vec![ea, eb] }).unwrap();
-        assert_eq!(reg.identify(&a.token), Some("site-a"));
-        assert_eq!(reg.identify(&b.token), Some("site-b"));
+        let reg =
+            TokenRegistry::new(&RegistryFile { clients: vec![ea, eb], next_slot: None }).unwrap();
+        assert_eq!(reg.identify(&a.token).as_deref(), Some("site-a"));
+        assert_eq!(reg.identify(&b.token).as_deref(), Some("site-b"));
         assert_eq!(reg.identify(&a.token[1..]), None);
         assert_eq!(reg.identify(""), None);
     }
 
     #[test]
     fn registry_rejects_duplicates_and_bad_hashes() {
-        let e = |id: &str, h: &str| RegistryEntry { id: id.into(), token_sha256: h.into() };
+        let e =
+            |id: &str, h: &str| RegistryEntry { id: id.into(), token_sha256: h.into(), slot: None };
+        let file = |clients| RegistryFile { clients, next_slot: None };
         let h = token_sha256("t");
-        let dup_id = RegistryFile { clients: vec![e("a", &h), e("a", &token_sha256("u"))] };
+        let dup_id = file(vec![e("a", &h), e("a", &token_sha256("u"))]);
         assert!(TokenRegistry::new(&dup_id).is_err());
-        let dup_hash = RegistryFile { clients: vec![e("a", &h), e("b", &h)] };
+        let dup_hash = file(vec![e("a", &h), e("b", &h)]);
         assert!(TokenRegistry::new(&dup_hash).is_err());
-        assert!(TokenRegistry::new(&RegistryFile { clients: vec![e("a", "12")] }).is_err());
+        assert!(TokenRegistry::new(&file(vec![e("a", "12")])).is_err());
+        let mut same_slot = file(vec![e("a", &h), e("b", &token_sha256("u"))]);
+        same_slot.clients[1].slot = Some(0);
+        assert!(TokenRegistry::new(&same_slot).is_err());
+        same_slot.clients[1].slot = Some(MAX_SLOTS);
+        assert!(TokenRegistry::new(&same_slot).is_err());
     }
 
     #[test]
@@ -419,7 +589,60 @@ mod tests {
         )
         .unwrap();
         let file = RegistryFile::load(&registry).unwrap();
-        assert_eq!(TokenRegistry::new(&file).unwrap().identify("00ff"), Some("site-a"));
+        assert_eq!(TokenRegistry::new(&file).unwrap().identify("00ff").as_deref(), Some("site-a"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn slots_survive_revocation_and_are_never_reused() {
+        let e =
+            |id: &str| RegistryEntry { id: id.into(), token_sha256: token_sha256(id), slot: None };
+        // A file from before slots: positions become slots.
+        let mut r = RegistryFile { clients: vec![e("a"), e("b"), e("c")], next_slot: None };
+        assert!(r.revoke("b"));
+        assert!(!r.revoke("b"));
+        let ids = r.ids_by_slot().unwrap();
+        assert_eq!(ids, [Some("a".into()), None, Some("c".into())]);
+        // Revoking the last slot does not hand it to the next client either.
+        assert!(r.revoke("c"));
+        r.add(e("d"));
+        assert_eq!(r.clients.iter().find(|x| x.id == "d").unwrap().slot, Some(3));
+        assert!(r.rotate("a", token_sha256("new")));
+        assert_eq!(r.clients[0].slot, Some(0));
+        let reg = TokenRegistry::new(&r).unwrap();
+        assert_eq!(reg.identify("new").as_deref(), Some("a"));
+        assert_eq!(reg.identify("a"), None);
+    }
+
+    #[test]
+    fn a_watched_registry_follows_its_file() {
+        let dir = std::env::temp_dir().join(format!("covla-registry-watch-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("registry.toml");
+        let e =
+            |id: &str| RegistryEntry { id: id.into(), token_sha256: token_sha256(id), slot: None };
+        RegistryFile { clients: vec![e("a")], next_slot: None }.save(&path).unwrap();
+        let reg = TokenRegistry::watch(&path, Duration::from_millis(20)).unwrap();
+        assert_eq!(reg.identify("a").as_deref(), Some("a"));
+        let wait_for = |what: &str, ok: &dyn Fn() -> bool| {
+            let t0 = std::time::Instant::now();
+            while !ok() {
+                assert!(t0.elapsed() < Duration::from_secs(5), "{what}");
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        };
+        RegistryFile::update_locked(&path, |r| {
+            r.add(e("b"));
+            r.revoke("a");
+            Ok::<_, NetError>(())
+        })
+        .unwrap();
+        wait_for("reload", &|| reg.identify("b").is_some());
+        assert_eq!(reg.identify("a"), None);
+        // A broken file is refused; the last good table stays.
+        std::fs::write(&path, "clients = 3").unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        assert_eq!(reg.identify("b").as_deref(), Some("b"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -5,9 +5,10 @@
 //! # Identities and indices
 //!
 //! A client's federation index (the `i` of the strategy's `broadcast(i)`, of its sampler seed
-//! and of its noise stream) is the position of its credential's client id in the server's
-//! registry file. The index travels in every broadcast, so a client learns it from its first
-//! task; it never chooses it.
+//! and of its noise stream) is the slot of its credential's client id in the server's
+//! registry file, assigned once when the credential is issued and kept through rotations,
+//! so revoking or reordering entries moves no one. The index travels in every broadcast, so a
+//! client learns it from its first task; it never chooses it.
 //!
 //! # Rounds
 //!
@@ -114,7 +115,7 @@ pub fn hub_round(strategy_round: u64) -> u64 {
 pub struct GrpcTransport<'a> {
     /// The server.
     pub server: &'a BlockingFederationServer,
-    /// Client id of each federation index (the registry's order).
+    /// Client id of each federation index (the registry's slots).
     pub ids: Vec<String>,
     /// How long clients have for a round.
     pub deadline: Duration,
@@ -221,7 +222,7 @@ pub struct ServerRunOptions {
     pub bind: SocketAddr,
     /// TLS, or plain text on loopback.
     pub security: ServerSecurity,
-    /// The registry file: who may join, and (by position) each client's federation index.
+    /// The registry file: who may join, and (by slot) each client's federation index.
     pub registry: PathBuf,
     /// Continue from the run's checkpoint when there is one.
     pub resume: bool,
@@ -286,9 +287,16 @@ pub fn serve_experiment(
     let run = find_run(cfg, run_label)?;
     let label = run.label();
     let registry_file = RegistryFile::load(&opts.registry)?;
-    let ids: Vec<String> = registry_file.clients.iter().map(|e| e.id.clone()).collect();
+    // Index = the entry's slot; a revoked client's slot stays empty (it never joins).
+    let ids: Vec<String> = registry_file
+        .ids_by_slot()?
+        .into_iter()
+        .enumerate()
+        .map(|(i, id)| id.unwrap_or_else(|| format!("(revoked slot {i})")))
+        .collect();
+    let live = registry_file.clients.len();
     let n = ids.len();
-    if n == 0 {
+    if live == 0 {
         return Err(
             RuntimeError::Config(format!("{} lists no clients", opts.registry.display())).into()
         );
@@ -312,14 +320,16 @@ pub fn serve_experiment(
     };
     let server = BlockingFederationServer::start(
         &ServerOptions::new(opts.bind, opts.security.clone()),
-        TokenRegistry::new(&registry_file)?,
+        TokenRegistry::watch(&opts.registry, covla_net::auth::REGISTRY_RELOAD)?,
         hub,
     )?;
     let addr = server.local_addr().unwrap_or(opts.bind);
     progress(DeployProgress::Listening(addr));
-    let min_clients = cfg.federation.min_clients.clamp(1, n);
-    progress(DeployProgress::Phase(format!("waiting for {n} client(s) (at least {min_clients})")));
-    match server.wait_for_clients(n, opts.join_timeout) {
+    let min_clients = cfg.federation.min_clients.clamp(1, live);
+    progress(DeployProgress::Phase(format!(
+        "waiting for {live} client(s) (at least {min_clients})"
+    )));
+    match server.wait_for_clients(live, opts.join_timeout) {
         Ok(_) => {}
         Err(NetError::NotEnoughClients { have, .. }) if have >= min_clients => {}
         Err(e) => return Err(e.into()),
