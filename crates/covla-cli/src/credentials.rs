@@ -26,6 +26,13 @@ pub enum Credentials {
         /// The client's credential file to write; never overwritten.
         #[arg(long)]
         out: PathBuf,
+        /// Mutual TLS: the client's certificate (PEM, signed by the server's
+        /// `--tls-client-ca`), recorded in the credential as given.
+        #[arg(long, requires = "client_key")]
+        client_cert: Option<PathBuf>,
+        /// Mutual TLS: the client's private key (PEM).
+        #[arg(long, requires = "client_cert")]
+        client_key: Option<PathBuf>,
         /// The server's registry file (TOML).
         #[arg(long)]
         registry: PathBuf,
@@ -46,6 +53,12 @@ pub enum Credentials {
         /// The new credential file; never overwritten.
         #[arg(long)]
         out: PathBuf,
+        /// Mutual TLS: the client's certificate (PEM).
+        #[arg(long, requires = "client_key")]
+        client_cert: Option<PathBuf>,
+        /// Mutual TLS: the client's private key (PEM).
+        #[arg(long, requires = "client_cert")]
+        client_key: Option<PathBuf>,
         /// The server's registry file (TOML).
         #[arg(long)]
         registry: PathBuf,
@@ -65,11 +78,29 @@ pub enum Credentials {
 /// Runs a `covla credentials` subcommand.
 pub fn run(c: &Credentials) -> anyhow::Result<()> {
     match c {
-        Credentials::Issue { client_id, server_url, ca_cert, out, registry } => {
-            issue(client_id, server_url, ca_cert.as_deref(), out, registry, false)
+        Credentials::Issue {
+            client_id,
+            server_url,
+            ca_cert,
+            out,
+            client_cert,
+            client_key,
+            registry,
+        } => {
+            let tls = Tls { ca_cert: ca_cert.as_deref(), cert: client_cert, key: client_key };
+            issue(client_id, server_url, &tls, out, registry, false)
         }
-        Credentials::Rotate { client_id, server_url, ca_cert, out, registry } => {
-            issue(client_id, server_url, ca_cert.as_deref(), out, registry, true)
+        Credentials::Rotate {
+            client_id,
+            server_url,
+            ca_cert,
+            out,
+            client_cert,
+            client_key,
+            registry,
+        } => {
+            let tls = Tls { ca_cert: ca_cert.as_deref(), cert: client_cert, key: client_key };
+            issue(client_id, server_url, &tls, out, registry, true)
         }
         Credentials::Revoke { client_id, registry } => {
             let left = RegistryFile::update_locked(registry, |r| -> anyhow::Result<usize> {
@@ -87,15 +118,23 @@ pub fn run(c: &Credentials) -> anyhow::Result<()> {
     }
 }
 
+/// The TLS files a credential names.
+struct Tls<'a> {
+    ca_cert: Option<&'a Path>,
+    cert: &'a Option<PathBuf>,
+    key: &'a Option<PathBuf>,
+}
+
 /// Issues a token for a new client, or (`rotate`) a new token for a registered one.
 fn issue(
     client_id: &str,
     server_url: &str,
-    ca_cert: Option<&Path>,
+    tls: &Tls<'_>,
     out: &Path,
     registry_path: &Path,
     rotate: bool,
 ) -> anyhow::Result<()> {
+    let ca_cert = tls.ca_cert;
     // Checked early for a clear message; the final link below is what makes it race-free.
     if out.exists() {
         bail!("{} exists; refusing to overwrite a credential", out.display());
@@ -117,8 +156,10 @@ fn issue(
         if !known && rotate {
             bail!("client {client_id:?} is not in {}", registry_path.display());
         }
-        let (credential, entry) =
+        let (mut credential, entry) =
             covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
+        credential.client_cert.clone_from(tls.cert);
+        credential.client_key.clone_from(tls.key);
         if rotate {
             registry.rotate(client_id, entry.token_sha256);
         } else {

@@ -17,6 +17,10 @@ pub struct TlsArgs {
     /// Unencrypted HTTP/2 instead of TLS; refused unless the bind address is loopback.
     #[arg(long)]
     pub plaintext_loopback: bool,
+    /// Mutual TLS: callers must also present a certificate signed by this CA (PEM), besides
+    /// their bearer token.
+    #[arg(long, requires = "tls_cert")]
+    pub tls_client_ca: Option<std::path::PathBuf>,
 }
 
 impl TlsArgs {
@@ -24,7 +28,9 @@ impl TlsArgs {
     /// is refused here, before any slow start-up work (covla-net refuses it too).
     pub fn security(&self, bind: std::net::IpAddr) -> anyhow::Result<covla_net::ServerSecurity> {
         Ok(match (&self.tls_cert, &self.tls_key, self.plaintext_loopback) {
-            (Some(cert), Some(key), false) => covla_net::ServerSecurity::tls_from_files(cert, key)?,
+            (Some(cert), Some(key), false) => {
+                covla_net::ServerSecurity::tls_from_files(cert, key, self.tls_client_ca.as_deref())?
+            }
             (None, None, true) if !bind.is_loopback() => {
                 anyhow::bail!("--plaintext-loopback needs a loopback bind address, not {bind}")
             }

@@ -35,6 +35,12 @@ pub struct ClientCredential {
     /// PEM file of the CA that signed the server certificate; system roots are not used.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ca_cert: Option<PathBuf>,
+    /// Mutual TLS: PEM of this client's certificate (signed by the server's client CA).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub client_cert: Option<PathBuf>,
+    /// Mutual TLS: PEM of this client's private key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub client_key: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for ClientCredential {
@@ -45,6 +51,7 @@ impl std::fmt::Debug for ClientCredential {
             .field("token", &"<redacted>")
             .field("server_url", &self.server_url)
             .field("ca_cert", &self.ca_cert)
+            .field("client_cert", &self.client_cert)
             .finish()
     }
 }
@@ -416,6 +423,8 @@ pub fn issue_credential(
         token,
         server_url: server_url.to_owned(),
         ca_cert,
+        client_cert: None,
+        client_key: None,
     };
     Ok((credential, entry))
 }

@@ -12,7 +12,7 @@ use crate::compress::{Compression, compress, decompress};
 use crate::hub::{Task, TaskKind};
 use crate::proto::federation as pb;
 use crate::proto::federation::federation_client::FederationClient;
-use crate::transport::{connect, read_ca};
+use crate::transport::{ClientTls, connect};
 use crate::{MAX_CHUNK_BYTES, MESSAGE_LIMIT, NetError, PROTOCOL_VERSION};
 
 type Rpc = FederationClient<InterceptedService<Channel, BearerToken>>;
@@ -88,8 +88,8 @@ impl FedClient {
         credential: &ClientCredential,
         options: ClientOptions,
     ) -> Result<Self, NetError> {
-        let ca = read_ca(credential.ca_cert.as_deref())?;
-        let channel = connect(&credential.server_url, ca.as_deref()).await?;
+        let tls = ClientTls::of(credential)?;
+        let channel = connect(&credential.server_url, &tls).await?;
         let rpc = FederationClient::with_interceptor(channel, BearerToken::new(&credential.token)?)
             .max_decoding_message_size(MESSAGE_LIMIT)
             .max_encoding_message_size(MESSAGE_LIMIT);

@@ -13,7 +13,7 @@ use crate::auth::{AuthLayer, BearerToken, ClientCredential, ClientId, TokenRegis
 use crate::proto::policy as pb;
 use crate::proto::policy::policy_client::PolicyClient as RpcClient;
 use crate::proto::policy::policy_server::{Policy, PolicyServer};
-use crate::transport::{RunningServer, ServerOptions, bind, connect, read_ca, server_builder};
+use crate::transport::{ClientTls, RunningServer, ServerOptions, bind, connect, server_builder};
 
 /// Default cap on one request: room for several 512x512 RGB cameras.
 pub const DEFAULT_POLICY_MESSAGE_BYTES: usize = 16 << 20;
@@ -299,8 +299,8 @@ impl PolicyClient {
         credential: &ClientCredential,
         max_message_bytes: usize,
     ) -> Result<Self, NetError> {
-        let ca = read_ca(credential.ca_cert.as_deref())?;
-        let channel = connect(&credential.server_url, ca.as_deref()).await?;
+        let tls = ClientTls::of(credential)?;
+        let channel = connect(&credential.server_url, &tls).await?;
         let rpc = RpcClient::with_interceptor(channel, BearerToken::new(&credential.token)?)
             .max_decoding_message_size(max_message_bytes)
             .max_encoding_message_size(max_message_bytes);

@@ -28,6 +28,9 @@ pub enum ServerSecurity {
         cert_pem: Vec<u8>,
         /// PEM private key.
         key_pem: Vec<u8>,
+        /// Mutual TLS: PEM of the operator's CA; every caller must then present a certificate
+        /// it signed (in addition to its bearer token). `None`: server-authenticated TLS.
+        client_ca_pem: Option<Vec<u8>>,
     },
     /// Unencrypted HTTP/2: accepted only when the bind address is loopback.
     PlaintextLoopbackOnly,
@@ -44,12 +47,21 @@ impl std::fmt::Debug for ServerSecurity {
 }
 
 impl ServerSecurity {
-    /// TLS from a certificate-chain PEM file and a key PEM file.
-    pub fn tls_from_files(cert: &Path, key: &Path) -> Result<Self, NetError> {
+    /// TLS from a certificate-chain PEM file and a key PEM file, with mutual TLS when
+    /// `client_ca` names the CA whose certificates callers must present.
+    pub fn tls_from_files(
+        cert: &Path,
+        key: &Path,
+        client_ca: Option<&Path>,
+    ) -> Result<Self, NetError> {
         let read = |p: &Path| {
             std::fs::read(p).map_err(|source| NetError::Io { path: p.to_path_buf(), source })
         };
-        Ok(Self::Tls { cert_pem: read(cert)?, key_pem: read(key)? })
+        Ok(Self::Tls {
+            cert_pem: read(cert)?,
+            key_pem: read(key)?,
+            client_ca_pem: client_ca.map(read).transpose()?,
+        })
     }
 }
 
@@ -125,10 +137,14 @@ pub(crate) fn server_builder(
         .http2_max_pending_accept_reset_streams(Some(l.max_streams_per_connection as usize))
         .tcp_nodelay(true);
     match &options.security {
-        ServerSecurity::Tls { cert_pem, key_pem } => {
-            let tls = ServerTlsConfig::new()
+        ServerSecurity::Tls { cert_pem, key_pem, client_ca_pem } => {
+            let mut tls = ServerTlsConfig::new()
                 .identity(Identity::from_pem(cert_pem, key_pem))
                 .timeout(l.handshake_timeout);
+            if let Some(ca) = client_ca_pem {
+                // Required, not optional: a caller without a certificate fails the handshake.
+                tls = tls.client_ca_root(Certificate::from_pem(ca)).client_auth_optional(false);
+            }
             builder.tls_config(tls).map_err(|source| NetError::Transport {
                 context: format!("TLS setup for {}", options.bind),
                 source,
@@ -277,9 +293,37 @@ impl AsyncWrite for CappedStream {
     }
 }
 
-/// Opens a channel to `url`: `https://` needs `ca_pem` (system roots are not trusted, a
-/// federation signs its own server certificate); `http://` is accepted for loopback hosts only.
-pub(crate) async fn connect(url: &str, ca_pem: Option<&[u8]>) -> Result<Channel, NetError> {
+/// A client's TLS material: the CA of the server's certificate, and for mutual TLS its own
+/// certificate and key (PEM).
+#[derive(Default)]
+pub(crate) struct ClientTls {
+    pub ca_pem: Option<Vec<u8>>,
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+}
+
+impl ClientTls {
+    /// Reads the files a credential names.
+    pub fn of(credential: &crate::ClientCredential) -> Result<Self, NetError> {
+        let read = |p: &Path| {
+            std::fs::read(p).map_err(|source| NetError::Io { path: p.to_path_buf(), source })
+        };
+        let identity = match (&credential.client_cert, &credential.client_key) {
+            (Some(c), Some(k)) => Some((read(c)?, read(k)?)),
+            (None, None) => None,
+            _ => {
+                return Err(NetError::Credential(
+                    "client_cert and client_key go together (mutual TLS)".into(),
+                ));
+            }
+        };
+        Ok(Self { ca_pem: read_ca(credential.ca_cert.as_deref())?, identity })
+    }
+}
+
+/// Opens a channel to `url`: `https://` needs the CA (system roots are not trusted, a
+/// federation signs its own server certificate) and presents the client certificate when
+/// there is one; `http://` is accepted for loopback hosts only.
+pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel, NetError> {
     let bad = |reason: &str| NetError::BadUrl { url: url.to_owned(), reason: reason.to_owned() };
     let uri: tonic::codegen::http::Uri = url.parse().map_err(|_| bad("not a URL"))?;
     let host = uri.host().ok_or_else(|| bad("no host"))?.to_owned();
@@ -291,8 +335,14 @@ pub(crate) async fn connect(url: &str, ca_pem: Option<&[u8]>) -> Result<Channel,
         .tcp_nodelay(true);
     let endpoint = match uri.scheme_str() {
         Some("https") => {
-            let ca = ca_pem.ok_or_else(|| bad("https needs a CA certificate (ca_cert)"))?;
-            let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+            let ca = tls_files
+                .ca_pem
+                .as_deref()
+                .ok_or_else(|| bad("https needs a CA certificate (ca_cert)"))?;
+            let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(ca));
+            if let Some((cert, key)) = &tls_files.identity {
+                tls = tls.identity(Identity::from_pem(cert, key));
+            }
             endpoint.tls_config(tls).map_err(|source| NetError::Transport {
                 context: format!("TLS for {url}"),
                 source,

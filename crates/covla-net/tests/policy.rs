@@ -249,3 +249,68 @@ async fn silent_connections_cannot_starve_a_client() {
     assert_eq!(client.info().await.unwrap().name, "echo");
     server.shutdown().await.unwrap();
 }
+
+/// A CA (PEM) and its issuer, for client certificates.
+fn client_ca(name: &str) -> (String, rcgen::Issuer<'static, rcgen::KeyPair>) {
+    use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
+    let key = KeyPair::generate().unwrap();
+    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
+    params.distinguished_name.push(DnType::CommonName, name);
+    let cert = params.self_signed(&key).unwrap();
+    (cert.pem(), Issuer::new(params, key))
+}
+
+/// A client certificate for `id` signed by `issuer`, written as PEM files into `dir`.
+fn client_cert(
+    dir: &std::path::Path,
+    id: &str,
+    issuer: &rcgen::Issuer<'static, rcgen::KeyPair>,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    use rcgen::{CertificateParams, DnType, KeyPair};
+    let key = KeyPair::generate().unwrap();
+    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
+    params.distinguished_name.push(DnType::CommonName, id);
+    let cert = params.signed_by(&key, issuer).unwrap();
+    let (c, k) = (dir.join(format!("{id}.pem")), dir.join(format!("{id}.key")));
+    std::fs::write(&c, cert.pem()).unwrap();
+    std::fs::write(&k, key.serialize_pem()).unwrap();
+    (c, k)
+}
+
+/// Mutual TLS on top of bearer tokens: a valid token alone, or with a certificate from
+/// another CA, is refused; with a certificate from the operator's client CA it is served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mutual_tls_requires_a_certificate_from_the_operators_ca() {
+    let pki = pki();
+    let (ca_pem, issuer) = client_ca("covla operator client CA");
+    let (_, stranger) = client_ca("someone else's CA");
+    let covla_net::ServerSecurity::Tls { cert_pem, key_pem, .. } = pki.security.clone() else {
+        panic!("the test PKI serves TLS")
+    };
+    let security = covla_net::ServerSecurity::Tls {
+        cert_pem,
+        key_pem,
+        client_ca_pem: Some(ca_pem.into_bytes()),
+    };
+    let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), security);
+    let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
+    let server = serve_policy(&options, registry, provider, 1 << 20).await.unwrap();
+    creds[0].server_url = format!("https://127.0.0.1:{}", server.local_addr().port());
+    let try_info = |cred: ClientCredential| async move {
+        let mut c = PolicyClient::connect(&cred, 1 << 20).await?;
+        c.info().await
+    };
+    let token_only = creds[0].clone();
+    assert!(try_info(token_only).await.is_err(), "served without a client certificate");
+    let (c, k) = client_cert(&pki.dir, "site-0-stranger", &stranger);
+    let mut forged = creds[0].clone();
+    (forged.client_cert, forged.client_key) = (Some(c), Some(k));
+    assert!(try_info(forged).await.is_err(), "served a certificate from another CA");
+    let (c, k) = client_cert(&pki.dir, "site-0", &issuer);
+    let mut good = creds[0].clone();
+    (good.client_cert, good.client_key) = (Some(c), Some(k));
+    assert_eq!(try_info(good).await.unwrap().name, "echo");
+    server.shutdown().await.unwrap();
+}

@@ -46,6 +46,7 @@ pub fn pki() -> Pki {
     let security = ServerSecurity::Tls {
         cert_pem: cert.pem().into_bytes(),
         key_pem: key.serialize_pem().into_bytes(),
+        client_ca_pem: None,
     };
     Pki { dir, ca_path, security }
 }
