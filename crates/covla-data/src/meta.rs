@@ -110,6 +110,49 @@ impl Feature {
     }
 }
 
+/// Highest `fps` an info.json may declare.
+pub const MAX_FPS: f64 = 10_000.0;
+/// Longest side of a camera frame (a crafted 65535x65535 video would ask for 12 GiB a frame).
+pub const MAX_FRAME_SIDE: usize = 8192;
+/// Most values one non-visual feature may hold per frame.
+pub const MAX_FEATURE_VALUES: usize = 1 << 20;
+
+/// A feature's shape, bounded before anything is sized from it: no zero-size or more than four
+/// dimensions; cameras (H, W, C) with sides up to [`MAX_FRAME_SIDE`] and 1, 3 or 4 channels;
+/// other features up to [`MAX_FEATURE_VALUES`] values.
+fn check_feature_shape(path: &Path, name: &str, f: &Feature) -> Result<()> {
+    let bad = |m: String| json_err(path, format!("feature `{name}`: {m}"));
+    if f.shape.len() > 4 {
+        return Err(bad(format!("shape {:?} has more than 4 dimensions", f.shape)));
+    }
+    if f.shape.contains(&0) {
+        return Err(bad(format!("shape {:?} has a zero-size dimension", f.shape)));
+    }
+    if f.is_visual() {
+        let [h, w, c] = f.shape[..] else {
+            return Err(bad(format!(
+                "a camera needs shape [height, width, channels], got {:?}",
+                f.shape
+            )));
+        };
+        if h > MAX_FRAME_SIDE || w > MAX_FRAME_SIDE {
+            return Err(bad(format!("{h}x{w} frames exceed {MAX_FRAME_SIDE} pixels a side")));
+        }
+        if ![1, 3, 4].contains(&c) {
+            return Err(bad(format!("{c} channels (expected 1, 3 or 4)")));
+        }
+    } else {
+        let n = f.shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+        if n.is_none_or(|n| n > MAX_FEATURE_VALUES) {
+            return Err(bad(format!(
+                "shape {:?} holds more than {MAX_FEATURE_VALUES} values",
+                f.shape
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The parsed `meta/info.json`.
 #[derive(Debug, Clone)]
 pub struct Info {
@@ -179,8 +222,8 @@ impl Info {
             .ok_or_else(|| json_err(path, "`codebase_version` is not a string"))?
             .to_string();
         let fps = get("fps")?.as_f64().ok_or_else(|| json_err(path, "`fps` is not a number"))?;
-        if fps <= 0.0 {
-            return Err(json_err(path, format!("`fps` must be positive, got {fps}")));
+        if !(fps > 0.0 && fps <= MAX_FPS) {
+            return Err(json_err(path, format!("`fps` must be in (0, {MAX_FPS}], got {fps}")));
         }
         let mut features = BTreeMap::new();
         let fmap = get("features")?
@@ -200,15 +243,14 @@ impl Info {
                 .map(|d| d.as_u64().map(|d| d as usize))
                 .collect::<Option<Vec<_>>>()
                 .ok_or_else(|| json_err(path, format!("feature `{name}`: bad `shape`")))?;
-            features.insert(
-                name.clone(),
-                Feature {
-                    dtype,
-                    shape,
-                    names: f.get("names").cloned().unwrap_or(Value::Null),
-                    info: f.get("info").cloned(),
-                },
-            );
+            let feature = Feature {
+                dtype,
+                shape,
+                names: f.get("names").cloned().unwrap_or(Value::Null),
+                info: f.get("info").cloned(),
+            };
+            check_feature_shape(path, name, &feature)?;
+            features.insert(name.clone(), feature);
         }
         Ok(Self {
             codebase_version,
@@ -703,6 +745,38 @@ fn episode_stats_from_table(t: &Table) -> Option<Vec<Stats>> {
 mod confinement_tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn crafted_feature_shapes_and_rates_are_refused_with_the_field_named() {
+        let info = |feature: Value, fps: f64| {
+            serde_json::json!({
+                "codebase_version": "v3.0", "fps": fps, "total_episodes": 1, "total_frames": 1,
+                "total_tasks": 1, "chunks_size": 1000, "data_path": "data/x.parquet",
+                "features": {"f": feature}
+            })
+        };
+        let p = Path::new("meta/info.json");
+        let video = |shape: Value| serde_json::json!({"dtype": "video", "shape": shape});
+        let state = |shape: Value| serde_json::json!({"dtype": "float32", "shape": shape});
+        assert!(Info::from_json(p, info(video(serde_json::json!([64, 64, 3])), 30.0)).is_ok());
+        assert!(Info::from_json(p, info(state(serde_json::json!([8])), 30.0)).is_ok());
+        for (feature, want) in [
+            (video(serde_json::json!([65535, 65535, 3])), "exceed"),
+            (video(serde_json::json!([64, 64, 7])), "channels"),
+            (video(serde_json::json!([64, 64])), "height, width"),
+            (state(serde_json::json!([0])), "zero-size"),
+            (state(serde_json::json!([1, 1, 1, 1, 1])), "more than 4"),
+            (state(serde_json::json!([4096, 4096])), "more than"),
+            (state(serde_json::json!([u64::MAX, 2])), "more than"),
+        ] {
+            let e = Info::from_json(p, info(feature.clone(), 30.0)).unwrap_err().to_string();
+            assert!(e.contains("feature `f`") && e.contains(want), "{feature}: {e}");
+        }
+        for fps in [0.0, -1.0, 1e9] {
+            let e = Info::from_json(p, info(state(serde_json::json!([8])), fps)).unwrap_err();
+            assert!(e.to_string().contains("fps"), "{fps}: {e}");
+        }
+    }
 
     #[test]
     fn templates_cannot_leave_the_dataset_or_pad_without_bound() {

@@ -45,6 +45,58 @@ struct SampleInfo {
     duration: u64,
 }
 
+/// Bounds on a track's frame size and sample timestamps, checked before anything is sized or
+/// summed from them: sides up to [`crate::meta::MAX_FRAME_SIDE`], timestamps and durations
+/// within 2^53 ticks (they are used as f64 seconds and summed, which must neither lose
+/// precision nor overflow).
+fn check_track(path: &Path, width: usize, height: usize, samples: &[SampleInfo]) -> Result<()> {
+    let side = crate::meta::MAX_FRAME_SIDE;
+    if width > side || height > side {
+        return Err(DataError::video(
+            path,
+            format!("{width}x{height} frames exceed {side} pixels a side"),
+        ));
+    }
+    const MAX_TICKS: i64 = 1 << 53;
+    for (i, s) in samples.iter().enumerate() {
+        if !(-MAX_TICKS..=MAX_TICKS).contains(&s.cts) || s.duration > MAX_TICKS as u64 {
+            return Err(DataError::video(
+                path,
+                format!(
+                    "sample {i} has timestamp {} and duration {} (ticks), beyond 2^53",
+                    s.cts, s.duration
+                ),
+            ));
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod bound_tests {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+
+    #[test]
+    fn crafted_sizes_and_timestamps_are_refused() {
+        let p = Path::new("videos/cam/file-000.mp4");
+        let s = |cts: i64, duration: u64| SampleInfo {
+            offset: 0,
+            size: 1,
+            is_sync: true,
+            cts,
+            duration,
+        };
+        assert!(check_track(p, 64, 64, &[s(0, 512), s(512, 512)]).is_ok());
+        let e = check_track(p, 65535, 65535, &[s(0, 1)]).unwrap_err().to_string();
+        assert!(e.contains("65535x65535") && e.contains("file-000.mp4"), "{e}");
+        for bad in [s(i64::MAX, 1), s(i64::MIN, 1), s(0, u64::MAX)] {
+            let e = check_track(p, 64, 64, &[s(0, 1), bad]).unwrap_err().to_string();
+            assert!(e.contains("sample 1") && e.contains("2^53"), "{e}");
+        }
+    }
+}
+
 /// The sample table of one video file, parsed once and shared.
 #[derive(Debug)]
 pub struct VideoIndex {
@@ -119,6 +171,7 @@ impl VideoIndex {
         if samples.is_empty() {
             return Err(DataError::video(path, "video track has no samples"));
         }
+        check_track(path, usize::from(track.width), usize::from(track.height), &samples)?;
         for (i, s) in samples.iter().enumerate() {
             if s.offset.saturating_add(s.size) > size {
                 return Err(DataError::video(
