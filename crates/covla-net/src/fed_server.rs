@@ -17,6 +17,43 @@ use crate::{MESSAGE_LIMIT, NetError};
 
 struct Service {
     hub: Hub,
+    /// Open NextTask calls per client.
+    streams: Arc<std::sync::Mutex<BTreeMap<String, usize>>>,
+}
+
+/// One open NextTask call of a client, counted until dropped.
+struct StreamGuard {
+    streams: Arc<std::sync::Mutex<BTreeMap<String, usize>>>,
+    id: String,
+}
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        let mut m = self.streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if let Some(n) = m.get_mut(&self.id) {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                m.remove(&self.id);
+            }
+        }
+    }
+}
+
+impl Service {
+    /// Counts a NextTask call of `id`, refused past the per-client limit.
+    fn open_stream(&self, id: &str) -> Result<StreamGuard, Status> {
+        let limit = self.hub.config().max_task_streams_per_client.max(1);
+        let mut m = self.streams.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let n = m.entry(id.to_owned()).or_insert(0);
+        if *n >= limit {
+            tracing::warn!(client = id, limit, "refused: too many NextTask streams");
+            return Err(Status::resource_exhausted(format!(
+                "at most {limit} NextTask calls at once per client"
+            )));
+        }
+        *n += 1;
+        Ok(StreamGuard { streams: self.streams.clone(), id: id.to_owned() })
+    }
 }
 
 fn caller<T>(req: &Request<T>) -> Result<String, Status> {
@@ -59,6 +96,7 @@ impl Federation for Service {
         req: Request<pb::TaskRequest>,
     ) -> Result<Response<TaskStream>, Status> {
         let id = caller(&req)?;
+        let _open = self.open_stream(&id)?;
         let offer = self
             .hub
             .next_task(&id, req.get_ref().after_round)
@@ -130,9 +168,32 @@ async fn receive_upload(
         Err(reason) => return Ok((round, Err(reason))),
     };
     let declared = header.payload_bytes;
+    let idle = hub.config().upload_idle_timeout;
     // Capacity grows with what actually arrives, so a large declared size costs nothing upfront.
     let mut wire: Vec<u8> = Vec::new();
-    while let Some(chunk) = stream.message().await? {
+    loop {
+        // Each message must come within the idle timeout and before the round's deadline.
+        let left = slot.deadline.duration_since(std::time::SystemTime::now()).unwrap_or_default();
+        let wait = idle.min(left);
+        let chunk = match tokio::time::timeout(wait, stream.message()).await {
+            Ok(next) => next?,
+            Err(_) if wait < idle => {
+                return Ok((
+                    round,
+                    Err(format!("the deadline of round {round} passed while uploading")),
+                ));
+            }
+            Err(_) => {
+                return Ok((
+                    round,
+                    Err(format!(
+                        "no upload data for {} s; the upload was dropped",
+                        idle.as_secs_f64()
+                    )),
+                ));
+            }
+        };
+        let Some(chunk) = chunk else { break };
         let Some(pb::upload_chunk::Body::Data(data)) = chunk.body else {
             return Ok((round, Err("a second header arrived mid-upload".to_owned())));
         };
@@ -167,7 +228,7 @@ pub async fn serve_federation(
     hub: Hub,
 ) -> Result<RunningServer, NetError> {
     let mut builder = server_builder(options)?;
-    let service = FederationServer::new(Service { hub })
+    let service = FederationServer::new(Service { hub, streams: Default::default() })
         .max_decoding_message_size(MESSAGE_LIMIT)
         .max_encoding_message_size(MESSAGE_LIMIT);
     let auth = AuthLayer::new(Arc::new(registry), "federation");

@@ -30,6 +30,12 @@ pub struct HubConfig {
     pub layout_digest: Option<String>,
     /// How task payloads are sent.
     pub compression: Compression,
+    /// An upload that sends nothing for this long is refused (and its slot freed), so a
+    /// client cannot hold a round's slot and buffers by trickling.
+    pub upload_idle_timeout: Duration,
+    /// NextTask calls one client may have open at once (one long poll, plus one while a
+    /// reconnect overlaps the old call); more are refused.
+    pub max_task_streams_per_client: usize,
 }
 
 impl Default for HubConfig {
@@ -43,6 +49,8 @@ impl Default for HubConfig {
             long_poll: Duration::from_secs(30),
             layout_digest: None,
             compression: Compression::None,
+            upload_idle_timeout: Duration::from_secs(60),
+            max_task_streams_per_client: 2,
         }
     }
 }
@@ -440,7 +448,8 @@ impl Hub {
             return Err(format!("the deadline of round {round} has passed"));
         }
         task.uploading = true;
-        Ok(UploadSlot { hub: self.clone(), id: id.to_owned(), round, committed: false })
+        let deadline = task.deadline;
+        Ok(UploadSlot { hub: self.clone(), id: id.to_owned(), round, deadline, committed: false })
     }
 
     fn commit(&self, slot: &mut UploadSlot, received: Received) -> Result<(), Refusal> {
@@ -470,6 +479,8 @@ pub(crate) struct UploadSlot {
     hub: Hub,
     id: String,
     round: u64,
+    /// The round's deadline for this client: an upload still arriving then is refused.
+    pub(crate) deadline: SystemTime,
     committed: bool,
 }
 

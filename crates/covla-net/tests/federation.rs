@@ -430,3 +430,66 @@ fn blocking_round_trip_and_heartbeat_lapse() {
     assert!(!server.hub().clients()[0].connected);
     server.shutdown().unwrap();
 }
+
+/// A client that opens an upload and then trickles (here: sends nothing after the header)
+/// loses the upload after the idle timeout, not at the end of the round; its slot is free
+/// again for a real upload.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_upload_is_dropped_after_the_idle_timeout() {
+    let config =
+        HubConfig { upload_idle_timeout: Duration::from_millis(300), ..HubConfig::default() };
+    let fed = start(config, 1).await;
+    let mut a = joined(&fed, 0, ClientOptions::default()).await;
+    fed.hub.dispatch(1, vec![("site-0".to_owned(), task(vec![1; 10], far()))]).unwrap();
+    let header = pb::UploadHeader {
+        round: 1,
+        payload_bytes: 1000,
+        compression: pb::Compression::None.into(),
+        metrics: Default::default(),
+    };
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let mut chunks = upload_chunks(header, vec![0u8; 10], 10).into_iter();
+    tx.send(chunks.next().unwrap()).await.unwrap();
+    tx.send(chunks.next().unwrap()).await.unwrap();
+    let mut rpc = raw(&fed.creds[0]).await;
+    let t0 = std::time::Instant::now();
+    let call = rpc.upload(tokio_stream::wrappers::ReceiverStream::new(rx));
+    let reply = tokio::time::timeout(Duration::from_secs(10), call).await.unwrap().unwrap();
+    let reply = reply.into_inner();
+    drop(tx);
+    assert!(!reply.accepted);
+    assert!(reply.reason.contains("no upload data"), "{}", reply.reason);
+    assert!(t0.elapsed() < Duration::from_secs(5), "dropped after {:?}", t0.elapsed());
+    a.upload(1, b"fine", &metrics(1.0)).await.unwrap();
+    assert_eq!(fed.hub.collect(1, far(), 1).await.unwrap()[0].1.payload, b"fine");
+}
+
+/// NextTask long polls past the per-client limit are refused at once; closing one frees its
+/// place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn next_task_streams_are_limited_per_client() {
+    let config = HubConfig {
+        long_poll: Duration::from_secs(3),
+        max_task_streams_per_client: 2,
+        ..HubConfig::default()
+    };
+    let fed = start(config, 1).await;
+    let _a = joined(&fed, 0, ClientOptions::default()).await;
+    let poll = || {
+        let cred = fed.creds[0].clone();
+        tokio::spawn(async move {
+            let mut rpc = raw(&cred).await;
+            rpc.next_task(pb::TaskRequest { after_round: 0 }).await.map(|_| ())
+        })
+    };
+    let (p1, p2) = (poll(), poll());
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let t0 = std::time::Instant::now();
+    let third = poll().await.unwrap().unwrap_err();
+    assert_eq!(third.code(), tonic::Code::ResourceExhausted, "{third}");
+    assert!(t0.elapsed() < Duration::from_secs(2), "refused after {:?}", t0.elapsed());
+    // The first two end at the long-poll timeout with an empty stream.
+    p1.await.unwrap().unwrap();
+    p2.await.unwrap().unwrap();
+    poll().await.unwrap().unwrap();
+}
