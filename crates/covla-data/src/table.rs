@@ -110,7 +110,19 @@ pub struct Table {
 
 impl Table {
     /// Reads a parquet file, all columns. Columns of unsupported arrow types are skipped.
+    /// A malformed file is an error naming it: the parquet crate asserts on some corrupt
+    /// metadata (found by `tests/fuzz.rs`), so a panic inside it is caught and reported.
     pub fn read(path: &Path) -> Result<Self> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::read_unguarded(path)))
+            .unwrap_or_else(|_| {
+                Err(DataError::Parquet {
+                    path: path.to_path_buf(),
+                    reason: "the parquet reader panicked on malformed input".into(),
+                })
+            })
+    }
+
+    fn read_unguarded(path: &Path) -> Result<Self> {
         let file = File::open(path).map_err(|e| {
             if e.kind() == std::io::ErrorKind::NotFound {
                 DataError::MissingFile { path: path.to_path_buf(), what: "parquet file".into() }

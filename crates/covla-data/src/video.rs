@@ -97,6 +97,83 @@ mod bound_tests {
     }
 }
 
+/// Boxes whose payload is a sequence of boxes, with the bytes before the first child.
+fn container(kind: &[u8; 4]) -> Option<u64> {
+    match kind {
+        b"moov" | b"trak" | b"mdia" | b"minf" | b"stbl" | b"edts" | b"dinf" | b"udta" | b"mvex"
+        | b"moof" | b"traf" | b"mfra" => Some(0),
+        // Version and flags, then the entry count.
+        b"stsd" | b"dref" => Some(8),
+        // A visual sample entry: 78 bytes of fields, then its configuration boxes.
+        b"av01" | b"avc1" | b"avc3" | b"hev1" | b"hvc1" => Some(78),
+        _ => None,
+    }
+}
+
+/// Deepest box nesting accepted (real files nest 7 deep).
+const MAX_BOX_DEPTH: usize = 16;
+
+/// Walks the ISO-BMFF box tree of a file before the demuxer does: every box header must be
+/// complete, at least its own length and inside its parent (size 0, "to the end of the file",
+/// only at the top level), and nesting bounded. The demuxer loops forever on a child box of
+/// size 0 or smaller than its header (found by `tests/fuzz.rs`); this refuses such files with
+/// an error naming the box instead.
+fn check_box_tree(file: &mut File, path: &Path, len: u64) -> Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    let bad = |m: String| DataError::video(path, format!("malformed MP4: {m}"));
+    // (start, end, depth) of box sequences still to walk.
+    let mut todo = vec![(0u64, len, 0usize)];
+    let mut boxes = 0usize;
+    while let Some((mut at, end, depth)) = todo.pop() {
+        while at < end {
+            boxes += 1;
+            if boxes > 1 << 20 {
+                return Err(bad("more than 2^20 boxes".into()));
+            }
+            if end - at < 8 {
+                return Err(bad(format!("{} trailing bytes at offset {at}", end - at)));
+            }
+            let mut head = [0u8; 16];
+            file.seek(SeekFrom::Start(at)).map_err(|e| DataError::io(path, e))?;
+            let take = (end - at).min(16) as usize;
+            file.read_exact(&mut head[..take]).map_err(|e| DataError::io(path, e))?;
+            let kind: [u8; 4] = [head[4], head[5], head[6], head[7]];
+            let name = String::from_utf8_lossy(&kind).to_string();
+            let (size, header) = match u32::from_be_bytes([head[0], head[1], head[2], head[3]]) {
+                0 if depth == 0 => (end - at, 8),
+                0 => return Err(bad(format!("box `{name}` at offset {at} has size 0"))),
+                1 => {
+                    if take < 16 {
+                        return Err(bad(format!("box `{name}` at offset {at} is cut short")));
+                    }
+                    let mut b = [0u8; 8];
+                    b.copy_from_slice(&head[8..16]);
+                    (u64::from_be_bytes(b), 16)
+                }
+                n => (u64::from(n), 8),
+            };
+            if size < header || size > end - at {
+                return Err(bad(format!(
+                    "box `{name}` at offset {at} declares {size} bytes; {} are left in its parent",
+                    end - at
+                )));
+            }
+            if let Some(skip) = container(&kind) {
+                if depth + 1 > MAX_BOX_DEPTH {
+                    return Err(bad(format!("boxes nest deeper than {MAX_BOX_DEPTH}")));
+                }
+                let first = at + header + skip;
+                if first > at + size {
+                    return Err(bad(format!("box `{name}` at offset {at} is too short")));
+                }
+                todo.push((first, at + size, depth + 1));
+            }
+            at += size;
+        }
+    }
+    Ok(())
+}
+
 /// The sample table of one video file, parsed once and shared.
 #[derive(Debug)]
 pub struct VideoIndex {
@@ -135,6 +212,9 @@ impl VideoIndex {
             }
         })?;
         let size = file.metadata().map_err(|e| DataError::io(path, e))?.len();
+        let mut file = file;
+        check_box_tree(&mut file, path, size)?;
+        std::io::Seek::rewind(&mut file).map_err(|e| DataError::io(path, e))?;
         let mp4 = guard(path, "MP4 demuxer", || {
             re_mp4::Mp4::read(BufReader::new(file), size)
                 .map_err(|e| DataError::video(path, format!("cannot demux MP4: {e}")))

@@ -538,4 +538,47 @@ mod tests {
         assert!(err.contains("absent.safetensors"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    /// Bounded fuzzing of the reader, the one every safetensors input (checkpoints, adapters,
+    /// federation messages) goes through: a valid file with bytes overwritten, inserted,
+    /// deleted or cut off, and arbitrary bytes, must give `Ok` or an error, never a panic, and
+    /// never allocate more than the input holds.
+    mod fuzz {
+        use super::*;
+        use proptest::prelude::*;
+
+        fn config() -> ProptestConfig {
+            let cases =
+                std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(512);
+            ProptestConfig { cases, failure_persistence: None, ..ProptestConfig::default() }
+        }
+
+        proptest! {
+            #![proptest_config(config())]
+
+            #[test]
+            fn mutated_files(edits in proptest::collection::vec((0u8..4, 0.0..1.0f64, any::<u8>()), 1..10)) {
+                let mut bytes = to_bytes(&sample(), &Metadata::new());
+                for (op, at, b) in edits {
+                    let i = ((at * bytes.len() as f64) as usize).min(bytes.len());
+                    match op {
+                        0 if i < bytes.len() => bytes[i] = b,
+                        1 => bytes.insert(i, b),
+                        2 if i < bytes.len() => { bytes.remove(i); }
+                        3 => bytes.truncate(i),
+                        _ => {}
+                    }
+                }
+                if let Ok((set, _)) = from_bytes(&bytes, Limits::default()) {
+                    let held: usize = set.iter().map(|(_, t)| t.data().len() * t.data().dtype().size()).sum();
+                    prop_assert!(held <= bytes.len());
+                }
+            }
+
+            #[test]
+            fn arbitrary_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..256)) {
+                let _ = from_bytes(&bytes, Limits::default());
+            }
+        }
+    }
 }

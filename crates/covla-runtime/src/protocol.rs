@@ -129,3 +129,83 @@ pub fn decode_upload(
         metrics,
     })
 }
+
+/// Bounded fuzzing of both messages as a hostile peer would send them: valid encodings with
+/// bytes overwritten, inserted, deleted or cut off, and arbitrary bytes. Decoding must return
+/// `Ok` or an error, never panic or allocate what a header merely declares.
+#[cfg(test)]
+mod fuzz {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use covla_params::{Data, Role};
+    use proptest::prelude::*;
+
+    fn params() -> ParamSet {
+        let mut p = ParamSet::new();
+        p.insert(
+            "a.weight",
+            vec![4, 3],
+            Role::Full,
+            Data::from_f64(covla_params::DType::F32, &[0.5; 12]),
+        )
+        .unwrap();
+        p.insert(
+            "b.lora_A.weight",
+            vec![2, 3],
+            Role::LoraA,
+            Data::from_f64(covla_params::DType::F32, &[1.0; 6]),
+        )
+        .unwrap();
+        p
+    }
+
+    fn mutate(mut bytes: Vec<u8>, edits: &[(u8, f64, u8)]) -> Vec<u8> {
+        for &(op, at, b) in edits {
+            let i = ((at * bytes.len() as f64) as usize).min(bytes.len());
+            match op % 4 {
+                0 if i < bytes.len() => bytes[i] = b,
+                1 => bytes.insert(i, b),
+                2 if i < bytes.len() => {
+                    bytes.remove(i);
+                }
+                3 => bytes.truncate(i),
+                _ => {}
+            }
+        }
+        bytes
+    }
+
+    fn config() -> ProptestConfig {
+        let cases =
+            std::env::var("PROPTEST_CASES").ok().and_then(|v| v.parse().ok()).unwrap_or(256);
+        ProptestConfig { cases, failure_persistence: None, ..ProptestConfig::default() }
+    }
+
+    proptest! {
+        #![proptest_config(config())]
+
+        #[test]
+        fn mutated_broadcasts(edits in proptest::collection::vec((any::<u8>(), 0.0..1.0f64, any::<u8>()), 1..8)) {
+            let b = Broadcast { round: 3, params: params(), loss_scale: 1.0 };
+            let bytes = mutate(encode_broadcast(&b, 2), &edits);
+            let _ = decode_broadcast(&bytes, Limits { max_header: 1 << 16, max_data: 1 << 20 });
+        }
+
+        #[test]
+        fn mutated_uploads(edits in proptest::collection::vec((any::<u8>(), 0.0..1.0f64, any::<u8>()), 1..8)) {
+            let u = Upload { round: 3, params: params(), num_samples: 10, metrics: BTreeMap::new() };
+            let bytes = mutate(encode_upload(&u), &edits);
+            let spec = params().spec();
+            if let Ok(got) = decode_upload(&bytes, BTreeMap::new(), &spec, "fuzz") {
+                // Whatever decodes has exactly the expected layout.
+                prop_assert_eq!(got.params.spec(), spec);
+            }
+        }
+
+        #[test]
+        fn arbitrary_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..512)) {
+            let _ = decode_broadcast(&bytes, Limits { max_header: 1 << 16, max_data: 1 << 20 });
+            let _ = decode_upload(&bytes, BTreeMap::new(), &params().spec(), "fuzz");
+        }
+    }
+}
