@@ -7,62 +7,44 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use covla_net::{RegistryFile, TokenRegistry};
 
+/// What a credential records: who, where, and the TLS files (shared by `issue` and `rotate`).
+#[derive(clap::Args)]
+pub struct CredentialArgs {
+    /// The client's id, as the server will log and identify it.
+    #[arg(long)]
+    client_id: String,
+    /// Where the client reaches the server: `https://host:port` (or `http://` on loopback).
+    #[arg(long)]
+    server_url: String,
+    /// PEM of the CA that signed the server certificate, recorded in the credential as given
+    /// (a relative path is resolved from where the client runs).
+    #[arg(long)]
+    ca_cert: Option<PathBuf>,
+    /// The client's credential file to write; never overwritten.
+    #[arg(long)]
+    out: PathBuf,
+    /// Mutual TLS: the client's certificate (PEM, signed by the server's `--tls-client-ca`),
+    /// recorded in the credential as given.
+    #[arg(long, requires = "client_key")]
+    client_cert: Option<PathBuf>,
+    /// Mutual TLS: the client's private key (PEM).
+    #[arg(long, requires = "client_cert")]
+    client_key: Option<PathBuf>,
+    /// The server's registry file (TOML).
+    #[arg(long)]
+    registry: PathBuf,
+}
+
 /// `covla credentials ...`.
 #[derive(clap::Subcommand)]
 pub enum Credentials {
     /// Issues a token for a client: writes its credential file (mode 0600) and appends the
-    /// token's hash to the server's registry (created if missing).
-    Issue {
-        /// The client's id, as the server will log and identify it.
-        #[arg(long)]
-        client_id: String,
-        /// Where the client reaches the server: `https://host:port` (or `http://` on loopback).
-        #[arg(long)]
-        server_url: String,
-        /// PEM of the CA that signed the server certificate, recorded in the credential as
-        /// given (a relative path is resolved from where the client runs).
-        #[arg(long)]
-        ca_cert: Option<PathBuf>,
-        /// The client's credential file to write; never overwritten.
-        #[arg(long)]
-        out: PathBuf,
-        /// Mutual TLS: the client's certificate (PEM, signed by the server's
-        /// `--tls-client-ca`), recorded in the credential as given.
-        #[arg(long, requires = "client_key")]
-        client_cert: Option<PathBuf>,
-        /// Mutual TLS: the client's private key (PEM).
-        #[arg(long, requires = "client_cert")]
-        client_key: Option<PathBuf>,
-        /// The server's registry file (TOML).
-        #[arg(long)]
-        registry: PathBuf,
-    },
+    /// token's hash to the server's registry (created if missing) under a new federation slot.
+    Issue(CredentialArgs),
     /// Gives a registered client a new token (same id, same federation slot): writes the new
     /// credential file and replaces the hash; a running server takes it within seconds, and
     /// the old token stops working then.
-    Rotate {
-        /// The client's id.
-        #[arg(long)]
-        client_id: String,
-        /// Where the client reaches the server (recorded in the new credential).
-        #[arg(long)]
-        server_url: String,
-        /// PEM of the CA that signed the server certificate.
-        #[arg(long)]
-        ca_cert: Option<PathBuf>,
-        /// The new credential file; never overwritten.
-        #[arg(long)]
-        out: PathBuf,
-        /// Mutual TLS: the client's certificate (PEM).
-        #[arg(long, requires = "client_key")]
-        client_cert: Option<PathBuf>,
-        /// Mutual TLS: the client's private key (PEM).
-        #[arg(long, requires = "client_cert")]
-        client_key: Option<PathBuf>,
-        /// The server's registry file (TOML).
-        #[arg(long)]
-        registry: PathBuf,
-    },
+    Rotate(CredentialArgs),
     /// Removes a client from the registry: a running server refuses its token within seconds.
     /// Its federation slot is not reused.
     Revoke {
@@ -78,30 +60,8 @@ pub enum Credentials {
 /// Runs a `covla credentials` subcommand.
 pub fn run(c: &Credentials) -> anyhow::Result<()> {
     match c {
-        Credentials::Issue {
-            client_id,
-            server_url,
-            ca_cert,
-            out,
-            client_cert,
-            client_key,
-            registry,
-        } => {
-            let tls = Tls { ca_cert: ca_cert.as_deref(), cert: client_cert, key: client_key };
-            issue(client_id, server_url, &tls, out, registry, false)
-        }
-        Credentials::Rotate {
-            client_id,
-            server_url,
-            ca_cert,
-            out,
-            client_cert,
-            client_key,
-            registry,
-        } => {
-            let tls = Tls { ca_cert: ca_cert.as_deref(), cert: client_cert, key: client_key };
-            issue(client_id, server_url, &tls, out, registry, true)
-        }
+        Credentials::Issue(a) => issue(a, false),
+        Credentials::Rotate(a) => issue(a, true),
         Credentials::Revoke { client_id, registry } => {
             let left = RegistryFile::update_locked(registry, |r| -> anyhow::Result<usize> {
                 if !r.revoke(client_id) {
@@ -118,23 +78,11 @@ pub fn run(c: &Credentials) -> anyhow::Result<()> {
     }
 }
 
-/// The TLS files a credential names.
-struct Tls<'a> {
-    ca_cert: Option<&'a Path>,
-    cert: &'a Option<PathBuf>,
-    key: &'a Option<PathBuf>,
-}
-
 /// Issues a token for a new client, or (`rotate`) a new token for a registered one.
-fn issue(
-    client_id: &str,
-    server_url: &str,
-    tls: &Tls<'_>,
-    out: &Path,
-    registry_path: &Path,
-    rotate: bool,
-) -> anyhow::Result<()> {
-    let ca_cert = tls.ca_cert;
+fn issue(a: &CredentialArgs, rotate: bool) -> anyhow::Result<()> {
+    let (client_id, server_url) = (a.client_id.as_str(), a.server_url.as_str());
+    let (ca_cert, out, registry_path) =
+        (a.ca_cert.as_deref(), a.out.as_path(), a.registry.as_path());
     // Checked early for a clear message; the final link below is what makes it race-free.
     if out.exists() {
         bail!("{} exists; refusing to overwrite a credential", out.display());
@@ -158,8 +106,8 @@ fn issue(
         }
         let (mut credential, entry) =
             covla_net::issue_credential(client_id, server_url, ca_cert.map(Path::to_path_buf))?;
-        credential.client_cert.clone_from(tls.cert);
-        credential.client_key.clone_from(tls.key);
+        credential.client_cert.clone_from(&a.client_cert);
+        credential.client_key.clone_from(&a.client_key);
         if rotate {
             registry.rotate(client_id, entry.token_sha256);
         } else {

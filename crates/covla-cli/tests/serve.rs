@@ -96,6 +96,22 @@ fn start_server(args: &[&str]) -> (ChildGuard, u16) {
     }
 }
 
+/// `covla serve` of `policy` on a free loopback port over TLS with `registry`.
+fn serve_tls(policy: &Path, cert: &Path, key: &Path, registry: &Path) -> (ChildGuard, u16) {
+    start_server(&[
+        "--policy",
+        policy.to_str().unwrap(),
+        "--port",
+        "0",
+        "--tls-cert",
+        cert.to_str().unwrap(),
+        "--tls-key",
+        key.to_str().unwrap(),
+        "--registry",
+        registry.to_str().unwrap(),
+    ])
+}
+
 fn image(key: &str, img: &covla_tabletop::Image) -> Image {
     Image {
         key: key.to_owned(),
@@ -177,18 +193,7 @@ fn serve_answers_an_xvla_like_the_policy_in_process() {
 fn serve_case(dir: &Path, policy: &Path, steps: u32) {
     let (ca, cert, key) = common::pki(dir);
     let (cred_path, reg) = common::issue_serve_credential(dir, &ca);
-    let (_server, port) = start_server(&[
-        "--policy",
-        policy.to_str().unwrap(),
-        "--port",
-        "0",
-        "--tls-cert",
-        cert.to_str().unwrap(),
-        "--tls-key",
-        key.to_str().unwrap(),
-        "--registry",
-        reg.to_str().unwrap(),
-    ]);
+    let (_server, port) = serve_tls(policy, &cert, &key, &reg);
     let mut cred = ClientCredential::load(&cred_path).unwrap();
     cred.server_url = format!("https://127.0.0.1:{port}");
 
@@ -292,18 +297,7 @@ fn rotated_and_revoked_tokens_take_effect_while_serving() {
     let policy = policy_dir(&dir);
     let (ca, cert, key) = common::pki(&dir);
     let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
-    let (_server, port) = start_server(&[
-        "--policy",
-        policy.to_str().unwrap(),
-        "--port",
-        "0",
-        "--tls-cert",
-        cert.to_str().unwrap(),
-        "--tls-key",
-        key.to_str().unwrap(),
-        "--registry",
-        reg.to_str().unwrap(),
-    ]);
+    let (_server, port) = serve_tls(&policy, &cert, &key, &reg);
     let url = format!("https://127.0.0.1:{port}");
     let load = |p: &Path| {
         let mut c = ClientCredential::load(p).unwrap();

@@ -240,9 +240,14 @@ pub trait LoraModel {
 
     /// Writes the adapters as a PEFT folder LeRobot loads. SoRA gates are folded into B and
     /// zero-gate ranks pruned; per-module ranks and alphas go to rank_pattern/alpha_pattern so
-    /// that every module keeps its scale s.
+    /// that every module keeps its scale s. Base variables that trained beside the adapters
+    /// (X-VLA's soft prompts and action heads) are saved as PEFT's `modules_to_save`, so base +
+    /// adapter is the trained model.
     fn save_peft_adapter(&mut self, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
-        save_peft(adapted(self.lora_parts().1), dir, base_model_name_or_path)
+        let extra = self
+            .lora_store()
+            .to_paramset(|n, p| p.trainable && !crate::smolvla::policy::is_adapter_key(n))?;
+        save_peft(adapted(self.lora_parts().1), &extra, dir, base_model_name_or_path)
     }
 
     /// The adapter variables (A, B, gates) as a parameter set, covla names.
@@ -330,8 +335,14 @@ impl SmolVlaPolicy {
     }
 }
 
-/// [`LoraModel::save_peft_adapter`] over the adapted layers.
-fn save_peft(layers: Vec<&mut Linear>, dir: &Path, base_model_name_or_path: &str) -> Result<()> {
+/// [`LoraModel::save_peft_adapter`] over the adapted layers, with `extra` trained base
+/// variables as `modules_to_save`.
+fn save_peft(
+    layers: Vec<&mut Linear>,
+    extra: &ParamSet,
+    dir: &Path,
+    base_model_name_or_path: &str,
+) -> Result<()> {
     let mut set = ParamSet::new();
     let mut rank_pattern = serde_json::Map::new();
     let mut alpha_pattern = serde_json::Map::new();
@@ -378,6 +389,16 @@ fn save_peft(layers: Vec<&mut Linear>, dir: &Path, base_model_name_or_path: &str
         )?;
         targets.push(path);
     }
+    // PEFT stores a wrapped module's weights under the module's own names (the
+    // `modules_to_save.default.` part removed), and matches the listed names by suffix.
+    let mut modules_to_save: Vec<String> = Vec::new();
+    for (name, t) in extra.iter() {
+        set.push(format!("{PEFT_PREFIX}{name}"), t.clone())?;
+        let module = name.rsplit_once('.').map_or(name, |(m, _)| m).to_owned();
+        if !modules_to_save.contains(&module) {
+            modules_to_save.push(module);
+        }
+    }
     std::fs::create_dir_all(dir).map_err(|e| PolicyError::io(dir, e))?;
     let escaped: Vec<String> = targets.iter().map(|t| regex::escape(t)).collect();
     let cfg = json!({
@@ -389,7 +410,7 @@ fn save_peft(layers: Vec<&mut Linear>, dir: &Path, base_model_name_or_path: &str
         "init_lora_weights": true,
         "lora_alpha": default_alpha,
         "lora_dropout": 0.0,
-        "modules_to_save": [],
+        "modules_to_save": modules_to_save,
         "peft_type": "LORA",
         "r": dr,
         "rank_pattern": rank_pattern,

@@ -8,6 +8,7 @@
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
+use covla_policies::lora::LoraModel;
 use covla_policies::nn::Device;
 use covla_policies::vla::{VlaPolicy, load_policy_dir};
 use covla_runtime::{ExperimentConfig, RunOptions, run_experiment};
@@ -132,4 +133,25 @@ fn lora_and_sora_fine_tune_a_trained_xvla_folder() {
     }
     let sora = r.runs.iter().find(|r| r.label == "co_vla_sora").unwrap();
     assert!(sora.metrics.contains_key("sora_kept_fraction"), "{:?}", sora.metrics);
+    // Base + PEFT adapter is the trained model: the adapter carries the trained soft prompts
+    // and action heads as modules_to_save besides the LoRA factors.
+    for label in ["co_vla_lora", "co_vla_sora"] {
+        let run = r.runs.iter().find(|r| r.label == label).unwrap();
+        let mut rebuilt = covla_policies::xvla::XVlaPolicy::load(init, Device::Cpu).unwrap();
+        rebuilt.load_peft_adapter(&run.policy_dir.parent().unwrap().join("adapter")).unwrap();
+        rebuilt.merge_lora().unwrap();
+        let want = covla_policies::xvla::XVlaPolicy::load(&run.policy_dir, Device::Cpu).unwrap();
+        let (a, b) = (rebuilt.state_dict().unwrap(), want.state_dict().unwrap());
+        for (name, t) in b.iter() {
+            let got = a.get(name).unwrap_or_else(|| panic!("{label}: no `{name}`"));
+            let d = got
+                .data()
+                .to_f64_vec()
+                .iter()
+                .zip(t.data().to_f64_vec())
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0, f64::max);
+            assert!(d <= 1e-5, "{label}: `{name}` differs by {d}");
+        }
+    }
 }
