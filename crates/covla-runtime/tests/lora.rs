@@ -6,8 +6,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+
+use common::{quiet, tmp};
 
 use covla_params::{ParamSet, Role};
 use covla_policies::lora::LoraModel;
@@ -15,16 +19,6 @@ use covla_policies::nn::Device;
 use covla_runtime::config::RunConfig;
 use covla_runtime::experiment::{federated_init, prepare};
 use covla_runtime::{ExperimentConfig, RunOptions, RunSummary, run_experiment};
-
-fn tmp(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn quiet() -> impl FnMut(covla_runtime::Progress) {
-    |_p| {}
-}
 
 /// The demonstrations and the trained policy every test starts from, made once per binary
 /// (tests run on parallel threads; the data must not be recorded twice at once).

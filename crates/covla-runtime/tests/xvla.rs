@@ -5,23 +5,17 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+
+use common::{quiet, tmp};
 
 use covla_policies::lora::LoraModel;
 use covla_policies::nn::Device;
 use covla_policies::vla::{VlaPolicy, load_policy_dir};
 use covla_runtime::{ExperimentConfig, RunOptions, run_experiment};
-
-fn tmp(name: &str) -> PathBuf {
-    let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn quiet() -> impl FnMut(covla_runtime::Progress) {
-    |_p| {}
-}
 
 fn smoke_text(out: &Path, data: &Path, model: &str, runs: &str) -> String {
     format!(
