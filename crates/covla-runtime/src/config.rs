@@ -119,6 +119,10 @@ pub struct ModelConfig {
     /// X-VLA's domain (embodiment) id of every client's data (`xvla_add_domain_id`), below the
     /// policy's `num_domains`; unset: the `init` folder's saved id, else 0.
     pub domain_id: Option<i64>,
+    /// X-VLA: client `i`'s domain id (one embodiment per client, each below `num_domains`);
+    /// empty: every client has `domain_id`. The pooled centralized run and evaluation use
+    /// `domain_id`.
+    pub client_domain_ids: Vec<i64>,
     /// A SmolVLA or X-VLA policy folder (covla's or LeRobot's, e.g. one `covla policy init` wrote or
     /// `runs/tabletop-spatial/runs/centralized/policy`) or a hub id in the Hugging Face cache
     /// (`lerobot/smolvla_base`): every run starts from its architecture and weights, with the
@@ -141,6 +145,7 @@ impl Default for ModelConfig {
         Self {
             preset: "tiny".into(),
             domain_id: None,
+            client_domain_ids: Vec::new(),
             init: None,
             rename_map: Default::default(),
             train_expert_only: None,
@@ -480,6 +485,9 @@ impl ExperimentConfig {
         }
         if let Some(d) = self.model.domain_id.filter(|d| *d < 0) {
             return bad(format!("model.domain_id must be >= 0, got {d}"));
+        }
+        if let Some(d) = self.model.client_domain_ids.iter().find(|d| **d < 0) {
+            return bad(format!("model.client_domain_ids must be >= 0, got {d}"));
         }
         Ok(())
     }

@@ -815,7 +815,7 @@ pub fn run_client(
                     device,
                 )?
                 .renamed(model.rename.clone())
-                .with_steps(model.steps());
+                .with_steps(model.steps_for(index)?);
                 let num_samples = covla_policies::train::BatchSource::num_samples(&src);
                 let fresh = ClientNode {
                     id: index,

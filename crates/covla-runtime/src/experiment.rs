@@ -494,7 +494,7 @@ fn run_one(
             device0,
         )?
         .renamed(prep.model.rename.clone())
-        .with_steps(prep.model.steps());
+        .with_steps(prep.model.steps_for(c)?);
         probes.push(probe(&src, cfg.train.batch_size.max(8), seed ^ c as u64)?);
         if !is_centralized(run) {
             nodes.push((c, src));

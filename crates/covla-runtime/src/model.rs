@@ -53,6 +53,8 @@ pub struct ModelSetup {
     pub rename: RenameMap,
     /// X-VLA's domain id of the data (0 for SmolVLA, which has none).
     pub domain_id: i64,
+    /// X-VLA: each client's domain id (`model.client_domain_ids`; empty: `domain_id`).
+    pub client_domain_ids: Vec<i64>,
 }
 
 fn cfg_err(m: String) -> RuntimeError {
@@ -84,9 +86,15 @@ impl ModelSetup {
         if let Some(d) = m.domain_id {
             setup.domain_id = d;
         }
+        setup.client_domain_ids.clone_from(&m.client_domain_ids);
         setup.arch.set_warmup_steps(cfg.train.warmup_steps);
         match &mut setup.arch {
             VlaArch::SmolVla { config: c, .. } => {
+                if !setup.client_domain_ids.is_empty() {
+                    return Err(cfg_err(
+                        "model.client_domain_ids is X-VLA's (SmolVLA has no domains)".into(),
+                    ));
+                }
                 if let Some(v) = m.train_expert_only {
                     c.train_expert_only = v;
                 }
@@ -105,7 +113,9 @@ impl ModelSetup {
                 if let Some(v) = m.freeze_vision_encoder {
                     c.freeze_vision_encoder = v;
                 }
-                check_xvla(c, setup.domain_id)?;
+                for &d in std::iter::once(&setup.domain_id).chain(&setup.client_domain_ids) {
+                    check_xvla(c, d)?;
+                }
             }
         }
         Ok(setup)
@@ -124,6 +134,20 @@ impl ModelSetup {
     /// The pipeline's own steps every batch goes through (X-VLA: ImageNet, domain id).
     pub fn steps(&self) -> ModelSteps {
         self.arch.steps(self.domain_id)
+    }
+
+    /// [`Self::steps`] with client `client`'s domain id.
+    pub fn steps_for(&self, client: usize) -> Result<ModelSteps> {
+        if self.client_domain_ids.is_empty() {
+            return Ok(self.steps());
+        }
+        let d = self.client_domain_ids.get(client).ok_or_else(|| {
+            cfg_err(format!(
+                "model.client_domain_ids names {} clients, not client {client}",
+                self.client_domain_ids.len()
+            ))
+        })?;
+        Ok(self.arch.steps(*d))
     }
 
     /// The host-side normalisation mode of every feature, keyed by the dataset's keys.
@@ -260,6 +284,7 @@ fn tiny_tabletop(cfg: &ExperimentConfig, xvla: bool) -> Result<ModelSetup> {
         init_weights: None,
         rename: RenameMap::new(),
         domain_id: 0,
+        client_domain_ids: Vec::new(),
     })
 }
 
@@ -319,6 +344,7 @@ fn tiny_for_dataset(root: &Path, xvla: bool) -> Result<ModelSetup> {
         init_weights: None,
         rename: RenameMap::new(),
         domain_id: 0,
+        client_domain_ids: Vec::new(),
     })
 }
 
@@ -359,6 +385,7 @@ fn pretrained(init: &Path, tabletop: bool, root: &Path, rename: &RenameMap) -> R
         init_weights: Some(files.weights()),
         rename: rename.clone(),
         domain_id: 0,
+        client_domain_ids: Vec::new(),
     })
 }
 
@@ -386,5 +413,6 @@ fn pretrained_xvla(
         init_weights: Some(init.join("model.safetensors")),
         rename: rename.clone(),
         domain_id,
+        client_domain_ids: Vec::new(),
     })
 }

@@ -28,6 +28,9 @@ fn model_bytes(dir: &Path) -> Vec<u8> {
     std::fs::read(dir.join("model.safetensors")).unwrap()
 }
 
+/// The tiny X-VLA with one embodiment (domain) per client.
+const FULL_MODEL: &str = "preset = \"xvla-tiny\"\nclient_domain_ids = [0, 1, 2]";
+
 /// The full-model experiment, run once per binary; its data and centralized policy are the
 /// LoRA test's start.
 fn full() -> &'static (PathBuf, covla_runtime::ExperimentSummary) {
@@ -35,7 +38,7 @@ fn full() -> &'static (PathBuf, covla_runtime::ExperimentSummary) {
     FULL.get_or_init(|| {
         let data = tmp("xvla-data");
         let out = tmp("xvla-full");
-        let text = smoke_text(&out, &data, "preset = \"xvla-tiny\"", "");
+        let text = smoke_text(&out, &data, FULL_MODEL, "");
         let cfg = ExperimentConfig::from_toml(&text, "test").unwrap();
         let s = run_experiment(&cfg, &RunOptions::default(), &mut quiet()).unwrap();
         (data, s)
@@ -69,6 +72,30 @@ fn every_full_model_run_trains_saves_and_evaluates_an_xvla() {
     // Training moved the weights away from the shared start, differently per strategy.
     let dirs: Vec<Vec<u8>> = s.runs.iter().map(|r| model_bytes(&r.policy_dir)).collect();
     assert!(dirs[0] != dirs[1] && dirs[1] != dirs[2]);
+    // Each client trained its own domain's row of the per-domain action encoder (a domain
+    // no batch names gets no gradient and moves only by the 1e-10 weight decay).
+    let cfg =
+        ExperimentConfig::from_toml(&smoke_text(&tmp("xvla-init"), data, FULL_MODEL, ""), "test")
+            .unwrap();
+    let prep = covla_runtime::experiment::prepare(&cfg, &mut |_| {}).unwrap();
+    let init = prep.model.initial_policy(&cfg, &cfg.runs[0], Device::Cpu).unwrap();
+    let row_moves = |p: &VlaPolicy| -> Vec<f64> {
+        let key = "model.transformer.action_encoder.fc.weight";
+        let a = init.store().to_paramset(|n, _| n == key).unwrap();
+        let b = p.store().to_paramset(|n, _| n == key).unwrap();
+        let (a, b) = (a.get(key).unwrap(), b.get(key).unwrap());
+        let width = a.shape()[1];
+        let (a, b) = (a.data().to_f64_vec(), b.data().to_f64_vec());
+        (0..a.len() / width)
+            .map(|r| (r * width..(r + 1) * width).map(|i| (a[i] - b[i]).abs()).fold(0.0, f64::max))
+            .collect()
+    };
+    // FedAvg's model moves only where some client's gradient does (Co-VLA's proximal term
+    // moves every row).
+    let fedavg = s.runs.iter().find(|r| r.label == "fedavg").unwrap();
+    let trained = load_policy_dir(&fedavg.policy_dir, Device::Cpu).unwrap().policy;
+    let moves = row_moves(&trained);
+    assert!(moves.iter().all(|m| *m > 1e-6), "a client's domain row did not train: {moves:?}");
 }
 
 #[test]
@@ -76,11 +103,8 @@ fn an_xvla_run_resumes_bit_exactly() {
     let (data, s) = full();
     let out = tmp("xvla-resume");
     let runs = "[eval]\nepisodes_per_task = 0\n";
-    let mut cfg = ExperimentConfig::from_toml(
-        &smoke_text(&out, data, "preset = \"xvla-tiny\"", runs),
-        "test",
-    )
-    .unwrap();
+    let mut cfg =
+        ExperimentConfig::from_toml(&smoke_text(&out, data, FULL_MODEL, runs), "test").unwrap();
     cfg.runs.retain(|r| r.label() == "co_vla");
     let stop = RunOptions { stop_after_rounds: Some(1), ..RunOptions::default() };
     assert_eq!(run_experiment(&cfg, &stop, &mut quiet()).unwrap().runs[0].rounds, 1);
