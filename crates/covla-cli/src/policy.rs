@@ -5,6 +5,7 @@ use anyhow::Context;
 use covla_policies::lora::{LoraConfig, LoraModel, LoraTargets};
 use covla_policies::nn::Device;
 use covla_policies::smolvla::{SmolVlaConfig, SmolVlaPolicy, VlmConfig};
+use covla_policies::vla::policy_type;
 
 /// `covla policy ...`.
 #[derive(clap::Subcommand)]
@@ -165,11 +166,6 @@ fn load(
         p.load_peft_adapter(a).with_context(|| format!("loading the adapter {}", a.display()))?;
     }
     Ok(p)
-}
-
-/// The `type` of a policy folder's `config.json` (`smolvla`, `xvla`, ...).
-fn policy_type(dir: &Path) -> anyhow::Result<String> {
-    Ok(covla_policies::vla::policy_type(dir)?)
 }
 
 fn load_xvla(

@@ -4,7 +4,6 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -179,7 +178,7 @@ pub(crate) async fn bind(
 pub(crate) struct CappedIncoming {
     inner: TcpIncoming,
     permits: Arc<Semaphore>,
-    refused: Arc<AtomicU64>,
+    refused: u64,
     last_log: Option<Instant>,
     logged: u64,
 }
@@ -189,7 +188,7 @@ impl CappedIncoming {
         Self {
             inner,
             permits: Arc::new(Semaphore::new(max_connections)),
-            refused: Arc::new(AtomicU64::new(0)),
+            refused: 0,
             last_log: None,
             logged: 0,
         }
@@ -201,7 +200,7 @@ impl CappedIncoming {
         if self.last_log.is_some_and(|t| now.duration_since(t) < Duration::from_secs(1)) {
             return;
         }
-        let total = self.refused.load(Ordering::Relaxed);
+        let total = self.refused;
         tracing::warn!(
             refused = total - self.logged,
             total,
@@ -226,7 +225,7 @@ impl Stream for CappedIncoming {
                         Err(_) => {
                             // Dropping the socket closes it before any byte is read.
                             drop(stream);
-                            self.refused.fetch_add(1, Ordering::Relaxed);
+                            self.refused += 1;
                             self.log_refusals();
                         }
                     }

@@ -113,9 +113,7 @@ impl ModelSetup {
                 if let Some(v) = m.freeze_vision_encoder {
                     c.freeze_vision_encoder = v;
                 }
-                for &d in std::iter::once(&setup.domain_id).chain(&setup.client_domain_ids) {
-                    check_xvla(c, d)?;
-                }
+                check_xvla(c, std::iter::once(&setup.domain_id).chain(&setup.client_domain_ids))?;
             }
         }
         Ok(setup)
@@ -222,8 +220,8 @@ impl ModelSetup {
 }
 
 /// X-VLA's images get ImageNet statistics in their own step, so a normaliser on them would
-/// apply twice; the domain id indexes per-domain tables.
-fn check_xvla(c: &XVlaConfig, domain_id: i64) -> Result<()> {
+/// apply twice; the domain ids index per-domain tables.
+fn check_xvla<'a>(c: &XVlaConfig, domain_ids: impl IntoIterator<Item = &'a i64>) -> Result<()> {
     if let Some((_, m)) = c.normalization_mapping.0.iter().find(|(k, _)| k == "VISUAL")
         && m != "IDENTITY"
     {
@@ -232,9 +230,9 @@ fn check_xvla(c: &XVlaConfig, domain_id: i64) -> Result<()> {
              must be IDENTITY, not {m}"
         )));
     }
-    if domain_id >= c.num_domains {
+    if let Some(d) = domain_ids.into_iter().find(|d| **d >= c.num_domains) {
         return Err(cfg_err(format!(
-            "model.domain_id {domain_id} is not below the X-VLA's num_domains {}",
+            "domain id {d} (model.domain_id / model.client_domain_ids) is not below the X-VLA's num_domains {}",
             c.num_domains
         )));
     }
