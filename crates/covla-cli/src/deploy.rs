@@ -10,7 +10,7 @@ use anyhow::{Context, bail};
 use covla_net::ClientCredential;
 use covla_runtime::ExperimentConfig;
 use covla_runtime::deploy::{
-    ClientRunOptions, DeployProgress, ServerRunOptions, run_client, serve_experiment,
+    ClientCrash, ClientRunOptions, DeployProgress, ServerRunOptions, run_client, serve_experiment,
 };
 
 /// `covla server` flags.
@@ -87,6 +87,16 @@ pub struct ClientArgs {
     /// block (still heartbeating) until killed.
     #[arg(long, hide = true)]
     hang_after_task: Option<usize>,
+    /// Fault injection for tests: `POINT:N` stops the process at POINT (trained, saved,
+    /// uploaded) of the Nth task.
+    #[arg(long, hide = true, value_parser = parse_crash)]
+    crash_at: Option<(ClientCrash, usize)>,
+}
+
+fn parse_crash(s: &str) -> Result<(ClientCrash, usize), String> {
+    let (point, n) = s.split_once(':').ok_or_else(|| format!("{s:?}: expected POINT:N"))?;
+    let n = n.parse().map_err(|_| format!("{s:?}: N must be a task count"))?;
+    Ok((point.parse()?, n))
 }
 
 fn report(p: DeployProgress) {
@@ -166,6 +176,7 @@ pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
         stop_after: a.stop_after,
         reconnect: Duration::from_secs_f64(a.reconnect_s),
         hang_after_task: a.hang_after_task,
+        crash_at: a.crash_at,
         stats: a.stats.clone(),
     };
     let s = run_client(&cfg, &a.run, &credential, &opts, &mut report)

@@ -1,7 +1,8 @@
 //! Faults in a deployment on loopback over TLS: a server killed and resumed from its
 //! checkpoint (the clients reconnect, repeat the round it lost, and the result is still
-//! bit-identical to `covla simulate`'s), and a client killed mid-round (the run goes on
-//! without it and takes it back when it returns with its state).
+//! bit-identical to `covla simulate`'s), a client killed mid-round (the run goes on
+//! without it and takes it back when it returns with its state), and clients killed at each
+//! step of a round (still bit-identical: each restarts from the state the server holds).
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod common;
@@ -16,7 +17,7 @@ use common::{
     start_server, tempdir, tensors, write_experiment,
 };
 
-/// The two tests share one recording of the demonstrations and one PKI, and run one at a
+/// The three tests share one recording of the demonstrations and one PKI, and run one at a
 /// time: each is four processes on a small machine, and the second has a short deadline.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -35,7 +36,7 @@ struct Fixture {
 /// test leaves it for a look).
 fn done(f: &Fixture) {
     static PASSED: AtomicUsize = AtomicUsize::new(0);
-    if PASSED.fetch_add(1, Ordering::SeqCst) + 1 == 2 {
+    if PASSED.fetch_add(1, Ordering::SeqCst) + 1 == 3 {
         let _ = std::fs::remove_dir_all(&f.dir);
     }
 }
@@ -239,6 +240,57 @@ fn client_killed_mid_round_rejoins_later() {
         };
         assert!(values.iter().all(|v| v.is_finite()), "{name} is not finite");
     }
+    let _ = std::fs::remove_dir_all(&out);
+    done(f);
+}
+
+/// Each client is stopped once at a different point of a round, the way a kill would stop
+/// it, and started again on its state folder: client 0 right after the server accepted its
+/// round-1 upload (before this fix it had not yet saved the state that upload came from, so
+/// it redid round 2 from its state before round 1 while the server held its round-1
+/// contribution), client 1 after saving its round-2 state but before uploading it, client 2
+/// after training round 3 but before saving anything. Each task names the round whose state
+/// the server holds from the client, so every restarted client starts from exactly that
+/// state: the final model is the uninterrupted simulation's, bit for bit.
+#[test]
+fn clients_killed_at_every_step_of_a_round_agree_with_the_server() {
+    let _one = SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let f = fixture();
+    let tag = "crash";
+    let out = f.dir.join(tag);
+    let run_dir = out.join("runs/co_vla");
+    let (mut server, port) = start_server(&server_args(f, &f.exp, "127.0.0.1:0", &out));
+    let state = |i: usize| f.dir.join(format!("{tag}-state-{i}"));
+    let args = |i: usize| {
+        let cred = credential_for_port(&f.dir, tag, i, port);
+        client_args(f, &f.exp, &cred, i, &state(i))
+    };
+    let points = ["uploaded:1", "saved:2", "trained:3"];
+    let mut clients: Vec<Proc> = (0..3)
+        .map(|i| {
+            let mut a = args(i);
+            a.extend(["--crash-at".to_owned(), points[i].to_owned()]);
+            spawn(&format!("client {i}"), &a)
+        })
+        .collect();
+    let limit = Duration::from_secs(180);
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(!c.wait_for(limit), "client {i} did not crash:\n{}", c.output());
+        assert!(c.printed("fault injection: crashing"), "client {i}");
+        *c = spawn(&format!("client {i} again"), &args(i));
+    }
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(c.wait_for(limit), "client {i} failed:\n{}", c.output());
+    }
+    assert!(server.wait_for(limit), "the server failed:\n{}", server.output());
+    assert!(clients[0].printed("states after rounds [0, 1] restored"), "client 0's state");
+    assert!(
+        clients[1].printed("round 2 again") && clients[1].printed("state after round 1"),
+        "client 1 did not drop its never-uploaded round-2 state:\n{}",
+        clients[1].output()
+    );
+    assert_eq!(participants(&run_dir.join("metrics.jsonl")), vec![(1, 3.0), (2, 3.0), (3, 3.0)]);
+    assert_same_tensors(&run_dir.join("policy/model.safetensors"), &tensors(&f.sim_model));
     let _ = std::fs::remove_dir_all(&out);
     done(f);
 }

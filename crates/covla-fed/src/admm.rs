@@ -389,6 +389,12 @@ impl ServerStrategy for CoVlaServer {
         })
     }
 
+    fn broadcast_is_shared(&self) -> bool {
+        // Only the sample-weighted loss scale differs between clients.
+        let first = self.clients.first().map(|c| c.num_samples);
+        !self.cfg.sample_weighted || self.clients.iter().all(|c| Some(c.num_samples) == first)
+    }
+
     fn upload_spec(&self, _client: usize) -> Result<ParamSpec, FedError> {
         Ok(self.z.spec())
     }

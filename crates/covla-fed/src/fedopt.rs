@@ -188,6 +188,10 @@ impl ServerStrategy for FedOptServer {
         Ok(Broadcast { round: self.round, params: self.z.clone(), loss_scale: 1.0 })
     }
 
+    fn broadcast_is_shared(&self) -> bool {
+        true
+    }
+
     fn upload_spec(&self, _client: usize) -> Result<ParamSpec, FedError> {
         Ok(self.z.spec())
     }

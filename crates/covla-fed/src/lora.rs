@@ -320,6 +320,9 @@ impl ServerStrategy for FloraServer {
         }
         Ok(Broadcast { round: self.round, params, loss_scale: 1.0 })
     }
+    fn broadcast_is_shared(&self) -> bool {
+        true
+    }
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
         let rank = self.cfg.rank_of(client, self.mods[0].rank);
         let mut tensors = lora_spec(&self.mods, rank, self.dtype);

@@ -255,6 +255,10 @@ impl ServerStrategy for RobustServer {
         self.inner.broadcast(client)
     }
 
+    fn broadcast_is_shared(&self) -> bool {
+        self.inner.broadcast_is_shared()
+    }
+
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
         self.inner.upload_spec(client)
     }

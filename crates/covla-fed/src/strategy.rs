@@ -17,6 +17,11 @@ pub trait ServerStrategy: Send {
     fn round(&self) -> u64;
     /// The message for `client` this round.
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError>;
+    /// Whether `broadcast` gives every client the same message this round, so that a
+    /// transport may build, encode and hold it once for all of them.
+    fn broadcast_is_shared(&self) -> bool {
+        false
+    }
     /// The layout `client`'s upload must have this round.
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError>;
     /// Aggregates the uploads of the clients that took part. All uploads are validated first;

@@ -204,3 +204,49 @@ fn sora_server_thresholds_gates_by_lambda_over_n_rho() {
     let err = CoVlaServer::new(cfg, no_gates, vec![ClientInfo { num_samples: 1 }]).unwrap_err();
     assert!(err.to_string().contains("SoRA gates"), "{err}");
 }
+
+/// A strategy that calls its broadcast shared must give every client the same message (the
+/// runtime then encodes it once for all of them); FlexLoRA's per-rank factors and Co-VLA's
+/// sample-weighted loss scale over unequal clients are not shared.
+#[test]
+fn shared_broadcasts_are_the_same_message_for_every_client() {
+    let mut rng = StdRng::seed_from_u64(3);
+    let n = 4;
+    let mut init = adapter("l", &rand_mat(2, n, &mut rng), &Mat::zeros(5, 2), None);
+    init.insert("head", vec![2], Role::Full, Data::F64(vec![0.5, -1.0])).unwrap();
+    init.insert("l.weight", vec![5, n], Role::Frozen, Data::F64(rand_mat(5, n, &mut rng).data))
+        .unwrap();
+    let unequal: Vec<ClientInfo> =
+        [10u64, 30, 60].iter().map(|&n| ClientInfo { num_samples: n }).collect();
+    let equal = vec![ClientInfo { num_samples: 7 }; 3];
+    let lora = LoraStrategyConfig { lora_alpha: 8.0, ranks: vec![2, 1, 2], seed: 0 };
+    let weighted = CoVlaConfig { sample_weighted: true, ..CoVlaConfig::default() };
+    let servers: Vec<(&str, Box<dyn ServerStrategy>, bool)> = vec![
+        (
+            "co_vla",
+            Box::new(
+                CoVlaServer::new(CoVlaConfig::default(), init.clone(), unequal.clone()).unwrap(),
+            ),
+            true,
+        ),
+        (
+            "co_vla weighted, equal",
+            Box::new(CoVlaServer::new(weighted, init.clone(), equal).unwrap()),
+            true,
+        ),
+        (
+            "co_vla weighted, unequal",
+            Box::new(CoVlaServer::new(weighted, init.clone(), unequal.clone()).unwrap()),
+            false,
+        ),
+        ("flora", Box::new(FloraServer::new(lora.clone(), &init, unequal.clone()).unwrap()), true),
+        ("flexlora", Box::new(FlexLoraServer::new(lora, &init, unequal.clone()).unwrap()), false),
+    ];
+    for (name, server, shared) in servers {
+        assert_eq!(server.broadcast_is_shared(), shared, "{name}");
+        let all: Vec<_> = (0..3).map(|i| server.broadcast(i).unwrap()).collect();
+        let same =
+            all.iter().all(|b| b.params == all[0].params && b.loss_scale == all[0].loss_scale);
+        assert_eq!(same, shared, "{name}: broadcasts {}", if same { "equal" } else { "differ" });
+    }
+}

@@ -204,7 +204,14 @@ impl FedClient {
         })?;
         let payload = decompress(&wire, compression, limit)?;
         let deadline = UNIX_EPOCH + Duration::from_millis(header.deadline_unix_ms);
-        let task = Task { kind, steps: header.steps, deadline, payload };
+        let task = Task {
+            kind,
+            steps: header.steps,
+            deadline,
+            payload: payload.into(),
+            slot: header.slot,
+            base_round: header.base_round,
+        };
         Ok(Some(Assignment::Task { round: header.round, task }))
     }
 

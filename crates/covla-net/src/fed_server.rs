@@ -9,7 +9,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use crate::auth::{AuthLayer, ClientId, TokenRegistry};
 use crate::compress::decompress;
-use crate::hub::{Hub, Offer, Received};
+use crate::hub::{Hub, JoinRefusal, Offer, Received};
 use crate::proto::federation as pb;
 use crate::proto::federation::federation_server::{Federation, FederationServer};
 use crate::transport::{RunningServer, ServerOptions, bind, server_builder};
@@ -75,7 +75,13 @@ type TaskStream = Pin<Box<dyn Stream<Item = Result<pb::TaskChunk, Status>> + Sen
 impl Federation for Service {
     async fn join(&self, req: Request<pb::JoinRequest>) -> Result<Response<pb::JoinReply>, Status> {
         let id = caller(&req)?;
-        let reply = self.hub.join(&id, req.get_ref()).map_err(|r| refused("Join", &id, r))?;
+        let reply = self.hub.join(&id, req.get_ref()).map_err(|r| match r {
+            JoinRefusal::Invalid(r) => refused("Join", &id, r),
+            JoinRefusal::TooOften(r) => {
+                tracing::warn!(client = id, reason = %r, "refused Join");
+                Status::resource_exhausted(r)
+            }
+        })?;
         tracing::info!(client = id, num_samples = req.get_ref().num_samples, "joined");
         Ok(Response::new(reply))
     }

@@ -36,6 +36,10 @@ pub struct HubConfig {
     /// NextTask calls one client may have open at once (one long poll, plus one while a
     /// reconnect overlaps the old call); more are refused.
     pub max_task_streams_per_client: usize,
+    /// Joins one client may make per minute (a reconnecting client joins once per outage);
+    /// more are refused with RESOURCE_EXHAUSTED, so a client re-joining in a loop costs the
+    /// server one refused call each time and disturbs no one else.
+    pub max_joins_per_minute: u32,
 }
 
 impl Default for HubConfig {
@@ -51,6 +55,7 @@ impl Default for HubConfig {
             compression: Compression::None,
             upload_idle_timeout: Duration::from_secs(60),
             max_task_streams_per_client: 2,
+            max_joins_per_minute: 30,
         }
     }
 }
@@ -90,8 +95,13 @@ pub struct Task {
     pub steps: u64,
     /// When the upload must have arrived.
     pub deadline: SystemTime,
-    /// Opaque payload (safetensors bytes).
-    pub payload: Vec<u8>,
+    /// Opaque payload (safetensors bytes). Tasks of one round that share these bytes are
+    /// compressed and held once.
+    pub payload: Bytes,
+    /// The client's federation slot.
+    pub slot: u64,
+    /// The round whose state the server holds from this client (0: none).
+    pub base_round: u64,
 }
 
 /// An accepted upload.
@@ -113,8 +123,12 @@ pub struct Hub {
 struct Inner {
     config: HubConfig,
     state: Mutex<State>,
-    // Bumped on every change; waiters re-check their condition when it moves.
+    // Bumped when a client joins or an upload lands: the coordinator's waits re-check then.
+    // A client's long poll waits on its own channel (`ClientEntry::wake`) instead, so neither
+    // uploads nor joins wake the other clients' polls.
     tick: watch::Sender<u64>,
+    // Times a long poll woke to re-check its condition (a cost the scale test bounds).
+    poll_wakeups: std::sync::atomic::AtomicU64,
 }
 
 #[derive(Debug, Default)]
@@ -134,6 +148,10 @@ struct ClientEntry {
     software: String,
     last_seen: Instant,
     last_seen_wall: SystemTime,
+    /// Bumped when this client's long poll has something new: a task for it, or STOP.
+    wake: watch::Sender<u64>,
+    /// Start of the current one-minute join window and the joins in it.
+    join_window: (Instant, u32),
 }
 
 #[derive(Debug)]
@@ -142,6 +160,8 @@ struct Pending {
     steps: u64,
     deadline: SystemTime,
     wire: Bytes,
+    slot: u64,
+    base_round: u64,
     uploading: bool,
     uploaded: bool,
 }
@@ -156,11 +176,27 @@ pub(crate) enum Offer {
 /// Why a call was refused, for the log and the client.
 pub(crate) type Refusal = String;
 
+/// Why a Join was refused.
+#[derive(Debug)]
+pub(crate) enum JoinRefusal {
+    /// The request does not fit the run (version, layout).
+    Invalid(Refusal),
+    /// The client joined too often lately.
+    TooOften(Refusal),
+}
+
 impl Hub {
     /// A hub with no clients and no round yet.
     pub fn new(config: HubConfig) -> Self {
         let (tick, _) = watch::channel(0);
-        Self { inner: Arc::new(Inner { config, state: Mutex::new(State::default()), tick }) }
+        Self {
+            inner: Arc::new(Inner {
+                config,
+                state: Mutex::new(State::default()),
+                tick,
+                poll_wakeups: std::sync::atomic::AtomicU64::new(0),
+            }),
+        }
     }
 
     /// The hub's configuration.
@@ -176,6 +212,29 @@ impl Hub {
 
     fn notify(&self) {
         self.inner.tick.send_modify(|t| *t = t.wrapping_add(1));
+    }
+
+    fn wake(entry: &ClientEntry) {
+        entry.wake.send_modify(|t| *t = t.wrapping_add(1));
+    }
+
+    /// How many times a client's long poll was woken to re-check for work, since the start:
+    /// once per task or STOP for that client, never for other clients' joins or uploads.
+    pub fn poll_wakeups(&self) -> u64 {
+        self.inner.poll_wakeups.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Bytes of task payloads the hub holds for the current round, each shared buffer
+    /// counted once: one model's worth when every client gets the same broadcast.
+    pub fn held_task_bytes(&self) -> u64 {
+        let state = self.lock();
+        let mut seen = std::collections::BTreeSet::new();
+        state
+            .tasks
+            .values()
+            .filter(|t| seen.insert((t.wire.as_ptr() as usize, t.wire.len())))
+            .map(|t| t.wire.len() as u64)
+            .sum()
     }
 
     /// Waits until the state changes or `until` passes; false when the time is up.
@@ -234,20 +293,37 @@ impl Hub {
             let state = self.lock();
             validate_dispatch(&state, round, &tasks, max)?;
         }
-        // Compression runs outside the lock: it can take seconds on large payloads.
+        // Compression runs outside the lock: it can take seconds on large payloads. Tasks
+        // sharing one payload buffer share one wire buffer too, so a round's broadcast is
+        // compressed and held once however many clients it goes to.
         let mut prepared = BTreeMap::new();
+        let mut wires: BTreeMap<(usize, usize), Bytes> = BTreeMap::new();
         for (id, task) in tasks {
-            let wire = Bytes::from(compress(&task.payload, self.inner.config.compression)?);
+            let key = (task.payload.as_ptr() as usize, task.payload.len());
+            let wire = match wires.get(&key) {
+                Some(w) => w.clone(),
+                None => {
+                    let w = match self.inner.config.compression {
+                        Compression::None => task.payload.clone(),
+                        c => Bytes::from(compress(&task.payload, c)?),
+                    };
+                    wires.insert(key, w.clone());
+                    w
+                }
+            };
             let pending = Pending {
                 kind: task.kind,
                 steps: task.steps,
                 deadline: task.deadline,
                 wire,
+                slot: task.slot,
+                base_round: task.base_round,
                 uploading: false,
                 uploaded: false,
             };
             prepared.insert(id, pending);
         }
+        drop(wires);
         let mut state = self.lock();
         if round <= state.round {
             return Err(NetError::Coordinator(format!(
@@ -259,9 +335,13 @@ impl Hub {
         state.closed = false;
         state.tasks = prepared;
         state.uploads.clear();
+        for id in state.tasks.keys() {
+            if let Some(c) = state.clients.get(id) {
+                Self::wake(c);
+            }
+        }
         drop(state);
         tracing::info!(round, "dispatched");
-        self.notify();
         Ok(())
     }
 
@@ -312,7 +392,10 @@ impl Hub {
 
     /// Ends the run: every client's next (or pending) NextTask returns STOP.
     pub fn stop(&self) {
-        self.lock().stopped = true;
+        let mut state = self.lock();
+        state.stopped = true;
+        state.clients.values().for_each(Self::wake);
+        drop(state);
         tracing::info!("run stopped");
         self.notify();
     }
@@ -328,29 +411,62 @@ impl Hub {
         }
     }
 
-    pub(crate) fn join(&self, id: &str, req: &pb::JoinRequest) -> Result<pb::JoinReply, Refusal> {
+    pub(crate) fn join(
+        &self,
+        id: &str,
+        req: &pb::JoinRequest,
+    ) -> Result<pb::JoinReply, JoinRefusal> {
         if req.protocol_version != PROTOCOL_VERSION {
-            return Err(format!(
+            return Err(JoinRefusal::Invalid(format!(
                 "protocol version {} is not supported (server speaks {PROTOCOL_VERSION})",
                 req.protocol_version
-            ));
+            )));
         }
         if let Some(expected) = &self.inner.config.layout_digest
             && *expected != req.layout_digest
         {
-            return Err(format!(
+            return Err(JoinRefusal::Invalid(format!(
                 "layout digest {:?} differs from the run's {expected:?}",
                 req.layout_digest
-            ));
+            )));
         }
-        let entry = ClientEntry {
-            num_samples: req.num_samples,
-            layout_digest: req.layout_digest.clone(),
-            software: req.client_software.clone(),
-            last_seen: Instant::now(),
-            last_seen_wall: SystemTime::now(),
-        };
-        self.lock().clients.insert(id.to_owned(), entry);
+        let now = Instant::now();
+        let limit = self.inner.config.max_joins_per_minute.max(1);
+        let mut state = self.lock();
+        match state.clients.get_mut(id) {
+            Some(c) => {
+                // A re-join keeps the client's wake channel, so a long poll it still has
+                // open (a reconnect overlapping the old call) keeps working.
+                let (start, n) = &mut c.join_window;
+                if now.duration_since(*start) >= Duration::from_secs(60) {
+                    (*start, *n) = (now, 0);
+                }
+                if *n >= limit {
+                    return Err(JoinRefusal::TooOften(format!(
+                        "at most {limit} joins per minute per client"
+                    )));
+                }
+                *n += 1;
+                c.num_samples = req.num_samples;
+                c.layout_digest.clone_from(&req.layout_digest);
+                c.software.clone_from(&req.client_software);
+                c.last_seen = now;
+                c.last_seen_wall = SystemTime::now();
+            }
+            None => {
+                let entry = ClientEntry {
+                    num_samples: req.num_samples,
+                    layout_digest: req.layout_digest.clone(),
+                    software: req.client_software.clone(),
+                    last_seen: now,
+                    last_seen_wall: SystemTime::now(),
+                    wake: watch::channel(0).0,
+                    join_window: (now, 1),
+                };
+                state.clients.insert(id.to_owned(), entry);
+            }
+        }
+        drop(state);
         self.notify();
         let interval = self.inner.config.heartbeat_interval;
         Ok(pb::JoinReply {
@@ -375,7 +491,10 @@ impl Hub {
         after_round: u64,
     ) -> Result<Option<Offer>, Refusal> {
         let until = tokio::time::Instant::now() + self.inner.config.long_poll;
-        let mut rx = self.inner.tick.subscribe();
+        let mut rx = match self.lock().clients.get(id) {
+            Some(c) => c.wake.subscribe(),
+            None => return Err("join first".to_owned()),
+        };
         loop {
             rx.borrow_and_update();
             {
@@ -402,6 +521,8 @@ impl Hub {
                             TaskKind::Eval => pb::TaskKind::Eval,
                         }
                         .into(),
+                        slot: task.slot,
+                        base_round: task.base_round,
                     };
                     return Ok(Some(Offer::Task { header, wire: task.wire.clone() }));
                 }
@@ -409,6 +530,7 @@ impl Hub {
             if !Self::wait_change(&mut rx, until).await {
                 return Ok(None);
             }
+            self.inner.poll_wakeups.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         }
     }
 

@@ -10,7 +10,7 @@
 //!
 //! | call | what |
 //! |---|---|
-//! | `Join(JoinRequest)` → `JoinReply` | registers the caller; `protocol_version` must equal [`PROTOCOL_VERSION`], `layout_digest` must equal the run's when the hub has one |
+//! | `Join(JoinRequest)` → `JoinReply` | registers the caller; `protocol_version` must equal [`PROTOCOL_VERSION`], `layout_digest` must equal the run's when the hub has one; at most [`HubConfig::max_joins_per_minute`] per client (RESOURCE_EXHAUSTED past it) |
 //! | `Heartbeat` → `HeartbeatReply{server_round}` | keeps the client *connected*; sent every `heartbeat_interval_ms` by a background task |
 //! | `NextTask(TaskRequest{after_round})` → `stream TaskChunk` | long poll for a task of a later round (or STOP) |
 //! | `Upload(stream UploadChunk)` → `UploadReply{accepted, reason}` | the answer to a task |
@@ -21,10 +21,14 @@
 //! ## A round
 //!
 //! 1. The coordinator waits for clients ([`Hub::wait_for_clients`]), then
-//!    [`Hub::dispatch`]es round `r`: one [`Task`] (kind, steps, deadline, payload) per chosen
-//!    client. Rounds strictly increase.
+//!    [`Hub::dispatch`]es round `r`: one [`Task`] (kind, steps, deadline, payload, the
+//!    client's slot, and `base_round`: the round whose state the server holds from that
+//!    client) per chosen client. Rounds strictly increase. Tasks whose payloads are one
+//!    buffer (the same broadcast for everyone) are compressed and held once
+//!    ([`Hub::held_task_bytes`]), and only the clients given a task are woken.
 //! 2. Each client's pending `NextTask(after_round = r - 1)` returns: a `TaskHeader` chunk
-//!    (`round, steps, deadline_unix_ms, payload_bytes, compression, kind`), then the payload in
+//!    (`round, steps, deadline_unix_ms, payload_bytes, compression, kind, slot, base_round`),
+//!    then the payload in
 //!    chunks of [`HubConfig::chunk_bytes`] (1 MiB by default, [`MAX_CHUNK_BYTES`] at most). A
 //!    long poll that finds nothing within [`HubConfig::long_poll`] ends with an empty stream
 //!    and the client asks again, so idle middleboxes never see a call open for long.
@@ -162,7 +166,7 @@ pub use transport::{
 };
 
 /// Version of the federation protocol; Join refuses clients speaking another.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// Default payload chunk size on both streams.
 pub const DEFAULT_CHUNK_BYTES: usize = 1 << 20;

@@ -69,7 +69,14 @@ async fn raw(
 }
 
 fn task(payload: Vec<u8>, deadline: SystemTime) -> Task {
-    Task { kind: TaskKind::Train, steps: 7, deadline, payload }
+    Task {
+        kind: TaskKind::Train,
+        steps: 7,
+        deadline,
+        payload: payload.into(),
+        slot: 0,
+        base_round: 0,
+    }
 }
 
 fn metrics(loss: f64) -> BTreeMap<String, f64> {
@@ -152,7 +159,7 @@ async fn full_round_with_three_clients() {
         let ms = |t: SystemTime| t.duration_since(SystemTime::UNIX_EPOCH).unwrap().as_millis();
         assert_eq!(ms(task.deadline), ms(deadline));
         // Uploads are the client's own bytes, so a mix-up between clients would show.
-        let mut back = task.payload.clone();
+        let mut back = task.payload.to_vec();
         back.reverse();
         back.truncate(2_500_000 + i);
         if i == 1 {
@@ -329,7 +336,7 @@ async fn long_poll_waits_for_a_later_dispatch() {
     });
     match a.next_task(0).await.unwrap() {
         Assignment::Task { round, task } => {
-            assert_eq!((round, task.payload.as_slice()), (3, &b"later"[..]))
+            assert_eq!((round, &task.payload[..]), (3, &b"later"[..]))
         }
         Assignment::Stop => panic!("unexpected stop"),
     }
@@ -411,7 +418,7 @@ fn blocking_round_trip_and_heartbeat_lapse() {
         let Assignment::Task { round, task } = c.next_task(0).unwrap() else { panic!("stop") };
         // Longer than the heartbeat timeout: only the background heartbeat keeps it connected.
         std::thread::sleep(Duration::from_secs(4));
-        let mut out = task.payload.clone();
+        let mut out = task.payload.to_vec();
         out.push(round as u8);
         c.upload(round, &out, &BTreeMap::new()).unwrap();
         assert_eq!(c.next_task(round).unwrap(), Assignment::Stop);
@@ -492,4 +499,39 @@ async fn next_task_streams_are_limited_per_client() {
     p1.await.unwrap().unwrap();
     p2.await.unwrap().unwrap();
     poll().await.unwrap().unwrap();
+}
+
+/// A client re-joining in a loop is refused past `max_joins_per_minute` with
+/// RESOURCE_EXHAUSTED, and its joins wake no other client's long poll: another client's
+/// poll still ends at its own timeout, with nothing, and that client joins as usual.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_rejoining_in_a_loop_is_refused_and_disturbs_no_one() {
+    let config = HubConfig {
+        long_poll: Duration::from_secs(2),
+        max_joins_per_minute: 3,
+        ..HubConfig::default()
+    };
+    let fed = start(config, 2).await;
+    let mut other = joined(&fed, 1, ClientOptions::default()).await;
+    let wakeups = fed.hub.poll_wakeups();
+    let poll = tokio::spawn(async move { other.next_task(0).await.unwrap() });
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let mut looping = FedClient::connect(&fed.creds[0], ClientOptions::default()).await.unwrap();
+    for _ in 0..3 {
+        looping.join(1, "").await.unwrap();
+    }
+    let e = looping.join(1, "").await.unwrap_err();
+    match &e {
+        NetError::Rpc { status, .. } => {
+            assert_eq!(status.code(), Code::ResourceExhausted, "{e}");
+            assert!(status.message().contains("3 joins per minute"), "{e}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    assert_eq!(fed.hub.poll_wakeups(), wakeups, "the joins woke another client's long poll");
+    // The other client's poll is still open (no task, no STOP): stop the run to end it.
+    assert!(!poll.is_finished());
+    fed.hub.stop();
+    assert_eq!(poll.await.unwrap(), Assignment::Stop);
+    assert_eq!(fed.hub.clients().len(), 2);
 }

@@ -10,6 +10,7 @@
 //! generation: the previous one or the new one. [`probe`] refuses a folder that holds state
 //! but no valid pointer, so `--resume` never silently starts over.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -36,6 +37,10 @@ pub struct Checkpoint {
     pub bytes_up: u64,
     /// Training seconds so far.
     pub wall_s: f64,
+    /// A deployment's record of each client's last aggregated upload (client index to hub
+    /// round), so that a resumed server still tells each client which of its states to start
+    /// from; empty in a simulation.
+    pub client_rounds: BTreeMap<usize, u64>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -47,6 +52,8 @@ struct Meta {
     bytes_down: u64,
     bytes_up: u64,
     wall_s: f64,
+    #[serde(default)]
+    client_rounds: BTreeMap<usize, u64>,
 }
 
 const META: &str = "checkpoint.json";
@@ -226,6 +233,7 @@ fn save_generation(dir: &Path, ck: &Checkpoint) -> Result<()> {
         bytes_down: ck.bytes_down,
         bytes_up: ck.bytes_up,
         wall_s: ck.wall_s,
+        client_rounds: ck.client_rounds.clone(),
     };
     let text =
         serde_json::to_string_pretty(&meta).map_err(|e| RuntimeError::Checkpoint(e.to_string()))?;
@@ -314,6 +322,7 @@ pub fn load(dir: &Path, label: &str, clients: usize) -> Result<Checkpoint> {
         bytes_down: meta.bytes_down,
         bytes_up: meta.bytes_up,
         wall_s: meta.wall_s,
+        client_rounds: meta.client_rounds,
     })
 }
 
@@ -343,6 +352,7 @@ mod tests {
             bytes_down: 1,
             bytes_up: 2,
             wall_s: 3.0,
+            client_rounds: BTreeMap::from([(1, 4)]),
         }
     }
 

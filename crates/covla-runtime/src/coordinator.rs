@@ -157,10 +157,22 @@ impl Coordinator {
         let t0 = Instant::now();
         let mut tasks = Vec::with_capacity(participants.len());
         let mut bytes_down = 0u64;
+        // One model's worth of broadcast whatever the number of clients, when they all get
+        // the same message: built and encoded once, the bytes shared by every task.
+        let mut shared: Option<bytes::Bytes> = None;
         for &i in participants {
-            let payload = encode_broadcast(&self.server.broadcast(i)?, i);
+            let payload = match &shared {
+                Some(p) => p.clone(),
+                None => {
+                    let p = bytes::Bytes::from(encode_broadcast(&self.server.broadcast(i)?));
+                    if self.server.broadcast_is_shared() {
+                        shared = Some(p.clone());
+                    }
+                    p
+                }
+            };
             bytes_down += payload.len() as u64;
-            tasks.push((i, TaskMsg { round, steps: self.local_steps, payload }));
+            tasks.push((i, TaskMsg { round, steps: self.local_steps, client: i, payload }));
         }
         let t1 = Instant::now();
         let results = transport.exchange(round, tasks)?;

@@ -49,7 +49,7 @@ use covla_net::{
     HubConfig, NetError, RegistryFile, ServerOptions, ServerSecurity, Task, TaskKind,
     TokenRegistry,
 };
-use covla_params::st::{self, Limits};
+use covla_params::st;
 use covla_policies::nn::{self, Device};
 use covla_policies::train::VlaTrainer;
 use covla_report::{MetricsLog, Record};
@@ -64,7 +64,7 @@ use crate::experiment::{
 };
 use crate::model::ModelSetup;
 use crate::node::{ClientNode, DeviceWorker, SourceSlot};
-use crate::protocol::{ResultMsg, TaskMsg, decode_broadcast};
+use crate::protocol::{ResultMsg, TaskMsg};
 use crate::source::DatasetSource;
 
 /// What can go wrong in a deployment.
@@ -121,6 +121,19 @@ pub struct GrpcTransport<'a> {
     pub deadline: Duration,
     /// Fewest uploads a round needs (the coordinator's `min_clients`).
     pub min_uploads: usize,
+    /// Each client's last aggregated upload, as a hub round (absent: none yet): every task
+    /// names it, so a client starts from the state the server holds from it, whatever it
+    /// saved later (see [`run_client`]).
+    pub client_rounds: BTreeMap<usize, u64>,
+}
+
+impl GrpcTransport<'_> {
+    /// Records the clients whose uploads `report` aggregated.
+    pub fn record(&mut self, report: &covla_fed::AggregateReport) {
+        for &i in &report.participants {
+            self.client_rounds.insert(i, hub_round(report.round));
+        }
+    }
 }
 
 impl Transport for GrpcTransport<'_> {
@@ -155,6 +168,8 @@ impl Transport for GrpcTransport<'_> {
                             steps: t.steps as u64,
                             deadline,
                             payload: t.payload,
+                            slot: i as u64,
+                            base_round: self.client_rounds.get(&i).copied().unwrap_or(0),
                         },
                     ));
                 }
@@ -361,12 +376,14 @@ pub fn serve_experiment(
     let mut start_round = 0usize;
     let mut bytes = (0u64, 0u64);
     let mut wall_offset = 0.0;
+    let mut client_rounds = BTreeMap::new();
     if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path)? {
         let ck = checkpoint::load(&ckpt_dir, &label, 0)?;
         coord.server.restore(&ck.server)?;
         start_round = ck.round;
         bytes = (ck.bytes_down, ck.bytes_up);
         wall_offset = ck.wall_s;
+        client_rounds = ck.client_rounds;
         progress(DeployProgress::Phase(format!("{label}: resumed after round {start_round}")));
     }
     let report = |e: covla_report::MetricsError| RuntimeError::Report(e.to_string());
@@ -381,6 +398,7 @@ pub fn serve_experiment(
         ids: ids.clone(),
         deadline: Duration::from_secs_f64(cfg.federation.round_deadline_s.max(1.0)),
         min_uploads: min_clients,
+        client_rounds,
     };
     let t_run = Instant::now();
     let mut round = start_round;
@@ -393,6 +411,7 @@ pub fn serve_experiment(
             &mut covla_fed::sim::rng(covla_tabletop::rng::derive_seed(seed, &[2, round as u64])),
         );
         let outcome = coord.round(&participants, &mut transport)?;
+        transport.record(&outcome.report);
         round += 1;
         bytes.0 += outcome.bytes_down;
         bytes.1 += outcome.bytes_up;
@@ -419,6 +438,7 @@ pub fn serve_experiment(
                     bytes_down: bytes.0,
                     bytes_up: bytes.1,
                     wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
+                    client_rounds: transport.client_rounds.clone(),
                 },
             )?;
         }
@@ -510,9 +530,38 @@ pub struct ClientRunOptions {
     /// Fault injection for tests: on receiving its Nth task the client neither trains nor
     /// uploads, and blocks (still heartbeating) until it is killed.
     pub hang_after_task: Option<usize>,
+    /// Fault injection for tests: the process exits with [`CRASH_EXIT_CODE`] at this point
+    /// of its Nth task, as a kill would stop it.
+    pub crash_at: Option<(ClientCrash, usize)>,
     /// The federation's `meta/stats.json` (the file the server saves its processors from), so
     /// every site normalises alike; `None`: this site's own dataset's stats.
     pub stats: Option<PathBuf>,
+}
+
+/// Exit status of a client stopped by [`ClientRunOptions::crash_at`].
+pub const CRASH_EXIT_CODE: i32 = 86;
+
+/// Where [`ClientRunOptions::crash_at`] stops a client within a round.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClientCrash {
+    /// After local training, before the state is saved.
+    Trained,
+    /// After the state is saved, before the upload.
+    Saved,
+    /// After the server accepted the upload.
+    Uploaded,
+}
+
+impl std::str::FromStr for ClientCrash {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "trained" => Ok(Self::Trained),
+            "saved" => Ok(Self::Saved),
+            "uploaded" => Ok(Self::Uploaded),
+            _ => Err(format!("crash point {s:?}: one of trained, saved, uploaded")),
+        }
+    }
 }
 
 /// What a client did.
@@ -573,7 +622,8 @@ fn load_client_state(dir: &Path, file: &str) -> crate::Result<Option<(StrategySt
 
 /// Whether a failed call may succeed once the server is back: it is down or restarting
 /// (refused connections, reset streams), or it restarted and no longer knows this client
-/// (its hub answers "join first"). Refused credentials, versions or uploads are final.
+/// (its hub answers "join first"), or it asks the client to slow down (RESOURCE_EXHAUSTED).
+/// Refused credentials, versions or uploads are final.
 pub fn is_transient(e: &NetError) -> bool {
     use tonic::Code;
     match e {
@@ -586,7 +636,9 @@ pub fn is_transient(e: &NetError) -> bool {
             | Code::Internal
             | Code::Cancelled
             | Code::Aborted
-            | Code::DeadlineExceeded => true,
+            | Code::DeadlineExceeded
+            // The server's rate limits (joins per minute, NextTask calls): back off, retry.
+            | Code::ResourceExhausted => true,
             Code::FailedPrecondition => status.message() == "join first",
             _ => false,
         },
@@ -595,18 +647,27 @@ pub fn is_transient(e: &NetError) -> bool {
 }
 
 /// The client's states after the rounds it answered last, oldest first, at most two, each
-/// with its hub round (0: the state before any round). A round starts from the newest state
-/// of an earlier round, so a round asked again (by a server resumed from an older checkpoint)
-/// starts from where it started the first time.
+/// with its hub round (0: the state before any round). Each task names the round whose
+/// upload the server last aggregated from this client, and the round starts from the state
+/// after that one: a round asked again (by a server resumed from an older checkpoint), an
+/// upload lost in a crash or refused, all start from the state the server holds.
 #[derive(Debug, Default)]
 struct History {
     entries: Vec<(u64, StrategyState)>,
 }
 
 impl History {
-    /// The state round `round` starts from.
-    fn base(&self, round: u64) -> Option<&(u64, StrategyState)> {
-        self.entries.iter().rev().find(|(r, _)| *r < round)
+    /// The state after hub round `round`.
+    fn at(&self, round: u64) -> Option<&StrategyState> {
+        self.entries.iter().find(|(r, _)| *r == round).map(|(_, st)| st)
+    }
+
+    /// Drops the states after `round` (the newest the server aggregated): their uploads were
+    /// lost, refused, or belong to rounds the server is redoing. Returns their rounds.
+    fn keep_through(&mut self, round: u64) -> Vec<u64> {
+        let dropped = self.entries.iter().map(|e| e.0).filter(|r| *r > round).collect();
+        self.entries.retain(|(r, _)| *r <= round);
+        dropped
     }
 
     /// Records the state after `round`; states of later rounds belong to a timeline the
@@ -616,11 +677,6 @@ impl History {
         self.entries.push((round, state));
         let extra = self.entries.len().saturating_sub(2);
         self.entries.drain(..extra);
-    }
-
-    /// Forgets the state after `round` (the server refused that round's upload).
-    fn forget(&mut self, round: u64) {
-        self.entries.retain(|(r, _)| *r != round);
     }
 
     fn oldest(&self) -> u64 {
@@ -796,10 +852,22 @@ pub fn run_client(
                 std::thread::sleep(Duration::from_secs(3600));
             }
         }
+        let crash = |point: ClientCrash, progress: &mut dyn FnMut(DeployProgress)| {
+            if opts.crash_at == Some((point, received)) {
+                progress(DeployProgress::Phase(format!(
+                    "fault injection: crashing at {point:?} in round {round}"
+                )));
+                // Exits at once, as a kill would stop it: no later line of this loop runs
+                // (exit skips destructors; nothing is buffered that a kill would lose).
+                std::process::exit(CRASH_EXIT_CODE);
+            }
+        };
         let n = match &mut node {
             Some(n) => n,
             None => {
-                let (_, index) = decode_broadcast(&task.payload, Limits::default())?;
+                let index = usize::try_from(task.slot).map_err(|_| {
+                    RuntimeError::Protocol(format!("federation slot {} out of range", task.slot))
+                })?;
                 if let Some(saved) = saved_index.filter(|s| *s != index) {
                     return Err(RuntimeError::Checkpoint(format!(
                         "the saved state is client {saved}'s, the server addresses this \
@@ -832,43 +900,69 @@ pub fn run_client(
                 node.insert(fresh)
             }
         };
-        // A round this client has a state after: the server resumed from before it.
-        let again = history.entries.last().is_some_and(|e| e.0 >= round);
-        let (base_round, base) = history.base(round).ok_or_else(|| {
-            RuntimeError::Checkpoint(format!(
-                "the server asks for round {round}, but this client keeps its states after \
-                 rounds {:?} only (was the server resumed from an older checkpoint?)",
+        // The server says which of this client's states it holds (its last aggregated
+        // upload); states after it were never aggregated and are dropped, so the client's
+        // state and the server's view of it agree after any crash on either side.
+        let base_round = task.base_round;
+        if base_round >= round {
+            return Err(RuntimeError::Protocol(format!(
+                "the task for round {round} builds on this client's round {base_round}"
+            ))
+            .into());
+        }
+        let dropped = history.keep_through(base_round);
+        let Some(base) = history.at(base_round) else {
+            return Err(RuntimeError::Checkpoint(format!(
+                "the server holds this client's state after round {base_round}, but this \
+                 client keeps its states after rounds {:?} only (was its state folder lost, \
+                 or the server resumed from an older checkpoint?)",
                 history.rounds()
             ))
-        })?;
-        if again {
+            .into());
+        };
+        if dropped.contains(&round) {
             progress(DeployProgress::Phase(format!(
-                "round {round} again (the server resumed from an earlier checkpoint): \
-                 starting from the state after round {base_round}"
+                "round {round} again (its upload never reached the server's model): starting \
+                 from the state after round {base_round}"
+            )));
+        } else if !dropped.is_empty() {
+            progress(DeployProgress::Phase(format!(
+                "round {round}: starting from the state after round {base_round}, which the \
+                 server holds (the states after rounds {dropped:?} were never aggregated)"
             )));
         }
-        if node_round != Some(*base_round) {
+        if node_round != Some(base_round) {
             n.restore(base)?;
         }
-        let msg = TaskMsg { round: round - 1, steps: task.steps as usize, payload: task.payload };
+        let msg = TaskMsg {
+            round: round - 1,
+            steps: task.steps as usize,
+            client: n.id,
+            payload: task.payload,
+        };
         let result = n.handle(&msg, &mut worker)?;
+        crash(ClientCrash::Trained, progress);
         history.push(round, n.state()?);
         node_round = Some(round);
         after_round = round;
+        // Saved before the upload: once the server has the upload, the state it came from
+        // is on disk; a crash before the upload lands leaves a state the next task's base
+        // round tells the client to drop.
+        if let Some(d) = &opts.state_dir {
+            history.save(d, n.id)?;
+        }
+        crash(ClientCrash::Saved, progress);
         match client.upload(round, &result.payload, &result.metrics) {
             Ok(()) => {
+                crash(ClientCrash::Uploaded, progress);
                 answered += 1;
-                if let Some(d) = &opts.state_dir {
-                    history.save(d, n.id)?;
-                }
                 progress(DeployProgress::Phase(format!(
                     "round {round}: uploaded ({:.1} s of local training)",
                     result.metrics.get("time_train_s").copied().unwrap_or(0.0)
                 )));
             }
             Err(NetError::Rejected { reason, .. }) => {
-                // The server did not take this round: the next starts from the state before.
-                history.forget(round);
+                // The next task's base round tells where to start from.
                 progress(DeployProgress::Phase(format!("round {round}: upload refused: {reason}")));
             }
             Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
@@ -898,31 +992,32 @@ mod tests {
         st
     }
 
-    fn base_mark(h: &History, round: u64) -> Option<(u64, f64)> {
-        h.base(round).map(|(r, st)| (*r, st.scalars["mark"]))
+    fn mark(h: &History, round: u64) -> Option<f64> {
+        h.at(round).map(|st| st.scalars["mark"])
     }
 
     #[test]
-    fn a_round_asked_again_starts_from_the_state_before_it() {
+    fn a_round_starts_from_the_state_the_server_holds() {
         let mut h = History::default();
         h.push(0, marked(0.0));
         h.push(1, marked(1.0));
         h.push(2, marked(2.0));
         // Two states kept: after rounds 1 and 2.
         assert_eq!(h.rounds(), vec![1, 2]);
-        assert_eq!(base_mark(&h, 3), Some((2, 2.0)));
-        // A server resumed after round 1 asks for round 2 again.
-        assert_eq!(base_mark(&h, 2), Some((1, 1.0)));
-        assert_eq!(base_mark(&h, 1), None);
-        // Redoing round 2 replaces the abandoned state of round 2.
-        h.push(2, marked(2.5));
-        assert_eq!(h.rounds(), vec![1, 2]);
-        assert_eq!(base_mark(&h, 3), Some((2, 2.5)));
-        // A refused upload: the next round starts from the state before it.
-        h.forget(2);
-        assert_eq!(base_mark(&h, 3), Some((1, 1.0)));
-        // A client that missed rounds starts from its newest state.
-        assert_eq!(base_mark(&h, 7), Some((1, 1.0)));
+        assert_eq!(mark(&h, 2), Some(2.0));
+        // A server resumed after round 1 (or one that never got round 2's upload) asks for
+        // round 2 or 3 on round 1: the state after round 2 is dropped.
+        assert_eq!(h.keep_through(1), vec![2]);
+        assert_eq!(mark(&h, 1), Some(1.0));
+        assert_eq!(h.rounds(), vec![1]);
+        h.push(3, marked(3.0));
+        assert_eq!(h.rounds(), vec![1, 3]);
+        // The server aggregated round 3: nothing is dropped, both states stay.
+        assert_eq!(h.keep_through(3), Vec::<u64>::new());
+        assert_eq!(h.rounds(), vec![1, 3]);
+        // A base older than every state kept is not there.
+        assert_eq!(h.keep_through(0), vec![1, 3]);
+        assert_eq!(mark(&h, 0), None);
     }
 
     #[test]
@@ -931,6 +1026,7 @@ mod tests {
         assert!(is_transient(&rpc(tonic::Status::unavailable("connection refused"))));
         assert!(is_transient(&rpc(tonic::Status::unknown("transport error"))));
         assert!(is_transient(&rpc(tonic::Status::failed_precondition("join first"))));
+        assert!(is_transient(&rpc(tonic::Status::resource_exhausted("30 joins per minute"))));
         assert!(!is_transient(&rpc(tonic::Status::failed_precondition("protocol version 2"))));
         assert!(!is_transient(&rpc(tonic::Status::unauthenticated("invalid credentials"))));
         assert!(!is_transient(&NetError::Rejected { round: 1, reason: "late".into() }));

@@ -628,6 +628,7 @@ fn run_one(
                     bytes_down: bytes.0,
                     bytes_up: bytes.1,
                     wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
+                    client_rounds: BTreeMap::new(),
                 },
             )?;
         }

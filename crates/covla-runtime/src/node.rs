@@ -76,13 +76,13 @@ impl ClientNode {
     /// to bytes, as over the network. On error the node's state is left as before the turn.
     pub fn handle(&mut self, task: &TaskMsg, worker: &mut DeviceWorker) -> Result<ResultMsg> {
         let t0 = Instant::now();
-        let (bc, to) = decode_broadcast(&task.payload, Limits::default())?;
-        if to != self.id {
+        if task.client != self.id {
             return Err(RuntimeError::Protocol(format!(
-                "client {} received a broadcast addressed to client {to}",
-                self.id
+                "client {} received a task addressed to client {}",
+                self.id, task.client
             )));
         }
+        let bc = decode_broadcast(&task.payload, Limits::default())?;
         if bc.round != task.round {
             return Err(RuntimeError::Protocol(format!(
                 "client {}: task for round {} carries a broadcast of round {}",

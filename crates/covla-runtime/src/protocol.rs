@@ -11,14 +11,13 @@ use covla_params::{ParamSet, ParamSpec};
 use crate::{Result, RuntimeError};
 
 /// Version of the payload layout (metadata keys below); checked on decode.
-pub const PAYLOAD_VERSION: &str = "1";
+pub const PAYLOAD_VERSION: &str = "2";
 
 const K_VERSION: &str = "covla.payload";
 const K_KIND: &str = "covla.kind";
 const K_ROUND: &str = "covla.round";
 const K_LOSS_SCALE: &str = "covla.loss_scale";
 const K_SAMPLES: &str = "covla.num_samples";
-const K_CLIENT: &str = "covla.client";
 
 /// One round's work for one client.
 #[derive(Debug, Clone)]
@@ -27,8 +26,11 @@ pub struct TaskMsg {
     pub round: u64,
     /// Local steps.
     pub steps: usize,
-    /// The encoded broadcast.
-    pub payload: Vec<u8>,
+    /// The client it is for (a deployed client learns its federation index from it).
+    pub client: usize,
+    /// The encoded broadcast; when the strategy sends everyone the same message, every
+    /// client's task shares these bytes.
+    pub payload: bytes::Bytes,
 }
 
 /// A client's answer.
@@ -42,11 +44,10 @@ pub struct ResultMsg {
     pub metrics: BTreeMap<String, f64>,
 }
 
-/// Encodes a broadcast to client `client` (its index travels with it, so a deployed client
-/// learns which federation slot it fills).
-pub fn encode_broadcast(b: &Broadcast, client: usize) -> Vec<u8> {
+/// Encodes a broadcast. It names no client, so one encoding serves every client of a shared
+/// broadcast ([`covla_fed::ServerStrategy::broadcast_is_shared`]).
+pub fn encode_broadcast(b: &Broadcast) -> Vec<u8> {
     let meta = Metadata::from([
-        (K_CLIENT.into(), client.to_string()),
         (K_VERSION.into(), PAYLOAD_VERSION.into()),
         (K_KIND.into(), "broadcast".into()),
         (K_ROUND.into(), b.round.to_string()),
@@ -80,16 +81,15 @@ fn parse<T: std::str::FromStr>(meta: &Metadata, key: &str, what: &str) -> Result
     s.parse().map_err(|_| RuntimeError::Protocol(format!("{what}: `{key}` = `{s}` is not valid")))
 }
 
-/// Decodes a broadcast (bytes from the server) and the client index it is addressed to.
-pub fn decode_broadcast(bytes: &[u8], limits: Limits) -> Result<(Broadcast, usize)> {
+/// Decodes a broadcast (bytes from the server).
+pub fn decode_broadcast(bytes: &[u8], limits: Limits) -> Result<Broadcast> {
     let (params, meta) = st::from_bytes(bytes, limits)?;
     check_header(&meta, "broadcast")?;
     let loss_scale: f64 = parse(&meta, K_LOSS_SCALE, "broadcast")?;
     if !loss_scale.is_finite() || loss_scale <= 0.0 {
         return Err(RuntimeError::Protocol(format!("broadcast loss scale {loss_scale}")));
     }
-    let client: usize = parse(&meta, K_CLIENT, "broadcast")?;
-    Ok((Broadcast { round: parse(&meta, K_ROUND, "broadcast")?, params, loss_scale }, client))
+    Ok(Broadcast { round: parse(&meta, K_ROUND, "broadcast")?, params, loss_scale })
 }
 
 /// Encodes an upload (its metrics travel beside it, in [`ResultMsg::metrics`]).
@@ -187,7 +187,7 @@ mod fuzz {
         #[test]
         fn mutated_broadcasts(edits in proptest::collection::vec((any::<u8>(), 0.0..1.0f64, any::<u8>()), 1..8)) {
             let b = Broadcast { round: 3, params: params(), loss_scale: 1.0 };
-            let bytes = mutate(encode_broadcast(&b, 2), &edits);
+            let bytes = mutate(encode_broadcast(&b), &edits);
             let _ = decode_broadcast(&bytes, Limits { max_header: 1 << 16, max_data: 1 << 20 });
         }
 

@@ -66,6 +66,14 @@ pub struct TaskHeader {
     /// What to do.
     #[prost(enumeration = "TaskKind", tag = "6")]
     pub kind: i32,
+    /// The caller's federation slot (the payload itself names no client, so that one encoding
+    /// serves every client of a round).
+    #[prost(uint64, tag = "7")]
+    pub slot: u64,
+    /// The round whose state the server holds from this client (0: none yet): the client must
+    /// start this task from its state after that round, whatever it saved later.
+    #[prost(uint64, tag = "8")]
+    pub base_round: u64,
 }
 /// One message of the NextTask stream: the header first, then data chunks.
 #[derive(Clone, PartialEq, Eq, Hash, ::prost::Message)]
