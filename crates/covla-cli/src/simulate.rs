@@ -30,8 +30,12 @@ pub struct Args {
     #[arg(long)]
     stop_after_rounds: Option<usize>,
     /// Override the master seed.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "seeds")]
     seed: Option<u64>,
+    /// Run the experiment once per seed (`seed-<s>/` each) and pool the results: loss mean
+    /// and spread, success over every episode with its 95% interval (`seeds.md`).
+    #[arg(long, value_delimiter = ',')]
+    seeds: Vec<u64>,
     /// Train on this LeRobot dataset folder (`data.source = "lerobot"`, `data.path`).
     #[arg(long)]
     data: Option<PathBuf>,
@@ -98,6 +102,18 @@ fn run_cfg(cfg: &ExperimentConfig, a: &Args) -> anyhow::Result<()> {
         stop_after_rounds: a.stop_after_rounds,
     };
     let t = std::time::Instant::now();
+    if !a.seeds.is_empty() {
+        let summary = covla_runtime::seeds::run_seeds(cfg, &a.seeds, &opts, &mut progress)
+            .with_context(|| format!("experiment `{}` over seeds {:?}", cfg.name, a.seeds))?;
+        println!("{}", covla_runtime::seeds::text(&summary));
+        println!(
+            "report: {}  (one full experiment per seed under {}/seed-<s>; {:.0} s)",
+            summary.report_path.display(),
+            summary.out_dir.display(),
+            t.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
     let summary = run_experiment(cfg, &opts, &mut progress)
         .with_context(|| format!("experiment `{}`", cfg.name))?;
     let (headers, rows) = covla_runtime::report::table_rows(&summary.runs, summary.random_success);

@@ -4,6 +4,7 @@
 
 pub mod metrics;
 mod plot;
+pub mod stats;
 pub mod table;
 pub mod tensorboard;
 

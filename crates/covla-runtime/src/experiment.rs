@@ -79,6 +79,10 @@ pub struct RunSummary {
     pub success_rate: Option<f64>,
     /// Per-task success.
     pub task_success: Vec<(String, f64)>,
+    /// Closed-loop episodes run, and how many succeeded (0 and 0 without evaluation).
+    pub episodes: usize,
+    /// See `episodes`.
+    pub successes: usize,
     /// Bytes sent to / received from clients over the run.
     pub bytes_down: u64,
     /// See `bytes_down`.
@@ -659,7 +663,7 @@ fn run_one(
     let policy_dir = run_dir.join("policy");
     prep.model.save_policy(&policy_dir, &policy, &stats)?;
     let finished = round >= rounds;
-    let (success_rate, task_success) =
+    let (success_rate, task_success, episodes, successes) =
         if finished && cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0 {
             progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
             let procs = prep.model.processors(&policy, &stats, false)?;
@@ -676,9 +680,12 @@ fn run_one(
                 .iter()
                 .flat_map(|s| s.tasks.iter().map(|t| (t.task_id.clone(), t.success_rate)))
                 .collect();
-            (Some(rep.success_rate), per)
+            let tasks = || rep.suites.iter().flat_map(|s| s.tasks.iter());
+            let episodes = tasks().map(|t| t.episodes).sum();
+            let successes = tasks().map(|t| t.successes).sum();
+            (Some(rep.success_rate), per, episodes, successes)
         } else {
-            (None, Vec::new())
+            (None, Vec::new(), 0, 0)
         };
     Ok(RunSummary {
         label,
@@ -687,6 +694,8 @@ fn run_one(
         final_loss: last_loss,
         success_rate,
         task_success,
+        episodes,
+        successes,
         bytes_down: bytes.0,
         bytes_up: bytes.1,
         train_seconds,

@@ -14,6 +14,7 @@ pub mod node;
 pub mod openloop;
 pub mod protocol;
 pub mod report;
+pub mod seeds;
 pub mod source;
 
 pub use config::ExperimentConfig;

@@ -16,7 +16,8 @@ pub fn table_rows(
     runs: &[RunSummary],
     random: Option<f64>,
 ) -> (Vec<&'static str>, Vec<Vec<String>>) {
-    let headers = vec!["run", "strategy", "rounds", "final loss", "success %", "MB up", "train s"];
+    let headers =
+        vec!["run", "strategy", "rounds", "final loss", "success % [95% CI]", "MB up", "train s"];
     let mut rows: Vec<Vec<String>> = runs
         .iter()
         .map(|r| {
@@ -25,7 +26,7 @@ pub fn table_rows(
                 r.strategy.clone(),
                 r.rounds.to_string(),
                 format!("{:.4}", r.final_loss),
-                r.success_rate.map_or("-".into(), |s| format!("{:.1}", 100.0 * s)),
+                r.success_rate.map_or("-".into(), |s| success_cell(s, r.successes, r.episodes)),
                 format!("{:.1}", r.bytes_up as f64 / 1e6),
                 format!("{:.0}", r.train_seconds),
             ]
@@ -43,6 +44,16 @@ pub fn table_rows(
         ]);
     }
     (headers, rows)
+}
+
+/// A success rate with its Wilson 95% interval over the episodes behind it.
+pub fn success_cell(rate: f64, successes: usize, episodes: usize) -> String {
+    if episodes == 0 {
+        return format!("{:.1}", 100.0 * rate);
+    }
+    let (lo, hi) =
+        covla_report::stats::wilson(successes as u64, episodes as u64, covla_report::stats::Z95);
+    format!("{:.1} [{:.1}, {:.1}]", 100.0 * rate, 100.0 * lo, 100.0 * hi)
 }
 
 /// Writes `report.md` and the plots into `out`; returns the report's path.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use covla_runtime::coordinator::{Coordinator, InMemory, Transport};
 use covla_runtime::protocol::{ResultMsg, TaskMsg};
-use covla_runtime::{ExperimentConfig, RunOptions, run_experiment};
+use covla_runtime::{ExperimentConfig, Progress, RunOptions, run_experiment};
 
 fn tmp(name: &str) -> PathBuf {
     let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
@@ -242,4 +242,53 @@ fn open_loop_error_is_measured_on_the_held_out_episodes_in_action_units() {
     })
     .unwrap();
     assert_eq!(strided[0].frames, frames.div_ceil(2));
+}
+
+/// `run_seeds` runs every method once per seed, each seed a full experiment in its own
+/// folder, and pools them: the losses are the per-seed runs' own, the success counts are the
+/// sums of every seed's episodes, the interval is Wilson's and brackets the pooled rate.
+#[test]
+fn seeds_are_run_apart_and_pooled_with_intervals() {
+    let out = tmp("seeds");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.runs.retain(|r| r.label() != "fedavg");
+    let mut quiet = |_: Progress| {};
+    let opts = RunOptions::default();
+    let s = covla_runtime::seeds::run_seeds(&cfg, &[0, 1], &opts, &mut quiet).unwrap();
+    assert_eq!(
+        s.runs.iter().map(|r| r.label.as_str()).collect::<Vec<_>>(),
+        ["co_vla", "centralized"]
+    );
+    for r in &s.runs {
+        assert_eq!(r.losses.len(), 2);
+        let mut per_seed = Vec::new();
+        let mut successes = 0;
+        for seed in [0u64, 1] {
+            let dir = out.join(format!("seed-{seed}"));
+            let sum: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(dir.join("summary.json")).unwrap()).unwrap();
+            let run = sum["runs"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|x| x["label"] == r.label.as_str())
+                .unwrap();
+            per_seed.push(run["final_loss"].as_f64().unwrap());
+            successes += run["successes"].as_u64().unwrap() as usize;
+            assert!(dir.join("report.md").is_file());
+        }
+        assert_eq!(r.losses, per_seed, "{}", r.label);
+        assert_ne!(per_seed[0], per_seed[1], "{}: both seeds gave the same loss", r.label);
+        // 3 tasks x 1 episode per seed.
+        assert_eq!((r.episodes, r.successes), (6, successes), "{}", r.label);
+        let (lo, hi) = r.success_ci.unwrap();
+        let p = r.success.unwrap();
+        assert!(lo <= p && p <= hi && hi - lo > 0.2, "{}: {p} in [{lo}, {hi}]", r.label);
+    }
+    assert_eq!(s.runs[0].separated_from_first, None);
+    assert!(s.runs[1].separated_from_first.is_some());
+    let md = std::fs::read_to_string(out.join("seeds.md")).unwrap();
+    assert!(md.contains("success % [95% CI]") && md.contains("vs co_vla"), "{md}");
+    let _ = std::fs::remove_dir_all(&out);
 }
