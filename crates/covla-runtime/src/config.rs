@@ -29,6 +29,11 @@ pub struct ExperimentConfig {
     pub data: DataConfig,
     /// The policy.
     pub model: ModelConfig,
+    /// A centralized pretraining stage on other tabletop suites before the runs, whose
+    /// policy every run then fine-tunes (the paper's protocol: federate a pretrained VLA,
+    /// never train from scratch). Cached in `<out_dir>/pretrain` and reused while its
+    /// settings are unchanged.
+    pub pretrain: Option<PretrainConfig>,
     /// Local training.
     pub train: TrainConfig,
     /// Federation: rounds, local steps, participation.
@@ -50,12 +55,35 @@ impl Default for ExperimentConfig {
             out_dir: None,
             data: DataConfig::default(),
             model: ModelConfig::default(),
+            pretrain: None,
             train: TrainConfig::default(),
             federation: FederationConfig::default(),
             runs: Vec::new(),
             eval: EvalConfig::default(),
             runtime: RuntimeConfig::default(),
         }
+    }
+}
+
+/// The pretraining stage (see [`ExperimentConfig::pretrain`]): the experiment's model, data
+/// settings and optimiser, trained centralized on another suite's demonstrations (every task
+/// pooled).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PretrainConfig {
+    /// Tabletop suite pretrained on (not the experiment's own).
+    pub suite: Suite,
+    /// Expert demonstrations per task (default: `data.episodes_per_task`).
+    pub episodes_per_task: Option<usize>,
+    /// Centralized AdamW steps.
+    pub steps: usize,
+    /// Learning-rate warm-up of the stage (the runs' own is `train.warmup_steps`).
+    pub warmup_steps: usize,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self { suite: Suite::Object, episodes_per_task: None, steps: 2400, warmup_steps: 50 }
     }
 }
 
@@ -472,6 +500,31 @@ impl ExperimentConfig {
         }
         if self.data.source == DataSource::Lerobot && self.data.path.is_none() {
             return bad("data.source = \"lerobot\" needs data.path".into());
+        }
+        if let Some(p) = &self.pretrain {
+            if self.data.source != DataSource::Tabletop {
+                return bad("[pretrain] trains on tabletop suites: data.source must be tabletop \
+                            (pretrain a LeRobot dataset's policy separately and set model.init)"
+                    .into());
+            }
+            if self.model.init.is_some() {
+                return bad("[pretrain] and model.init both set: the stage makes the init".into());
+            }
+            if p.steps == 0 {
+                return bad("[pretrain] steps must be at least 1".into());
+            }
+            if labels.iter().any(|l| l == crate::experiment::PRETRAINED_LABEL) {
+                return bad(format!(
+                    "a run is labelled `{}`, the row of the pretrained policy itself",
+                    crate::experiment::PRETRAINED_LABEL
+                ));
+            }
+            if p.suite == self.data.suite {
+                return bad(format!(
+                    "[pretrain] suite is the experiment's own suite `{}`: pretrain on another",
+                    self.data.suite.name()
+                ));
+            }
         }
         if self.runtime.devices.is_empty() {
             return bad("runtime.devices is empty".into());

@@ -362,6 +362,16 @@ pub fn run_experiment(
     let out = cfg.out_dir();
     std::fs::create_dir_all(&out).map_err(|e| RuntimeError::io(&out, e))?;
     write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+    let staged;
+    let cfg = match &cfg.pretrain {
+        Some(p) => {
+            let mut c = cfg.clone();
+            c.model.init = Some(pretrain_stage(cfg, p, opts, progress)?);
+            staged = c;
+            &staged
+        }
+        None => cfg,
+    };
     let prep = prepare(cfg, progress)?;
     let mut runs = Vec::new();
     for run in &cfg.runs {
@@ -369,6 +379,10 @@ pub fn run_experiment(
             continue;
         }
         runs.push(run_one(cfg, &prep, run, opts, progress)?);
+    }
+    let wanted = |l: &str| opts.only.is_empty() || opts.only.iter().any(|o| o == l);
+    if cfg.pretrain.is_some() && wanted(PRETRAINED_LABEL) {
+        runs.push(evaluate_init(cfg, &prep, progress)?);
     }
     let tabletop = cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0;
     let random_success = if tabletop && cfg.eval.random_baseline {
@@ -454,6 +468,157 @@ pub fn run_shape(
     }
 }
 
+/// Client `client`'s training frames as a batch source; `None`: every client's, pooled.
+fn data_source(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    host_norm: &covla_data::normalize::Normalizer,
+    client: Option<usize>,
+    device: Device,
+) -> Result<DatasetSource> {
+    let (frames, stream, steps) = match client {
+        Some(c) => (prep.data.train_frames(c)?, c, prep.model.steps_for(c)?),
+        None => (prep.data.pooled_frames()?, usize::MAX, prep.model.steps()),
+    };
+    Ok(DatasetSource::new(
+        prep.data.ds.clone(),
+        frames,
+        sampler_config(cfg, host_norm, stream),
+        prep.tokenizer.clone(),
+        device,
+    )?
+    .renamed(prep.model.rename.clone())
+    .with_steps(steps))
+}
+
+/// Closed-loop success of `policy` on the experiment's suite (tabletop data with evaluation
+/// episodes only; otherwise none), written to `run_dir/closed_loop.json`: the rate, each
+/// task's, the episodes and the successes.
+fn evaluate_closed_loop(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    policy: VlaPolicy,
+    run_dir: &Path,
+    label: &str,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(Option<f64>, Vec<(String, f64)>, usize, usize)> {
+    if cfg.data.source != DataSource::Tabletop || cfg.eval.episodes_per_task == 0 {
+        return Ok((None, Vec::new(), 0, 0));
+    }
+    let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
+        RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
+    })?;
+    progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
+    let procs = prep.model.processors(&policy, &stats, false)?;
+    let mut p = TabletopVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
+        .with_processors(procs)
+        .with_steps(prep.model.steps());
+    let rep = closed_loop(cfg, &mut p)?;
+    let json =
+        serde_json::to_string_pretty(&rep).map_err(|e| RuntimeError::Report(e.to_string()))?;
+    write_atomic(&run_dir.join("closed_loop.json"), json.as_bytes())?;
+    let tasks = || rep.suites.iter().flat_map(|s| s.tasks.iter());
+    let per = tasks().map(|t| (t.task_id.clone(), t.success_rate)).collect();
+    let episodes = tasks().map(|t| t.episodes).sum();
+    let successes = tasks().map(|t| t.successes).sum();
+    Ok((Some(rep.success_rate), per, episodes, successes))
+}
+
+/// The label of the row that evaluates the pretraining stage's policy as it is.
+pub const PRETRAINED_LABEL: &str = "pretrained";
+
+/// The pretrained policy every run starts from, evaluated as the runs are (loss on each
+/// client's fixed batch, closed-loop success) before any federated round.
+fn evaluate_init(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<RunSummary> {
+    let label = PRETRAINED_LABEL.to_owned();
+    let run = RunConfig {
+        label: Some(label.clone()),
+        strategy: StrategyConfig::Centralized,
+        robust: Default::default(),
+    };
+    let run_dir = cfg.out_dir().join("runs").join(&label);
+    std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
+    let device = prep.devices.first().copied().unwrap_or_default();
+    let policy = prep.model.initial_policy(cfg, &run, device)?;
+    let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
+    let mut probes = Vec::new();
+    for c in 0..prep.data.clients.len() {
+        let src = data_source(cfg, prep, &host_norm, Some(c), device)?;
+        probes.push(probe(&src, cfg.train.batch_size.max(8), cfg.seed ^ c as u64)?);
+    }
+    let losses = global_losses(&policy, &probes)?;
+    let final_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
+    let (success_rate, task_success, episodes, successes) =
+        evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?;
+    Ok(RunSummary {
+        label,
+        strategy: PRETRAINED_LABEL.into(),
+        rounds: 0,
+        final_loss,
+        success_rate,
+        task_success,
+        episodes,
+        successes,
+        bytes_down: 0,
+        bytes_up: 0,
+        train_seconds: 0.0,
+        policy_dir: cfg.model.init.clone().unwrap_or_default(),
+        metrics: BTreeMap::new(),
+    })
+}
+
+/// Runs the pretraining stage (centralized on `p.suite`) in `<out_dir>/pretrain`, or reuses
+/// the policy a finished stage of the same settings left there; returns its policy folder.
+fn pretrain_stage(
+    cfg: &ExperimentConfig,
+    p: &crate::config::PretrainConfig,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<PathBuf> {
+    let mut c = cfg.clone();
+    c.preset = None;
+    c.pretrain = None;
+    c.name = format!("{}-pretrain", cfg.name);
+    c.out_dir = Some(cfg.out_dir().join("pretrain"));
+    c.data.suite = p.suite;
+    c.data.path = None;
+    c.data.clients = None;
+    c.data.episodes_per_task = p.episodes_per_task.unwrap_or(cfg.data.episodes_per_task);
+    c.train.warmup_steps = p.warmup_steps;
+    c.train.centralized_steps = Some(p.steps);
+    c.eval.episodes_per_task = 0;
+    c.eval.random_baseline = false;
+    c.runs = vec![RunConfig {
+        label: None,
+        strategy: StrategyConfig::Centralized,
+        robust: Default::default(),
+    }];
+    let out = c.out_dir();
+    let policy = out.join("runs").join("centralized").join("policy");
+    let settings = c.to_toml()?;
+    let same = std::fs::read_to_string(out.join("config.toml")).is_ok_and(|t| t == settings);
+    if same && out.join("summary.json").is_file() && policy.join("model.safetensors").is_file() {
+        progress(Progress::Phase(format!(
+            "pretrained policy reused from {} (same settings)",
+            policy.display()
+        )));
+        return Ok(policy);
+    }
+    progress(Progress::Phase(format!(
+        "pretraining: centralized on the {} suite, {} steps",
+        p.suite.name(),
+        p.steps
+    )));
+    let stage =
+        RunOptions { resume: opts.resume && same, only: Vec::new(), stop_after_rounds: None };
+    run_experiment(&c, &stage, progress)?;
+    Ok(policy)
+}
+
 fn run_one(
     cfg: &ExperimentConfig,
     prep: &Prepared,
@@ -472,7 +637,6 @@ fn run_one(
     // The initial model: the same for every run of the experiment (seeded by initial_policy).
     let make_policy = |device: Device| prep.model.initial_policy(cfg, run, device);
     let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
-    let sampler = |client: usize| sampler_config(cfg, &host_norm, client);
     let device0 = prep.devices.first().copied().unwrap_or_default();
     let total_local = rounds * local_steps;
     let mut workers = Vec::new();
@@ -489,32 +653,14 @@ fn run_one(
     let mut nodes = Vec::new();
     let mut probes = Vec::new();
     for c in 0..prep.data.clients.len() {
-        let frames = prep.data.train_frames(c)?;
-        let src = DatasetSource::new(
-            prep.data.ds.clone(),
-            frames,
-            sampler(c),
-            prep.tokenizer.clone(),
-            device0,
-        )?
-        .renamed(prep.model.rename.clone())
-        .with_steps(prep.model.steps_for(c)?);
+        let src = data_source(cfg, prep, &host_norm, Some(c), device0)?;
         probes.push(probe(&src, cfg.train.batch_size.max(8), seed ^ c as u64)?);
         if !is_centralized(run) {
             nodes.push((c, src));
         }
     }
     if is_centralized(run) {
-        let src = DatasetSource::new(
-            prep.data.ds.clone(),
-            prep.data.pooled_frames()?,
-            sampler(usize::MAX),
-            prep.tokenizer.clone(),
-            device0,
-        )?
-        .renamed(prep.model.rename.clone())
-        .with_steps(prep.model.steps());
-        nodes.push((0, src));
+        nodes.push((0, data_source(cfg, prep, &host_norm, None, device0)?));
     }
     let infos: Vec<ClientInfo> = nodes
         .iter()
@@ -655,38 +801,27 @@ fn run_one(
             .map_err(|e| RuntimeError::Train(e.to_string()))?;
     }
     let mut policy = worker0.trainer.policy;
-    let metrics =
+    let mut metrics =
         finish_lora(&mut policy, &run_dir.join("adapter"), &init_name(cfg), saves_adapter(run))?;
+    // The logged curve, resumed rounds included.
+    let curve: Vec<f64> = covla_report::read_jsonl(&metrics_path)
+        .map_err(|e| RuntimeError::Report(e.to_string()))?
+        .iter()
+        .filter_map(|r| r.values.get("global_loss").copied())
+        .collect();
+    if let Some(k) = crate::report::plateau_round(&curve, crate::report::PLATEAU_TOLERANCE) {
+        metrics.insert("plateau_round".into(), k as f64);
+    }
     let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
         RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
     })?;
     let policy_dir = run_dir.join("policy");
     prep.model.save_policy(&policy_dir, &policy, &stats)?;
-    let finished = round >= rounds;
-    let (success_rate, task_success, episodes, successes) =
-        if finished && cfg.data.source == DataSource::Tabletop && cfg.eval.episodes_per_task > 0 {
-            progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
-            let procs = prep.model.processors(&policy, &stats, false)?;
-            let mut p =
-                TabletopVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
-                    .with_processors(procs)
-                    .with_steps(prep.model.steps());
-            let rep = closed_loop(cfg, &mut p)?;
-            let json = serde_json::to_string_pretty(&rep)
-                .map_err(|e| RuntimeError::Report(e.to_string()))?;
-            write_atomic(&run_dir.join("closed_loop.json"), json.as_bytes())?;
-            let per: Vec<(String, f64)> = rep
-                .suites
-                .iter()
-                .flat_map(|s| s.tasks.iter().map(|t| (t.task_id.clone(), t.success_rate)))
-                .collect();
-            let tasks = || rep.suites.iter().flat_map(|s| s.tasks.iter());
-            let episodes = tasks().map(|t| t.episodes).sum();
-            let successes = tasks().map(|t| t.successes).sum();
-            (Some(rep.success_rate), per, episodes, successes)
-        } else {
-            (None, Vec::new(), 0, 0)
-        };
+    let (success_rate, task_success, episodes, successes) = if round >= rounds {
+        evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?
+    } else {
+        (None, Vec::new(), 0, 0)
+    };
     Ok(RunSummary {
         label,
         strategy: run.strategy.name().into(),

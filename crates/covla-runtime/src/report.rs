@@ -16,8 +16,16 @@ pub fn table_rows(
     runs: &[RunSummary],
     random: Option<f64>,
 ) -> (Vec<&'static str>, Vec<Vec<String>>) {
-    let headers =
-        vec!["run", "strategy", "rounds", "final loss", "success % [95% CI]", "MB up", "train s"];
+    let headers = vec![
+        "run",
+        "strategy",
+        "rounds",
+        "plateau",
+        "final loss",
+        "success % [95% CI]",
+        "MB up",
+        "train s",
+    ];
     let mut rows: Vec<Vec<String>> = runs
         .iter()
         .map(|r| {
@@ -25,6 +33,7 @@ pub fn table_rows(
                 r.label.clone(),
                 r.strategy.clone(),
                 r.rounds.to_string(),
+                r.metrics.get("plateau_round").map_or("-".into(), |k| format!("{k:.0}")),
                 format!("{:.4}", r.final_loss),
                 r.success_rate.map_or("-".into(), |s| success_cell(s, r.successes, r.episodes)),
                 format!("{:.1}", r.bytes_up as f64 / 1e6),
@@ -38,12 +47,27 @@ pub fn table_rows(
             "-".into(),
             "-".into(),
             "-".into(),
+            "-".into(),
             format!("{:.1}", 100.0 * s),
             "-".into(),
             "-".into(),
         ]);
     }
     (headers, rows)
+}
+
+/// The paper's plateau rule: the global loss changed by less than this fraction of itself.
+pub const PLATEAU_TOLERANCE: f64 = 0.05;
+
+/// The first round (from 1) whose global loss differs from the previous round's by less
+/// than `tol` of the previous value (the paper's "rounds to plateau"); None if none does.
+pub fn plateau_round(losses: &[f64], tol: f64) -> Option<usize> {
+    losses
+        .windows(2)
+        .position(|w| {
+            w[0].is_finite() && w[1].is_finite() && (w[1] - w[0]).abs() < tol * w[0].abs()
+        })
+        .map(|i| i + 2)
 }
 
 /// A success rate with its Wilson 95% interval over the episodes behind it.
@@ -64,7 +88,8 @@ pub fn write_report(
     random: Option<f64>,
 ) -> Result<PathBuf> {
     let mut records = Vec::new();
-    for r in runs {
+    // A row without rounds (the pretrained policy as it is) has no curve.
+    for r in runs.iter().filter(|r| r.rounds > 0) {
         let p = out.join("runs").join(&r.label).join("metrics.jsonl");
         records.extend(read_jsonl(&p).map_err(|e| RuntimeError::Report(e.to_string()))?);
     }
@@ -140,4 +165,19 @@ pub fn write_report(
     let path = out.join("report.md");
     write_atomic(&path, md.as_bytes())?;
     Ok(path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_plateau_is_the_first_round_changing_less_than_the_tolerance() {
+        // Changes: -50%, -20%, -4% (round 4 plateaus), -1%.
+        let l = [2.0, 1.0, 0.8, 0.768, 0.76];
+        assert_eq!(plateau_round(&l, 0.05), Some(4));
+        assert_eq!(plateau_round(&l, 0.001), None);
+        assert_eq!(plateau_round(&[1.0], 0.05), None);
+        assert_eq!(plateau_round(&[1.0, f64::NAN, 1.0], 0.05), None);
+    }
 }

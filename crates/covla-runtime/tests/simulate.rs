@@ -292,3 +292,65 @@ fn seeds_are_run_apart_and_pooled_with_intervals() {
     assert!(md.contains("success % [95% CI]") && md.contains("vs co_vla"), "{md}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `[pretrain]`: the experiment first trains its model centralized on another suite, every
+/// run fine-tunes that policy, a `pretrained` row evaluates it as it is, and a second
+/// experiment with the same settings reuses the stage instead of training it again (the same
+/// bytes, the same results).
+#[test]
+fn a_pretraining_stage_is_run_once_and_fine_tuned_by_every_run() {
+    let out = tmp("pretrain");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.runs.retain(|r| r.label() == "co_vla");
+    cfg.pretrain = Some(covla_runtime::config::PretrainConfig {
+        suite: covla_tabletop::Suite::Object,
+        episodes_per_task: Some(1),
+        steps: 6,
+        warmup_steps: 1,
+    });
+    cfg.validate("test").unwrap();
+    let mut phases = Vec::new();
+    let first = run_experiment(&cfg, &RunOptions::default(), &mut |p| {
+        if let Progress::Phase(s) = p {
+            phases.push(s);
+        }
+    })
+    .unwrap();
+    assert!(phases.iter().any(|p| p.starts_with("pretraining: centralized on the object suite")));
+    let init = out.join("pretrain/runs/centralized/policy/model.safetensors");
+    let init_bytes = std::fs::read(&init).unwrap();
+    let labels: Vec<_> = first.runs.iter().map(|r| r.label.as_str()).collect();
+    assert_eq!(labels, ["co_vla", "pretrained"]);
+    let pre = &first.runs[1];
+    assert_eq!(pre.rounds, 0);
+    assert!(pre.final_loss.is_finite());
+    assert_eq!(pre.episodes, 3);
+    // The stage's data is the other suite's, recorded under the stage's folder.
+    assert!(out.join("pretrain/data/object").is_dir());
+    // Fine-tuning moved the model away from the pretrained one.
+    assert_ne!(model_bytes(&out, "co_vla"), init_bytes);
+    let co_vla = model_bytes(&out, "co_vla");
+
+    let mut phases = Vec::new();
+    let second = run_experiment(&cfg, &RunOptions::default(), &mut |p| {
+        if let Progress::Phase(s) = p {
+            phases.push(s);
+        }
+    })
+    .unwrap();
+    assert!(phases.iter().any(|p| p.starts_with("pretrained policy reused")), "{phases:?}");
+    assert!(!phases.iter().any(|p| p.starts_with("pretraining:")), "{phases:?}");
+    assert_eq!(std::fs::read(&init).unwrap(), init_bytes);
+    assert_eq!(model_bytes(&out, "co_vla"), co_vla);
+    assert_eq!(second.runs[1].final_loss, pre.final_loss);
+
+    // A stage that names the experiment's own suite, or a model.init beside it, is refused.
+    let mut own = cfg.clone();
+    own.pretrain.as_mut().unwrap().suite = covla_tabletop::Suite::Spatial;
+    assert!(own.validate("test").unwrap_err().to_string().contains("own suite"));
+    let mut both = cfg.clone();
+    both.model.init = Some(out.join("x"));
+    assert!(both.validate("test").unwrap_err().to_string().contains("model.init"));
+    let _ = std::fs::remove_dir_all(&out);
+}
