@@ -408,7 +408,7 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
     (
         "tabletop-spatial",
         include_str!("../presets/tabletop-spatial.toml"),
-        "the README's main job: tabletop spatial suite, 10 clients, tiny SmolVLA, Co-VLA vs FedAvg vs DiLoCo vs centralized on 2 CPU cores",
+        "the README's main job: a tiny SmolVLA pretrained centralized on the object suite, then fine-tuned on the spatial suite by 10 clients (one task each): Co-VLA vs FedAvg vs DiLoCo vs centralized, beside the pretrained policy, on 2 CPU cores",
     ),
     (
         "tabletop-smoke",
@@ -423,7 +423,7 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
     (
         "tabletop-lora",
         include_str!("../presets/tabletop-lora.toml"),
-        "LoRA/SoRA fine-tuning of a trained tabletop policy (model.init) on the object suite, 10 clients: Co-VLA lora and sora, FLoRA, FlexLoRA, FedAvg",
+        "LoRA/SoRA fine-tuning of the main job's pretrained policy (model.init) on the spatial suite, 10 clients: Co-VLA lora and sora, FLoRA, FlexLoRA, FedAvg",
     ),
     (
         "tabletop-xvla",
@@ -690,8 +690,16 @@ mod tests {
         let gated: Vec<bool> = c.runs.iter().map(|r| r.lora(&c.model).unwrap().sora).collect();
         assert_eq!(gated.iter().filter(|g| **g).count(), 1);
         let t = ExperimentConfig::preset("tabletop-lora").unwrap();
-        assert_eq!(t.data.suite, Suite::Object);
+        assert_eq!(t.data.suite, Suite::Spatial);
         assert_eq!(t.runs.len(), 5);
+        // The main job pretrains on another suite; its stage's policy is this preset's base.
+        let main = ExperimentConfig::preset("tabletop-spatial").unwrap();
+        let stage = main.pretrain.as_ref().unwrap();
+        assert_eq!(stage.suite, Suite::Object);
+        assert_eq!(
+            t.model.init.as_deref(),
+            Some(main.out_dir().join("pretrain/runs/centralized/policy").as_path())
+        );
         let back = ExperimentConfig::from_toml(&t.to_toml().unwrap(), "t").unwrap();
         assert_eq!(back, t);
     }

@@ -491,9 +491,17 @@ fn data_source(
     .with_steps(steps))
 }
 
+/// A run's closed-loop results (all empty without evaluation).
+#[derive(Default)]
+struct Success {
+    rate: Option<f64>,
+    per_task: Vec<(String, f64)>,
+    episodes: usize,
+    successes: usize,
+}
+
 /// Closed-loop success of `policy` on the experiment's suite (tabletop data with evaluation
-/// episodes only; otherwise none), written to `run_dir/closed_loop.json`: the rate, each
-/// task's, the episodes and the successes.
+/// episodes only; otherwise none), written to `run_dir/closed_loop.json`.
 fn evaluate_closed_loop(
     cfg: &ExperimentConfig,
     prep: &Prepared,
@@ -501,9 +509,9 @@ fn evaluate_closed_loop(
     run_dir: &Path,
     label: &str,
     progress: &mut dyn FnMut(Progress),
-) -> Result<(Option<f64>, Vec<(String, f64)>, usize, usize)> {
+) -> Result<Success> {
     if cfg.data.source != DataSource::Tabletop || cfg.eval.episodes_per_task == 0 {
-        return Ok((None, Vec::new(), 0, 0));
+        return Ok(Success::default());
     }
     let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
         RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
@@ -518,10 +526,12 @@ fn evaluate_closed_loop(
         serde_json::to_string_pretty(&rep).map_err(|e| RuntimeError::Report(e.to_string()))?;
     write_atomic(&run_dir.join("closed_loop.json"), json.as_bytes())?;
     let tasks = || rep.suites.iter().flat_map(|s| s.tasks.iter());
-    let per = tasks().map(|t| (t.task_id.clone(), t.success_rate)).collect();
-    let episodes = tasks().map(|t| t.episodes).sum();
-    let successes = tasks().map(|t| t.successes).sum();
-    Ok((Some(rep.success_rate), per, episodes, successes))
+    Ok(Success {
+        rate: Some(rep.success_rate),
+        per_task: tasks().map(|t| (t.task_id.clone(), t.success_rate)).collect(),
+        episodes: tasks().map(|t| t.episodes).sum(),
+        successes: tasks().map(|t| t.successes).sum(),
+    })
 }
 
 /// The label of the row that evaluates the pretraining stage's policy as it is.
@@ -552,17 +562,16 @@ fn evaluate_init(
     }
     let losses = global_losses(&policy, &probes)?;
     let final_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
-    let (success_rate, task_success, episodes, successes) =
-        evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?;
+    let ok = evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?;
     Ok(RunSummary {
         label,
         strategy: PRETRAINED_LABEL.into(),
         rounds: 0,
         final_loss,
-        success_rate,
-        task_success,
-        episodes,
-        successes,
+        success_rate: ok.rate,
+        task_success: ok.per_task,
+        episodes: ok.episodes,
+        successes: ok.successes,
         bytes_down: 0,
         bytes_up: 0,
         train_seconds: 0.0,
@@ -817,20 +826,20 @@ fn run_one(
     })?;
     let policy_dir = run_dir.join("policy");
     prep.model.save_policy(&policy_dir, &policy, &stats)?;
-    let (success_rate, task_success, episodes, successes) = if round >= rounds {
+    let ok = if round >= rounds {
         evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?
     } else {
-        (None, Vec::new(), 0, 0)
+        Success::default()
     };
     Ok(RunSummary {
         label,
         strategy: run.strategy.name().into(),
         rounds: round,
         final_loss: last_loss,
-        success_rate,
-        task_success,
-        episodes,
-        successes,
+        success_rate: ok.rate,
+        task_success: ok.per_task,
+        episodes: ok.episodes,
+        successes: ok.successes,
         bytes_down: bytes.0,
         bytes_up: bytes.1,
         train_seconds,
