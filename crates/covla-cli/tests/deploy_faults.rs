@@ -111,6 +111,13 @@ fn client_args(f: &Fixture, exp: &Path, cred: &Path, i: usize, state: &Path) -> 
     .collect()
 }
 
+/// `client_args` of site `i` of the test `tag` (its own credential for the server's port and
+/// its own state folder).
+fn site_args(f: &Fixture, exp: &Path, tag: &str, port: u16, i: usize) -> Vec<String> {
+    let cred = credential_for_port(&f.dir, tag, i, port);
+    client_args(f, exp, &cred, i, &f.dir.join(format!("{tag}-state-{i}")))
+}
+
 fn spawn(name: &str, args: &[String]) -> Proc {
     Proc::spawn(name, &args.iter().map(String::as_str).collect::<Vec<_>>())
 }
@@ -136,11 +143,7 @@ fn server_killed_and_resumed_equals_the_simulation() {
     let out = f.dir.join(tag);
     let run_dir = out.join("runs/co_vla");
     let (mut server, port) = start_server(&server_args(f, &f.exp, "127.0.0.1:0", &out));
-    let state = |i: usize| f.dir.join(format!("{tag}-state-{i}"));
-    let args = |i: usize| {
-        let cred = credential_for_port(&f.dir, tag, i, port);
-        client_args(f, &f.exp, &cred, i, &state(i))
-    };
+    let args = |i: usize| site_args(f, &f.exp, tag, port, i);
     let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
         let mut a = args(2);
         a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
@@ -194,11 +197,7 @@ fn client_killed_mid_round_rejoins_later() {
     let exp = f.dir.join("dropout.toml");
     write_experiment(&exp, &out, "rounds = 4\nmin_clients = 2\nround_deadline_s = 8");
     let (mut server, port) = start_server(&server_args(f, &exp, "127.0.0.1:0", &out));
-    let state = |i: usize| f.dir.join(format!("{tag}-state-{i}"));
-    let args = |i: usize| {
-        let cred = credential_for_port(&f.dir, tag, i, port);
-        client_args(f, &exp, &cred, i, &state(i))
-    };
+    let args = |i: usize| site_args(f, &exp, tag, port, i);
     let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
         let mut a = args(2);
         a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
@@ -260,11 +259,7 @@ fn clients_killed_at_every_step_of_a_round_agree_with_the_server() {
     let out = f.dir.join(tag);
     let run_dir = out.join("runs/co_vla");
     let (mut server, port) = start_server(&server_args(f, &f.exp, "127.0.0.1:0", &out));
-    let state = |i: usize| f.dir.join(format!("{tag}-state-{i}"));
-    let args = |i: usize| {
-        let cred = credential_for_port(&f.dir, tag, i, port);
-        client_args(f, &f.exp, &cred, i, &state(i))
-    };
+    let args = |i: usize| site_args(f, &f.exp, tag, port, i);
     let points = ["uploaded:1", "saved:2", "trained:3"];
     let mut clients: Vec<Proc> = (0..3)
         .map(|i| {

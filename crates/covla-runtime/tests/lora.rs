@@ -163,7 +163,8 @@ fn lora_strategies_run_and_exchange_only_adapters() {
         covla_fed::lora::modules(&federated_init(&p, &cfg.runs[1]).unwrap().0).unwrap().len();
     assert_eq!(total, (4 * n_mods) as f64);
     assert!(kept <= total && kept >= 0.0);
-    assert!(run(&s, "co_vla_lora").metrics.is_empty());
+    // Only SoRA reports ranks.
+    assert!(!run(&s, "co_vla_lora").metrics.keys().any(|k| k.starts_with("sora_")));
 }
 
 #[test]
