@@ -426,6 +426,11 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
         "LoRA/SoRA fine-tuning of the main job's pretrained policy (model.init) on the spatial suite, 10 clients: Co-VLA lora and sora, FLoRA, FlexLoRA, FedAvg",
     ),
     (
+        "tabletop-ablations",
+        include_str!("../presets/tabletop-ablations.toml"),
+        "the main job's ablations on its pretrained policy: FedAvg with a persisted local optimiser, Co-VLA warm-started from its own iterate",
+    ),
+    (
         "tabletop-xvla",
         include_str!("../presets/tabletop-xvla.toml"),
         "the main job with the tiny X-VLA (LeRobot's X-VLA processors): tabletop spatial suite, 10 clients, Co-VLA vs FedAvg vs centralized",
