@@ -141,11 +141,7 @@ pub fn train(a: &Args) -> anyhow::Result<()> {
     let Some(mut cfg) = load(a)? else { return Ok(()) };
     cfg.runs.retain(|r| matches!(r.strategy, covla_fed::StrategyConfig::Centralized));
     if cfg.runs.is_empty() {
-        cfg.runs.push(covla_runtime::config::RunConfig {
-            label: None,
-            strategy: covla_fed::StrategyConfig::Centralized,
-            robust: Default::default(),
-        });
+        cfg.runs.push(covla_runtime::config::RunConfig::centralized(None));
     }
     run_cfg(&cfg, a)
 }

@@ -433,39 +433,32 @@ impl Hub {
         let now = Instant::now();
         let limit = self.inner.config.max_joins_per_minute.max(1);
         let mut state = self.lock();
-        match state.clients.get_mut(id) {
-            Some(c) => {
-                // A re-join keeps the client's wake channel, so a long poll it still has
-                // open (a reconnect overlapping the old call) keeps working.
-                let (start, n) = &mut c.join_window;
-                if now.duration_since(*start) >= Duration::from_secs(60) {
-                    (*start, *n) = (now, 0);
-                }
-                if *n >= limit {
-                    return Err(JoinRefusal::TooOften(format!(
-                        "at most {limit} joins per minute per client"
-                    )));
-                }
-                *n += 1;
-                c.num_samples = req.num_samples;
-                c.layout_digest.clone_from(&req.layout_digest);
-                c.software.clone_from(&req.client_software);
-                c.last_seen = now;
-                c.last_seen_wall = SystemTime::now();
-            }
-            None => {
-                let entry = ClientEntry {
-                    num_samples: req.num_samples,
-                    layout_digest: req.layout_digest.clone(),
-                    software: req.client_software.clone(),
-                    last_seen: now,
-                    last_seen_wall: SystemTime::now(),
-                    wake: watch::channel(0).0,
-                    join_window: (now, 1),
-                };
-                state.clients.insert(id.to_owned(), entry);
-            }
+        // A re-join keeps the client's entry and with it its wake channel, so a long poll it
+        // still has open (a reconnect overlapping the old call) keeps working.
+        let c = state.clients.entry(id.to_owned()).or_insert_with(|| ClientEntry {
+            num_samples: 0,
+            layout_digest: String::new(),
+            software: String::new(),
+            last_seen: now,
+            last_seen_wall: SystemTime::now(),
+            wake: watch::channel(0).0,
+            join_window: (now, 0),
+        });
+        let (start, n) = &mut c.join_window;
+        if now.duration_since(*start) >= Duration::from_secs(60) {
+            (*start, *n) = (now, 0);
         }
+        if *n >= limit {
+            return Err(JoinRefusal::TooOften(format!(
+                "at most {limit} joins per minute per client"
+            )));
+        }
+        *n += 1;
+        c.num_samples = req.num_samples;
+        c.layout_digest.clone_from(&req.layout_digest);
+        c.software.clone_from(&req.client_software);
+        c.last_seen = now;
+        c.last_seen_wall = SystemTime::now();
         drop(state);
         self.notify();
         let interval = self.inner.config.heartbeat_interval;

@@ -323,6 +323,11 @@ fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
 }
 
 impl RunConfig {
+    /// The centralized baseline (no robust rule), labelled `label` or `centralized`.
+    pub fn centralized(label: Option<String>) -> Self {
+        Self { label, strategy: StrategyConfig::Centralized, robust: Default::default() }
+    }
+
     /// The label, or the strategy's name (with the robust rule when there is one).
     pub fn label(&self) -> String {
         self.label.clone().unwrap_or_else(|| match self.robust {

@@ -133,12 +133,16 @@ impl ClientData {
         Ok(all)
     }
 
-    /// The dataset's `meta/stats.json` as a host normaliser for `modes` (feature key -> mode).
-    /// The stats are the whole dataset's, as LeRobot computes and ships them.
-    pub fn host_normalizer(&self, modes: &BTreeMap<String, NormMode>) -> Result<HostNormalizer> {
-        let stats = self.ds.meta().stats.as_ref().ok_or_else(|| {
+    /// The dataset's `meta/stats.json` (the whole dataset's, as LeRobot computes and ships
+    /// them); an error naming the folder when it has none.
+    pub fn stats(&self) -> Result<&covla_data::meta::Stats> {
+        self.ds.meta().stats.as_ref().ok_or_else(|| {
             RuntimeError::Config(format!("{} has no meta/stats.json", self.root.display()))
-        })?;
-        Ok(HostNormalizer::new(stats, modes)?)
+        })
+    }
+
+    /// [`ClientData::stats`] as a host normaliser for `modes` (feature key -> mode).
+    pub fn host_normalizer(&self, modes: &BTreeMap<String, NormMode>) -> Result<HostNormalizer> {
+        Ok(HostNormalizer::new(self.stats()?, modes)?)
     }
 }

@@ -513,11 +513,8 @@ fn evaluate_closed_loop(
     if cfg.data.source != DataSource::Tabletop || cfg.eval.episodes_per_task == 0 {
         return Ok(Success::default());
     }
-    let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
-        RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
-    })?;
     progress(Progress::Phase(format!("{label}: closed-loop evaluation")));
-    let procs = prep.model.processors(&policy, &stats, false)?;
+    let procs = prep.model.processors(&policy, prep.data.stats()?, false)?;
     let mut p = TabletopVla::renamed(policy, (*prep.tokenizer).clone(), &prep.model.rename)?
         .with_processors(procs)
         .with_steps(prep.model.steps());
@@ -545,11 +542,7 @@ fn evaluate_init(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<RunSummary> {
     let label = PRETRAINED_LABEL.to_owned();
-    let run = RunConfig {
-        label: Some(label.clone()),
-        strategy: StrategyConfig::Centralized,
-        robust: Default::default(),
-    };
+    let run = RunConfig::centralized(Some(label.clone()));
     let run_dir = cfg.out_dir().join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
     let device = prep.devices.first().copied().unwrap_or_default();
@@ -601,11 +594,7 @@ fn pretrain_stage(
     c.train.centralized_steps = Some(p.steps);
     c.eval.episodes_per_task = 0;
     c.eval.random_baseline = false;
-    c.runs = vec![RunConfig {
-        label: None,
-        strategy: StrategyConfig::Centralized,
-        robust: Default::default(),
-    }];
+    c.runs = vec![RunConfig::centralized(None)];
     let out = c.out_dir();
     let policy = out.join("runs").join("centralized").join("policy");
     let settings = c.to_toml()?;
@@ -821,11 +810,8 @@ fn run_one(
     if let Some(k) = crate::report::plateau_round(&curve, crate::report::PLATEAU_TOLERANCE) {
         metrics.insert("plateau_round".into(), k as f64);
     }
-    let stats = prep.data.ds.meta().stats.clone().ok_or_else(|| {
-        RuntimeError::Config(format!("{} has no meta/stats.json", prep.data.root.display()))
-    })?;
     let policy_dir = run_dir.join("policy");
-    prep.model.save_policy(&policy_dir, &policy, &stats)?;
+    prep.model.save_policy(&policy_dir, &policy, prep.data.stats()?)?;
     let ok = if round >= rounds {
         evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?
     } else {

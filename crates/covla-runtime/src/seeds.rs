@@ -172,12 +172,9 @@ pub fn table_rows(s: &SeedsSummary) -> (Vec<String>, Vec<Vec<String>>) {
                 r.label.clone(),
                 r.strategy.clone(),
                 format!("{:.4} ± {:.4}", r.loss_mean, r.loss_sd),
-                match (r.success, r.success_ci) {
-                    (Some(p), Some((lo, hi))) => {
-                        format!("{:.1} [{:.1}, {:.1}]", 100.0 * p, 100.0 * lo, 100.0 * hi)
-                    }
-                    _ => "-".into(),
-                },
+                r.success.map_or("-".into(), |p| {
+                    crate::report::success_cell(p, r.successes, r.episodes)
+                }),
                 r.episodes.to_string(),
                 match r.separated_from_first {
                     Some(true) => "separates".into(),
