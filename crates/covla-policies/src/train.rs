@@ -156,14 +156,12 @@ impl AdamW {
             if !grad.defined() {
                 continue;
             }
-            let m = match self.state.entry(name.to_string()) {
-                std::collections::hash_map::Entry::Occupied(e) => e.into_mut(),
-                std::collections::hash_map::Entry::Vacant(e) => e.insert(Moments {
-                    exp_avg: p.f_zeros_like()?,
-                    exp_avg_sq: p.f_zeros_like()?,
-                    step: 0,
-                }),
-            };
+            if !self.state.contains_key(*name) {
+                let fresh =
+                    Moments { exp_avg: p.f_zeros_like()?, exp_avg_sq: p.f_zeros_like()?, step: 0 };
+                self.state.insert(name.to_string(), fresh);
+            }
+            let Some(m) = self.state.get_mut(*name) else { continue };
             m.step += 1;
             let mut p = p.shallow_clone();
             if wd != 0.0 {
@@ -177,7 +175,10 @@ impl AdamW {
             let bc1 = 1.0 - b1.powf(step);
             let bc2 = 1.0 - b2.powf(step);
             let step_size = lr / bc1;
-            let denom = m.exp_avg_sq.f_sqrt()?.f_div_scalar(bc2.sqrt())?.f_add_scalar(eps)?;
+            // One temporary, divided and shifted in place (PyTorch's op order).
+            let mut denom = m.exp_avg_sq.f_sqrt()?;
+            let _ = denom.f_div_scalar_(bc2.sqrt())?;
+            let _ = denom.f_add_scalar_(eps)?;
             let _ = p.f_addcdiv_(&m.exp_avg.f_mul_scalar(-step_size)?, &denom)?;
         }
         Ok(())

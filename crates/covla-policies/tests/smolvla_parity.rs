@@ -40,7 +40,15 @@ fn forward_intermediates_and_loss_match_lerobot() {
     assert_close("suffix_embs", &o.suffix_embs, &out["suffix_embs"], TOL);
     // Padded prefix rows attend uniformly to garbage in LeRobot too; compare valid rows only.
     let valid = out["prefix_pad_masks"].to_kind(Kind::Float).unsqueeze(-1);
-    assert_close("prefix_out", &(&o.prefix_out * &valid), &(&out["prefix_out"] * &valid), TOL);
+    // Training runs images and language as a prefill; the joint pass (sampling without the
+    // cache) must give LeRobot's outputs too.
+    let (prefix_out, joint_suffix_out) = p
+        .model
+        .vlm_with_expert
+        .forward(&o.att_2d_masks, &o.position_ids, &o.prefix.embs, &o.suffix_embs)
+        .unwrap();
+    assert_close("prefix_out", &(&prefix_out * &valid), &(&out["prefix_out"] * &valid), TOL);
+    assert_close("suffix_out (joint)", &joint_suffix_out, &out["suffix_out"], TOL);
     assert_close("suffix_out", &o.suffix_out, &out["suffix_out"], TOL);
     assert_close("v_t_train", &o.v_t, &out["v_t_train"], TOL);
     assert_close("losses_elementwise", &o.losses, &out["losses_elementwise"], TOL);

@@ -69,3 +69,45 @@ fn adamw_on_reference_gradients_reproduces_the_update() {
     }
     println!("worst update rel L2 {worst:.3e}");
 }
+
+/// Training runs images and language as a prefill (outside autograd when the VLM is frozen):
+/// its velocity and every gradient equal those of the joint pass, with the VLM frozen
+/// (LeRobot's default) and trained (full model, where the prefill must keep its graph).
+#[test]
+fn prefill_split_training_pass_matches_the_joint_pass() {
+    use covla_policies::smolvla::TrainMode;
+    for mode in [TrainMode::Config, TrainMode::FullModel] {
+        let mut p = policy();
+        p.set_train_mode(mode);
+        let frozen_vlm = mode == TrainMode::Config;
+        let inp = read("inputs.safetensors");
+        let batch = batch(&inp);
+        let (noise, time) = (&inp["noise_train"], &inp["time_train"]);
+        let obs = p.observation(&batch).unwrap();
+        let actions = p.prepare_action(&batch).unwrap();
+
+        let split = p.model.forward_train(&obs, &actions, noise, time, frozen_vlm).unwrap().v_t;
+        split.square().mean(tch::Kind::Float).backward();
+        let split_grads: Vec<(String, tch::Tensor)> =
+            p.store.trainable().iter().map(|(n, t)| (n.to_string(), t.grad().copy())).collect();
+        p.store.zero_grad();
+
+        let prefix = p.model.embed_prefix(&obs).unwrap();
+        let te = time.unsqueeze(1).unsqueeze(2);
+        let x_t = &te * noise + (1.0 - &te) * &actions;
+        let joint = p.model.velocity_nocache(&prefix, &x_t, time).unwrap();
+        assert_close(&format!("{mode:?} v_t"), &split, &joint, 1e-6);
+        joint.square().mean(tch::Kind::Float).backward();
+        let mut vlm_grads = 0;
+        for (name, g) in &split_grads {
+            let want = p.store.get(name).unwrap().tensor.grad();
+            assert!(
+                g.abs().sum(tch::Kind::Double).double_value(&[]) > 0.0,
+                "{name}: zero gradient"
+            );
+            assert_close(&format!("{mode:?} grad.{name}"), g, &want, 1e-5);
+            vlm_grads += usize::from(name.contains(".text_model.layers."));
+        }
+        assert_eq!(vlm_grads > 0, !frozen_vlm, "{mode:?}: VLM layers trained");
+    }
+}

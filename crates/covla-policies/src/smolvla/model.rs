@@ -30,6 +30,8 @@ pub struct Prefix {
     pub pad_masks: Tensor,
     /// Block-causal flags, (B, Lp) int64 (1 opens a new block).
     pub att_masks: Tensor,
+    /// Leading tokens of the first block (images and language), which see only each other.
+    pub shared: i64,
 }
 
 /// Everything the training forward computes (for parity checks and losses).
@@ -47,8 +49,6 @@ pub struct TrainOutputs {
     pub att_2d_masks: Tensor,
     /// Positions, (B, L) int64.
     pub position_ids: Tensor,
-    /// Prefix stream output, (B, Lp, H).
-    pub prefix_out: Tensor,
     /// Expert stream output, (B, chunk, E).
     pub suffix_out: Tensor,
     /// Predicted velocity, (B, chunk, max_action_dim) f32.
@@ -165,6 +165,7 @@ impl VlaFlowMatching {
         atts.extend(std::iter::repeat_n(0, lang.size()[1] as usize));
         embs.push(lang);
         pads.push(obs.lang_masks.f_to_kind(Kind::Bool)?);
+        let shared = atts.len() as i64;
         let st = self.state_proj.forward(&obs.state)?;
         let st = if st.dim() == 2 { st.f_unsqueeze(1)? } else { st };
         let (b, ls) = (st.size()[0], st.size()[1]);
@@ -183,7 +184,7 @@ impl VlaFlowMatching {
             att_masks = att_masks.f_constant_pad_nd([0, extra])?;
         }
         let att_masks = att_masks.f_expand([b, -1], false)?;
-        Ok(Prefix { embs, pad_masks, att_masks })
+        Ok(Prefix { embs, pad_masks, att_masks, shared })
     }
 
     /// Noisy actions (B, chunk, A) and time (B,) -> suffix embeddings (B, chunk, E).
@@ -205,20 +206,30 @@ impl VlaFlowMatching {
     }
 
     /// The training forward with explicit noise (B, chunk, A) and time (B,), everything kept.
+    /// `frozen_vlm`: no VLM variable trains, so images and language run outside autograd.
     pub fn forward_train(
         &self,
         obs: &Observation,
         actions: &Tensor,
         noise: &Tensor,
         time: &Tensor,
+        frozen_vlm: bool,
     ) -> Result<TrainOutputs> {
         let te = time.f_unsqueeze(1)?.f_unsqueeze(2)?;
         let x_t = te.f_mul(noise)?.f_add(&te.f_rsub_scalar(1.0)?.f_mul(actions)?)?;
         let u_t = noise.f_sub(actions)?;
         let prefix = self.embed_prefix(obs)?;
         let suffix_embs = self.embed_suffix(&x_t, time)?;
-        let (v_t, att_2d_masks, position_ids, prefix_out, suffix_out) =
-            self.velocity_full(&prefix, &suffix_embs)?;
+        let (att_2d_masks, position_ids) = self.joint_masks(&prefix, &suffix_embs)?;
+        let suffix_out = self.vlm_with_expert.forward_train(
+            &att_2d_masks,
+            &position_ids,
+            &prefix.embs,
+            &suffix_embs,
+            prefix.shared,
+            frozen_vlm,
+        )?;
+        let v_t = self.velocity_head(&suffix_out)?;
         let losses = u_t.f_sub(&v_t)?.f_square()?;
         Ok(TrainOutputs {
             prefix,
@@ -227,28 +238,21 @@ impl VlaFlowMatching {
             suffix_embs,
             att_2d_masks,
             position_ids,
-            prefix_out,
             suffix_out,
             v_t,
             losses,
         })
     }
 
-    fn velocity_full(
-        &self,
-        prefix: &Prefix,
-        suffix_embs: &Tensor,
-    ) -> Result<(Tensor, Tensor, Tensor, Tensor, Tensor)> {
+    /// The joint block mask (B, L, L) bool and positions (B, L) of prefix + suffix.
+    pub fn joint_masks(&self, prefix: &Prefix, suffix_embs: &Tensor) -> Result<(Tensor, Tensor)> {
         let b = suffix_embs.size()[0];
         let (spad, satt) = self.suffix_masks(b, suffix_embs.device())?;
         let pad = Tensor::f_cat(&[&prefix.pad_masks, &spad], 1)?;
         let att = Tensor::f_cat(&[&prefix.att_masks, &satt], 1)?;
         let mask = make_att_2d_masks(&pad, &att)?;
         let pos = pad.f_cumsum(1, Kind::Int64)?.f_sub_scalar(1)?;
-        let (prefix_out, suffix_out) =
-            self.vlm_with_expert.forward(&mask, &pos, &prefix.embs, suffix_embs)?;
-        let v_t = self.velocity_head(&suffix_out)?;
-        Ok((v_t, mask, pos, prefix_out, suffix_out))
+        Ok((mask, pos))
     }
 
     fn velocity_head(&self, suffix_out: &Tensor) -> Result<Tensor> {
@@ -262,7 +266,9 @@ impl VlaFlowMatching {
     /// Velocity at (x_t, t) from a full prefix + suffix pass (no cache), (B, chunk, A).
     pub fn velocity_nocache(&self, prefix: &Prefix, x_t: &Tensor, time: &Tensor) -> Result<Tensor> {
         let suffix = self.embed_suffix(x_t, time)?;
-        Ok(self.velocity_full(prefix, &suffix)?.0)
+        let (mask, pos) = self.joint_masks(prefix, &suffix)?;
+        let (_, suffix_out) = self.vlm_with_expert.forward(&mask, &pos, &prefix.embs, &suffix)?;
+        self.velocity_head(&suffix_out)
     }
 
     /// Fills the prefix KV cache.

@@ -281,7 +281,11 @@ impl SmolVlaPolicy {
             Some(t) => t.shallow_clone(),
             None => self.sample_time(b)?,
         };
-        let outputs = self.model.forward_train(&obs, &actions, &noise, &time)?;
+        let frozen_vlm = !self
+            .store
+            .iter()
+            .any(|(n, p)| p.trainable && n.starts_with("model.vlm_with_expert.vlm."));
+        let outputs = self.model.forward_train(&obs, &actions, &noise, &time, frozen_vlm)?;
         let action_dim = self.config.action_dim()? as i64;
         let mut losses = outputs.losses.f_narrow(2, 0, action_dim)?;
         let (loss, per_sample) = match batch.get(ACTION_IS_PAD) {

@@ -175,6 +175,44 @@ impl SmolVlmWithExpert {
         }
     }
 
+    /// Training path: mask (B, L, L) bool, positions (B, L), prefix (B, Lp, H), suffix
+    /// (B, Ls, E) -> suffix_out (B, Ls, E), the values of [`Self::forward`]'s suffix_out.
+    ///
+    /// SmolVLA's block mask lets the first `shared` prefix tokens (images and language) see
+    /// only each other, so they depend on neither the state nor the suffix: they run once as
+    /// a prefill, outside autograd when `detach` (nothing on their path trains), and the rest
+    /// of the prefix (the state token) and the suffix run against that cache. LeRobot's joint
+    /// pass back-propagates through every VLM layer for those tokens instead, and runs the
+    /// last layer's MLP for a prefix output that nothing reads.
+    pub fn forward_train(
+        &self,
+        mask: &Tensor,
+        positions: &Tensor,
+        prefix: &Tensor,
+        suffix: &Tensor,
+        shared: i64,
+        detach: bool,
+    ) -> Result<Tensor> {
+        let lp = prefix.size()[1];
+        if shared <= 0 || shared > lp {
+            return Ok(self.forward(mask, positions, prefix, suffix)?.1);
+        }
+        let cache = {
+            let _guard = detach.then(tch::no_grad_guard);
+            let m = mask.f_narrow(1, 0, shared)?.f_narrow(2, 0, shared)?;
+            let pos = positions.f_narrow(1, 0, shared)?;
+            self.prefill(&m, &pos, &prefix.f_narrow(1, 0, shared)?)?
+        };
+        let l = positions.size()[1];
+        let rest = lp - shared;
+        let first = if rest > 0 { Some(prefix.f_narrow(1, shared, rest)?) } else { None };
+        let m = mask.f_narrow(1, shared, l - shared)?;
+        let pos = positions.f_narrow(1, shared, l - shared)?;
+        let [_, s] =
+            self.run(&m, &pos, [first, Some(suffix.shallow_clone())], Cache::Use(&cache))?;
+        s.ok_or_else(|| PolicyError::Input("the suffix stream vanished".into()))
+    }
+
     /// Prefix prefill: mask (B, Lp, Lp), positions (B, Lp), prefix (B, Lp, H) -> the cache.
     /// Every layer runs as self-attention over the prefix, as LeRobot does.
     pub fn prefill(
@@ -218,12 +256,18 @@ impl SmolVlmWithExpert {
         mut cache: Cache<'_>,
     ) -> Result<[Option<Tensor>; 2]> {
         let fill = matches!(cache, Cache::Fill(_));
-        for idx in 0..self.text_model.layers.len() {
+        let n = self.text_model.layers.len();
+        for idx in 0..n {
             let self_attn = fill
                 || !self.cross
                 || (self.self_attn_every_n > 0 && idx as i64 % self.self_attn_every_n == 0);
+            if fill && idx + 1 == n {
+                // A prefill needs the last layer's keys and values only, not its output.
+                self.attn_layer(idx, &streams, mask, positions, &mut cache, false)?;
+                return Ok([None, None]);
+            }
             let outs = if self_attn {
-                self.attn_layer(idx, &streams, mask, positions, &mut cache)?
+                self.attn_layer(idx, &streams, mask, positions, &mut cache, true)?
             } else {
                 self.cross_attn_layer(idx, &streams, mask, positions, &cache)?
             };
@@ -266,6 +310,7 @@ impl SmolVlmWithExpert {
         mask: &Tensor,
         positions: &Tensor,
         cache: &mut Cache<'_>,
+        need_output: bool,
     ) -> Result<Vec<Option<Tensor>>> {
         let (mut qs, mut ks, mut vs) = (Vec::new(), Vec::new(), Vec::new());
         for (i, h) in streams.iter().enumerate() {
@@ -284,8 +329,16 @@ impl SmolVlmWithExpert {
         let mut k = Tensor::f_cat(&ks, 1)?;
         let mut v = Tensor::f_cat(&vs, 1)?;
         let seq = q.size()[1];
+        let cached = match cache {
+            Cache::Use(c) => c.prefix_len(),
+            _ => 0,
+        };
+        // A skipped expert layer leaves the prefix rows alone (and the cached columns).
         let (pos, m) = if seq < positions.size()[1] {
-            (positions.f_narrow(1, 0, seq)?, mask.f_narrow(1, 0, seq)?.f_narrow(2, 0, seq)?)
+            (
+                positions.f_narrow(1, 0, seq)?,
+                mask.f_narrow(1, 0, seq)?.f_narrow(2, 0, cached + seq)?,
+            )
         } else {
             (positions.shallow_clone(), mask.shallow_clone())
         };
@@ -303,6 +356,9 @@ impl SmolVlmWithExpert {
                 v = Tensor::f_cat(&[cv, &v], 1)?;
             }
         }
+        if !need_output {
+            return Ok(vec![None]);
+        }
         Ok(vec![Some(eager_attention(&m, &q, &k, &v, self.heads, self.kv_heads)?)])
     }
 
@@ -315,29 +371,42 @@ impl SmolVlmWithExpert {
         cache: &Cache<'_>,
     ) -> Result<Vec<Option<Tensor>>> {
         let mut outs = Vec::new();
-        let (k, v, expert_pos) = match (streams, cache) {
-            ([Some(prefix), Some(_)], Cache::Off) => {
+        let cached = match cache {
+            Cache::Use(c) => Some(
+                c.layers
+                    .get(idx)
+                    .ok_or_else(|| PolicyError::Input(format!("the cache has no layer {idx}")))?,
+            ),
+            Cache::Off => None,
+            Cache::Fill(_) => {
+                return Err(PolicyError::Input("a prefill runs no cross-attention".into()));
+            }
+        };
+        let (k, v, expert_pos) = match (&streams[0], cached) {
+            (Some(prefix), cached) => {
+                // The prefix's own self-attention, over the cached tokens and itself.
                 let lp = prefix.size()[1];
                 let pos = positions.f_narrow(1, 0, lp)?;
                 let expert_pos = positions.f_narrow(1, lp, positions.size()[1] - lp)?;
-                let pmask = mask.f_narrow(1, 0, lp)?.f_narrow(2, 0, lp)?;
                 let layer = &self.text_model.layers[idx];
                 let (q, k, v) = layer.qkv(prefix)?;
                 let q = apply_rope(&q, &pos)?;
-                let k = apply_rope(&k, &pos)?;
+                let mut k = apply_rope(&k, &pos)?;
+                let mut v = v;
+                if let Some((ck, cv)) = cached {
+                    k = Tensor::f_cat(&[ck, &k], 1)?;
+                    v = Tensor::f_cat(&[cv, &v], 1)?;
+                }
+                let pmask = mask.f_narrow(1, 0, lp)?.f_narrow(2, 0, k.size()[1])?;
                 outs.push(Some(eager_attention(&pmask, &q, &k, &v, self.heads, self.kv_heads)?));
                 (k, v, expert_pos)
             }
-            (_, Cache::Use(c)) => {
-                let (k, v) = c
-                    .layers
-                    .get(idx)
-                    .ok_or_else(|| PolicyError::Input(format!("the cache has no layer {idx}")))?;
+            (None, Some((k, v))) => {
                 (k.shallow_clone(), v.shallow_clone(), positions.shallow_clone())
             }
-            _ => {
+            (None, None) => {
                 return Err(PolicyError::Input(
-                    "cross-attention needs both streams or a filled cache".into(),
+                    "cross-attention needs a prefix stream or a filled cache".into(),
                 ));
             }
         };
