@@ -43,37 +43,75 @@ def build(policy_dir, vlm_config_path, **overrides):
     return SmolVLAPolicy(load_config(policy_dir, **overrides))
 
 
-def time_steps(policy, batch, opt, trainable, clip_norm, steps, warmup):
-    """`lerobot-train`'s update_policy body without AMP, `warmup + steps` times: forward,
-    backward, clip_grad_norm_, opt.step, zero_grad. Returns the result fields both benchmark
-    scripts print (median step and phases, peak RSS, counts)."""
-    import resource
-    import statistics
+def one_step(policy, batch, opt, trainable, clip_norm):
+    """One `update_policy` body without AMP: forward, backward, clip_grad_norm_, opt.step,
+    zero_grad. Returns (step, forward, backward, clip + AdamW) seconds."""
     import time
 
-    times, fwd, bwd, upd = [], [], [], []
-    for i in range(warmup + steps):
-        t0 = time.perf_counter()
-        loss, _ = policy.forward(batch)
-        t1 = time.perf_counter()
-        loss.backward()
-        t2 = time.perf_counter()
-        torch.nn.utils.clip_grad_norm_(trainable, clip_norm)
-        opt.step()
-        opt.zero_grad()
-        if i >= warmup:
-            t3 = time.perf_counter()
-            times.append(t3 - t0)
-            fwd.append(t1 - t0)
-            bwd.append(t2 - t1)
-            upd.append(t3 - t2)
+    t0 = time.perf_counter()
+    loss, _ = policy.forward(batch)
+    t1 = time.perf_counter()
+    loss.backward()
+    t2 = time.perf_counter()
+    torch.nn.utils.clip_grad_norm_(trainable, clip_norm)
+    opt.step()
+    opt.zero_grad()
+    t3 = time.perf_counter()
+    return t3 - t0, t1 - t0, t2 - t1, t3 - t2
+
+
+def peak_rss_mib():
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def counts(policy, trainable):
     return {
         "params": sum(p.numel() for p in policy.parameters()),
         "trainable": sum(p.numel() for p in trainable),
-        "median_step_s": statistics.median(times),
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
+    }
+
+
+def serve_steps(policy, batch, opt, trainable, clip_norm):
+    """The interleaved benchmark's LeRobot side: prints a JSON `ready` line with the counts,
+    then runs one step per `step` line on stdin (answering its times as JSON) until `done`,
+    answered with the peak RSS. `covla policy bench` alternates these with its own steps."""
+    import sys
+
+    print(json.dumps({"ready": True, **counts(policy, trainable)}), flush=True)
+    for line in sys.stdin:
+        cmd = line.strip()
+        if cmd == "step":
+            s, f, b, u = one_step(policy, batch, opt, trainable, clip_norm)
+            print(json.dumps({"step_s": s, "forward_s": f, "backward_s": b, "clip_adamw_s": u}),
+                  flush=True)
+        elif cmd == "done":
+            print(json.dumps({"peak_rss_mib": peak_rss_mib()}), flush=True)
+            return
+        else:
+            raise SystemExit(f"unknown command {cmd!r}")
+
+
+def time_steps(policy, batch, opt, trainable, clip_norm, steps, warmup):
+    """`warmup + steps` steps of `one_step`. Returns the result fields both benchmark scripts
+    print (median step and phases, peak RSS, counts)."""
+    import statistics
+
+    times, fwd, bwd, upd = [], [], [], []
+    for i in range(warmup + steps):
+        s, f, b, u = one_step(policy, batch, opt, trainable, clip_norm)
+        if i >= warmup:
+            times.append(s)
+            fwd.append(f)
+            bwd.append(b)
+            upd.append(u)
+    return {
+        **counts(policy, trainable),
+        "median_step_s": statistics.median(times),
+        "peak_rss_mib": peak_rss_mib(),
         "median_forward_s": statistics.median(fwd),
         "median_backward_s": statistics.median(bwd),
         "median_clip_adamw_s": statistics.median(upd),

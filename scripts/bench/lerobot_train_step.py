@@ -21,7 +21,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from lerobot_common import build, time_steps  # noqa: E402
+from lerobot_common import build, serve_steps, time_steps  # noqa: E402
 
 
 def main():
@@ -32,6 +32,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true", help="print one JSON line")
+    ap.add_argument("--serve", action="store_true",
+                    help="step on command (stdin `step` / `done`, JSON replies): the interleaved mode")
     ap.add_argument("--flops", action="store_true", help="also count FLOPs of one extra step")
     a = ap.parse_args()
 
@@ -53,6 +55,9 @@ def main():
         eps=cfg.optimizer_eps,
         weight_decay=cfg.optimizer_weight_decay,
     )
+    if a.serve:
+        serve_steps(policy, batch, opt, trainable, cfg.optimizer_grad_clip_norm)
+        return
     res = time_steps(policy, batch, opt, trainable, cfg.optimizer_grad_clip_norm, a.steps, a.warmup)
     flops = None
     if a.flops:

@@ -22,7 +22,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from lerobot_common import time_steps  # noqa: E402
+from lerobot_common import serve_steps, time_steps  # noqa: E402
 
 
 def main():
@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", action="store_true", help="print one JSON line")
+    ap.add_argument("--serve", action="store_true",
+                    help="step on command (stdin `step` / `done`, JSON replies): the interleaved mode")
     a = ap.parse_args()
 
     torch.set_num_threads(a.threads)
@@ -49,6 +51,9 @@ def main():
     params = policy.get_optim_params()
     opt = cfg.get_optimizer_preset().build(params)
     trainable = [p for p in params.values()]
+    if a.serve:
+        serve_steps(policy, batch, opt, trainable, cfg.optimizer_grad_clip_norm)
+        return
     res = time_steps(policy, batch, opt, trainable, cfg.optimizer_grad_clip_norm, a.steps, a.warmup)
     if a.json:
         print(json.dumps(res))

@@ -328,41 +328,28 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                 std::env::temp_dir().join(format!("covla-policy-bench-{}", std::process::id()))
             });
             tch::set_num_threads(*threads);
-            println!(
-                "config  batch  params  trainable  covla step (ms)  covla peak RSS (MiB)  \
-                 lerobot step (ms)  lerobot peak RSS (MiB)  step ratio  RSS ratio"
-            );
+            let mut rows = Vec::new();
             for name in config {
                 let dir = work.join(name);
                 write_bench_config(name, &dir)?;
-                let r = bench_covla(&dir, *batch, *steps, *warmup, device)?;
-                let mut line = format!(
-                    "{name:<6} {batch:>6} {:>8} {:>10} {:>16.2} {:>21.1}",
-                    r.params,
-                    r.trainable,
-                    r.median_s * 1e3,
-                    r.peak_rss_mib
-                );
-                if let Some(py) = lerobot_python {
-                    let l = bench_lerobot(py, &dir, *steps, *warmup, *threads)?;
-                    line.push_str(&format!(
-                        " {:>18.2} {:>23.1} {:>11.2} {:>10.2}",
-                        l.median_s * 1e3,
-                        l.peak_rss_mib,
-                        r.median_s / l.median_s,
-                        r.peak_rss_mib / l.peak_rss_mib
-                    ));
-                    if l.params != r.params || l.trainable != r.trainable {
-                        anyhow::bail!(
-                            "LeRobot built another model: {} params, {} trainable",
-                            l.params,
-                            l.trainable
-                        );
-                    }
-                }
-                println!("{line}");
+                let lerobot = lerobot_python.as_deref().map(|py| (py, *threads));
+                let load_before = load_average();
+                let r = bench_covla(&dir, *batch, *steps, *warmup, device, lerobot)?;
+                let load_after = load_average();
+                rows.push(bench_row(name, *batch, &r, &load_before, &load_after)?);
             }
-            println!("(ratios: covla / LeRobot; below 1 is better for covla)");
+            println!(
+                "config  batch  params  trainable  covla step (ms)  LeRobot step (ms)  \
+                 speedup LeRobot/covla  covla RSS (MiB)  LeRobot RSS (MiB)  load 1-min"
+            );
+            for row in rows {
+                println!("{row}");
+            }
+            println!(
+                "(steps interleaved covla, LeRobot, covla, ...; step times: median [min, max]; \
+                 speedup: median [min, max] of LeRobot/covla over the pairs, above 1 is better \
+                 for covla)"
+            );
         }
     }
     Ok(())
@@ -478,13 +465,6 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-struct BenchResult {
-    params: usize,
-    trainable: usize,
-    median_s: f64,
-    peak_rss_mib: f64,
-}
-
 /// VmHWM of this process in MiB.
 fn peak_rss_mib() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
@@ -548,13 +528,14 @@ fn bench_covla(
     steps: usize,
     warmup: usize,
     device: Device,
+    lerobot: Option<(&Path, i32)>,
 ) -> anyhow::Result<BenchResult> {
     use covla_policies::smolvla::TrainMode;
     use covla_policies::train::AdamWConfig;
     // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
     let _ = std::fs::write("/proc/self/clear_refs", "5");
     if policy_type(dir)? == "xvla" {
-        return bench_covla_xvla(dir, b, steps, warmup, device);
+        return bench_covla_xvla(dir, b, steps, warmup, device, lerobot);
     }
     let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
     let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
@@ -566,12 +547,27 @@ fn bench_covla(
         .collect::<anyhow::Result<_>>()?;
     let adamw = AdamWConfig::from_smolvla(&p.config);
     let params = p.store.numel();
-    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params)
+    let side = lerobot.map(|(py, threads)| LeRobotSide::start(py, dir, threads)).transpose()?;
+    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params, side)
+}
+
+/// Times of one step: total, forward, backward, clip + AdamW (seconds).
+type StepTimes = [f64; 4];
+
+/// What one config's benchmark measured, covla's side and (interleaved) LeRobot's.
+struct BenchResult {
+    params: usize,
+    trainable: usize,
+    covla: Vec<StepTimes>,
+    covla_rss_mib: f64,
+    lerobot: Option<(Vec<StepTimes>, f64)>,
 }
 
 /// `warmup + steps` training steps of `p` on `batch` as `lerobot-train`'s `update_policy` runs
-/// them (forward in train mode, backward, clipping, AdamW with the policy's groups); the
-/// median step and phases of the timed ones, and the peak RSS.
+/// them (forward in train mode, backward, clipping, AdamW with the policy's groups), each
+/// followed by one LeRobot step when a LeRobot side runs, so that load changes on the machine
+/// hit both sides alike.
+#[allow(clippy::too_many_arguments)]
 fn timed_steps<P: covla_policies::train::TrainablePolicy>(
     p: &mut P,
     batch: &covla_policies::smolvla::Batch,
@@ -580,11 +576,11 @@ fn timed_steps<P: covla_policies::train::TrainablePolicy>(
     warmup: usize,
     device: Device,
     params: usize,
+    mut lerobot: Option<LeRobotSide>,
 ) -> anyhow::Result<BenchResult> {
     use covla_policies::train::{AdamW, clip_grad_norm};
     let mut opt = AdamW::new(adamw);
-    let mut times = Vec::new();
-    let mut phases = [Vec::new(), Vec::new(), Vec::new()];
+    let (mut covla, mut theirs) = (Vec::new(), Vec::new());
     // CUDA runs asynchronously: a phase ends when the device has finished it.
     let now = || {
         if let Device::Cuda(i) = device {
@@ -602,20 +598,95 @@ fn timed_steps<P: covla_policies::train::TrainablePolicy>(
         let vars = p.store().trainable();
         clip_grad_norm(&vars, adamw.grad_clip_norm)?;
         opt.step_grouped(&vars, adamw.lr, |n| p.optim_group(n))?;
+        let t3 = now();
+        let l = lerobot.as_mut().map(LeRobotSide::step).transpose()?;
         if i >= warmup {
-            let t3 = now();
-            times.push((t3 - t0).as_secs_f64());
-            phases[0].push((t1 - t0).as_secs_f64());
-            phases[1].push((t2 - t1).as_secs_f64());
-            phases[2].push((t3 - t2).as_secs_f64());
+            let s = |a: std::time::Instant, b: std::time::Instant| (b - a).as_secs_f64();
+            covla.push([s(t0, t3), s(t0, t1), s(t1, t2), s(t2, t3)]);
+            theirs.extend(l);
         }
     }
-    let [f, b, o] = phases.map(|v| median(v) * 1e3);
-    println!(
-        "  covla median phases: forward {f:.2} ms, backward {b:.2} ms, clip + AdamW {o:.2} ms"
-    );
     let trainable = p.store().trainable_numel();
-    Ok(BenchResult { params, trainable, median_s: median(times), peak_rss_mib: peak_rss_mib() })
+    let covla_rss_mib = peak_rss_mib();
+    let lerobot = match lerobot {
+        Some(side) => {
+            if side.params != params || side.trainable != trainable {
+                anyhow::bail!(
+                    "LeRobot built another model: {} params, {} trainable (covla: {params}, \
+                     {trainable})",
+                    side.params,
+                    side.trainable
+                );
+            }
+            Some((theirs, side.finish()?))
+        }
+        None => None,
+    };
+    Ok(BenchResult { params, trainable, covla, covla_rss_mib, lerobot })
+}
+
+/// Median, min and max of one column of step times.
+fn spread(v: &[StepTimes], col: usize) -> (f64, f64, f64) {
+    let xs: Vec<f64> = v.iter().map(|t| t[col]).collect();
+    let min = xs.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (median(xs), min, max)
+}
+
+/// The 1-minute load average (`/proc/loadavg`), or `?`.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "?".into())
+}
+
+/// Prints one config's phases and returns its table row.
+fn bench_row(
+    name: &str,
+    batch: i64,
+    r: &BenchResult,
+    load_before: &str,
+    load_after: &str,
+) -> anyhow::Result<String> {
+    let ms =
+        |(m, lo, hi): (f64, f64, f64)| format!("{:.2} [{:.2}, {:.2}]", m * 1e3, lo * 1e3, hi * 1e3);
+    let phases = |who: &str, v: &[StepTimes]| {
+        println!(
+            "  {name} {who} median phases: forward {:.2} ms, backward {:.2} ms, clip + AdamW \
+             {:.2} ms",
+            spread(v, 1).0 * 1e3,
+            spread(v, 2).0 * 1e3,
+            spread(v, 3).0 * 1e3
+        )
+    };
+    phases("covla", &r.covla);
+    let mut row = format!(
+        "{name:<6} {batch:>6} {:>9} {:>10} {:>26}",
+        r.params,
+        r.trainable,
+        ms(spread(&r.covla, 0))
+    );
+    match &r.lerobot {
+        Some((theirs, rss)) => {
+            phases("LeRobot", theirs);
+            let ratios: Vec<StepTimes> =
+                r.covla.iter().zip(theirs).map(|(c, l)| [l[0] / c[0], 0.0, 0.0, 0.0]).collect();
+            let (m, lo, hi) = spread(&ratios, 0);
+            row.push_str(&format!(
+                " {:>26} {:>22} {:>16.1} {:>18.1}",
+                ms(spread(theirs, 0)),
+                format!("{m:.2} [{lo:.2}, {hi:.2}]"),
+                r.covla_rss_mib,
+                rss
+            ));
+        }
+        None => {
+            row.push_str(&format!(" {:>26} {:>22} {:>16.1} {:>18}", "-", "-", r.covla_rss_mib, "-"))
+        }
+    }
+    row.push_str(&format!("  {load_before} -> {load_after}"));
+    Ok(row)
 }
 
 /// A random X-VLA batch of `b` samples (views in [0, 1], grippers in {0, 1}, tokens at the
@@ -667,6 +738,7 @@ fn bench_covla_xvla(
     steps: usize,
     warmup: usize,
     device: Device,
+    lerobot: Option<(&Path, i32)>,
 ) -> anyhow::Result<BenchResult> {
     use covla_policies::train::TrainSettings;
     use covla_policies::xvla::XVlaPolicy;
@@ -678,56 +750,103 @@ fn bench_covla_xvla(
         .collect::<anyhow::Result<_>>()?;
     let adamw = TrainSettings::xvla(&p.config, 1).adamw;
     let params = p.num_parameters();
-    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params)
+    let side = lerobot.map(|(py, threads)| LeRobotSide::start(py, dir, threads)).transpose()?;
+    timed_steps(&mut p, &batch, adamw, steps, warmup, device, params, side)
 }
 
-fn bench_lerobot(
-    python: &Path,
-    dir: &Path,
-    steps: usize,
-    warmup: usize,
-    threads: i32,
-) -> anyhow::Result<BenchResult> {
-    // The script imports lerobot_common from its own folder: both go beside the configs.
-    let scripts = dir.join("lerobot-bench");
-    std::fs::create_dir_all(&scripts).with_context(|| format!("creating {}", scripts.display()))?;
-    let (name, text) = if policy_type(dir)? == "xvla" {
-        ("lerobot_xvla_train_step.py", LEROBOT_XVLA_TRAIN_STEP_PY)
-    } else {
-        ("lerobot_train_step.py", LEROBOT_TRAIN_STEP_PY)
-    };
-    let script = scripts.join(name);
-    std::fs::write(&script, text)?;
-    std::fs::write(scripts.join("lerobot_common.py"), LEROBOT_COMMON_PY)?;
-    let out = std::process::Command::new(python)
-        .arg(&script)
-        .arg("--config-dir")
-        .arg(dir)
-        .args(["--steps", &steps.to_string(), "--warmup", &warmup.to_string()])
-        .args(["--threads", &threads.to_string(), "--json"])
-        .output()
-        .with_context(|| format!("running {}", python.display()))?;
-    if !out.status.success() {
-        anyhow::bail!("{} failed: {}", script.display(), String::from_utf8_lossy(&out.stderr));
+/// LeRobot's side of the interleaved benchmark: its script in `--serve` mode, one training
+/// step per request on stdin, times answered as JSON lines on stdout.
+struct LeRobotSide {
+    child: std::process::Child,
+    stdin: std::process::ChildStdin,
+    stdout: std::io::BufReader<std::process::ChildStdout>,
+    log: PathBuf,
+    params: usize,
+    trainable: usize,
+}
+
+impl LeRobotSide {
+    /// Writes the scripts beside the config in `dir`, starts them, waits for the model.
+    fn start(python: &Path, dir: &Path, threads: i32) -> anyhow::Result<Self> {
+        use std::process::{Command, Stdio};
+        // The script imports lerobot_common from its own folder: both go beside the configs.
+        let scripts = dir.join("lerobot-bench");
+        std::fs::create_dir_all(&scripts)
+            .with_context(|| format!("creating {}", scripts.display()))?;
+        let (name, text) = if policy_type(dir)? == "xvla" {
+            ("lerobot_xvla_train_step.py", LEROBOT_XVLA_TRAIN_STEP_PY)
+        } else {
+            ("lerobot_train_step.py", LEROBOT_TRAIN_STEP_PY)
+        };
+        let script = scripts.join(name);
+        std::fs::write(&script, text)?;
+        std::fs::write(scripts.join("lerobot_common.py"), LEROBOT_COMMON_PY)?;
+        let log = scripts.join("stderr.log");
+        let mut child = Command::new(python)
+            .arg(&script)
+            .arg("--config-dir")
+            .arg(dir)
+            .args(["--threads", &threads.to_string(), "--serve"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(std::fs::File::create(&log)?)
+            .spawn()
+            .with_context(|| format!("running {}", python.display()))?;
+        let stdin = child.stdin.take().context("no stdin")?;
+        let stdout = std::io::BufReader::new(child.stdout.take().context("no stdout")?);
+        let mut side = Self { child, stdin, stdout, log, params: 0, trainable: 0 };
+        let ready = side.reply()?;
+        let count = |k: &str| {
+            ready[k].as_u64().map(|n| n as usize).with_context(|| format!("no `{k}` in {ready}"))
+        };
+        side.params = count("params")?;
+        side.trainable = count("trainable")?;
+        Ok(side)
     }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().rev().find(|l| l.starts_with('{')).context("no JSON line")?;
-    let v: serde_json::Value = serde_json::from_str(last)?;
-    let num = |k: &str| v[k].as_f64().with_context(|| format!("no `{k}` in {last}"));
-    if let (Ok(f), Ok(b), Ok(o)) =
-        (num("median_forward_s"), num("median_backward_s"), num("median_clip_adamw_s"))
-    {
-        println!(
-            "  LeRobot median phases: forward {:.2} ms, backward {:.2} ms, clip + AdamW {:.2} ms",
-            f * 1e3,
-            b * 1e3,
-            o * 1e3
-        );
+
+    /// The next JSON line the script prints (LeRobot prints other lines too).
+    fn reply(&mut self) -> anyhow::Result<serde_json::Value> {
+        use std::io::BufRead;
+        let mut line = String::new();
+        loop {
+            line.clear();
+            if self.stdout.read_line(&mut line)? == 0 {
+                let log = std::fs::read_to_string(&self.log).unwrap_or_default();
+                let tail: String = log
+                    .lines()
+                    .rev()
+                    .take(20)
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .rev()
+                    .collect::<Vec<_>>()
+                    .join("\n");
+                anyhow::bail!("LeRobot's benchmark script exited early:\n{tail}");
+            }
+            if line.starts_with('{') {
+                return parse_json(line.trim(), "LeRobot's benchmark script");
+            }
+        }
     }
-    Ok(BenchResult {
-        params: num("params")? as usize,
-        trainable: num("trainable")? as usize,
-        median_s: num("median_step_s")?,
-        peak_rss_mib: num("peak_rss_mib")?,
-    })
+
+    fn request(&mut self, cmd: &str) -> anyhow::Result<serde_json::Value> {
+        use std::io::Write;
+        writeln!(self.stdin, "{cmd}")?;
+        self.stdin.flush()?;
+        self.reply()
+    }
+
+    /// One LeRobot training step.
+    fn step(&mut self) -> anyhow::Result<StepTimes> {
+        let v = self.request("step")?;
+        let num = |k: &str| v[k].as_f64().with_context(|| format!("no `{k}` in {v}"));
+        Ok([num("step_s")?, num("forward_s")?, num("backward_s")?, num("clip_adamw_s")?])
+    }
+
+    /// Ends the script; its peak RSS in MiB.
+    fn finish(mut self) -> anyhow::Result<f64> {
+        let v = self.request("done")?;
+        let _ = self.child.wait();
+        v["peak_rss_mib"].as_f64().with_context(|| format!("no peak RSS in {v}"))
+    }
 }
