@@ -314,6 +314,8 @@ pub struct CoVlaServer {
     contrib: Vec<Option<ParamSet>>,
     /// The previous z, reused as the next round's output buffer (not state).
     spare: Option<ParamSet>,
+    /// Frees the contributions a round replaces while the clients train.
+    reclaim: crate::reclaim::Reclaimer,
     round: u64,
 }
 
@@ -342,6 +344,7 @@ impl CoVlaServer {
             z: init,
             contrib: vec![None; n],
             spare: None,
+            reclaim: Default::default(),
             round: 0,
         })
     }
@@ -352,6 +355,12 @@ impl CoVlaServer {
         } else {
             0.0
         }
+    }
+
+    /// Blocks until the sets the last round replaced are freed (benchmarks call it between
+    /// timed rounds).
+    pub fn wait_reclaimed(&mut self) {
+        self.reclaim.wait();
     }
 
     fn loss_scale(&self, client: usize) -> f64 {
@@ -463,13 +472,17 @@ impl ServerStrategy for CoVlaServer {
                 )
             }));
         }
+        let mut replaced = Vec::new();
         if self.cfg.participation == Participation::Stale {
             for (slot, new) in self.contrib.iter_mut().zip(incoming) {
                 if new.is_some() {
-                    *slot = new;
+                    replaced.extend(std::mem::replace(slot, new));
                 }
             }
+        } else {
+            replaced.extend(incoming.into_iter().flatten());
         }
+        self.reclaim.free(replaced);
         self.spare = Some(std::mem::replace(&mut self.z, z_new));
         self.round += 1;
         report

@@ -168,6 +168,9 @@ pub fn aggregate(
         let start = Instant::now();
         server.aggregate(ups)?;
         t.push(start.elapsed().as_secs_f64());
+        // The replaced contributions are freed in the background while clients would train;
+        // that must not overlap the next repeat's timings.
+        server.wait_reclaimed();
         if rep > 0 {
             for (all, one) in times.iter_mut().zip(t) {
                 all.push(one);

@@ -23,6 +23,7 @@ pub mod linalg;
 pub mod lora;
 mod message;
 pub mod optim;
+pub mod reclaim;
 pub mod robust;
 pub mod sim;
 mod state;
