@@ -16,6 +16,20 @@ pub enum Bench {
         #[arg(long, default_value_t = 9)]
         repeats: usize,
     },
+    /// Parameter streaming over TLS loopback: a set pulled as a task and pushed as an upload
+    /// by the real federation client and server, against a plain TCP socket copy timed in
+    /// the same repeat.
+    Net {
+        /// Payload size in MiB (400 MiB: a 100M-parameter f32 set).
+        #[arg(long, default_value_t = 400)]
+        mib: usize,
+        /// Timed repeats (socket, pull and push interleaved; one untimed repeat first).
+        #[arg(long, default_value_t = 5)]
+        repeats: usize,
+        /// zstd level for tasks and uploads (default: uncompressed).
+        #[arg(long)]
+        zstd: Option<i32>,
+    },
     /// Data pipeline (decode + SmolVLA transform + batch) frames/s, against LeRobot's own
     /// loader on the same files when a Python with lerobot is given.
     Data {
@@ -64,6 +78,7 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        &Bench::Net { mib, repeats, zstd } => bench_net(mib, repeats, zstd),
         Bench::Data { frames, workers, lerobot_python, resize } => {
             bench_data(*frames, *workers, lerobot_python.as_deref(), *resize)
         }
@@ -122,6 +137,48 @@ fn bench_data(
     if python.is_none() {
         println!(
             "(LeRobot not measured: pass --lerobot-python PATH to a Python with lerobot 0.6.1)"
+        );
+    }
+    Ok(())
+}
+
+fn bench_net(mib: usize, repeats: usize, zstd: Option<i32>) -> anyhow::Result<()> {
+    use covla_net::Compression;
+    use covla_net::bench::{NetBenchConfig, spread};
+    let compression = match zstd {
+        None => Compression::None,
+        Some(level @ 1..=22) => Compression::Zstd { level },
+        Some(l) => anyhow::bail!("--zstd {l}: zstd levels are 1 to 22"),
+    };
+    anyhow::ensure!(mib > 0 && mib <= 4096, "--mib {mib}: give 1 to 4096");
+    anyhow::ensure!(repeats > 0, "--repeats must be at least 1");
+    let cfg = NetBenchConfig { bytes: mib << 20, repeats, compression };
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .map_err(|e| anyhow::anyhow!("starting the async runtime: {e}"))?;
+    let r = runtime.block_on(covla_net::bench::run(cfg))?;
+    let gib = r.bytes as f64 / f64::from(1u32 << 30);
+    println!(
+        "{mib} MiB of f32 weights ({} on the wire), {repeats} repeats, client and server in \
+         one process on loopback (medians [min, max])",
+        if r.wire_bytes == r.bytes {
+            "uncompressed".to_owned()
+        } else {
+            format!("zstd level {}: {} bytes", zstd.unwrap_or(0), r.wire_bytes)
+        }
+    );
+    println!("{:<36} {:>24} {:>24} {:>22}", "transfer", "seconds", "GiB/s", "vs socket");
+    for row in &r.rows {
+        let (s, lo, hi) = spread(&row.seconds);
+        let (v, vlo, vhi) = spread(&row.vs_socket);
+        println!(
+            "{:<36} {:>24} {:>24} {:>22}",
+            row.name,
+            format!("{s:.3} [{lo:.3}, {hi:.3}]"),
+            format!("{:.2} [{:.2}, {:.2}]", gib / s, gib / hi, gib / lo),
+            format!("{v:.2} [{vlo:.2}, {vhi:.2}]"),
         );
     }
     Ok(())

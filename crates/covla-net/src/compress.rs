@@ -36,8 +36,9 @@ pub fn compress(payload: &[u8], compression: Compression) -> Result<Vec<u8>, Net
 }
 
 /// Decodes a wire payload, refusing output larger than `limit` bytes without producing it.
+/// An uncompressed payload is returned as it came, without a copy.
 pub fn decompress(
-    data: &[u8],
+    data: Vec<u8>,
     wire: crate::proto::federation::Compression,
     limit: u64,
 ) -> Result<Vec<u8>, NetError> {
@@ -47,10 +48,10 @@ pub fn decompress(
             if bytes > limit {
                 return Err(NetError::TooLarge { bytes, limit });
             }
-            Ok(data.to_vec())
+            Ok(data)
         }
         crate::proto::federation::Compression::Zstd => {
-            let decoder = zstd::stream::read::Decoder::with_buffer(data)
+            let decoder = zstd::stream::read::Decoder::with_buffer(&data[..])
                 .map_err(|e| NetError::Decompress(e.to_string()))?;
             // Reading one byte past the limit tells "exactly at the limit" from "over it"
             // while never holding more than limit + 1 bytes, whatever the frame claims.
@@ -78,7 +79,7 @@ mod tests {
         let data: Vec<u8> = (0..100_000u32).map(|i| (i % 251) as u8).collect();
         let packed = compress(&data, Compression::Zstd { level: 3 }).unwrap();
         assert!(packed.len() < data.len() / 10);
-        assert_eq!(decompress(&packed, Wire::Zstd, 100_000).unwrap(), data);
+        assert_eq!(decompress(packed, Wire::Zstd, 100_000).unwrap(), data);
     }
 
     #[test]
@@ -87,7 +88,7 @@ mod tests {
         let zeros = vec![0u8; 64 << 20];
         let bomb = compress(&zeros, Compression::Zstd { level: 3 }).unwrap();
         assert!(bomb.len() < 1 << 16);
-        match decompress(&bomb, Wire::Zstd, 1 << 20) {
+        match decompress(bomb, Wire::Zstd, 1 << 20) {
             Err(NetError::TooLarge { bytes, limit }) => {
                 assert_eq!(limit, 1 << 20);
                 assert_eq!(bytes, (1 << 20) + 1);
@@ -99,9 +100,9 @@ mod tests {
     #[test]
     fn garbage_and_oversize_plain_are_refused() {
         assert!(matches!(
-            decompress(b"definitely not zstd", Wire::Zstd, 1000),
+            decompress(b"definitely not zstd".to_vec(), Wire::Zstd, 1000),
             Err(NetError::Decompress(_))
         ));
-        assert!(matches!(decompress(&[0; 11], Wire::None, 10), Err(NetError::TooLarge { .. })));
+        assert!(matches!(decompress(vec![0; 11], Wire::None, 10), Err(NetError::TooLarge { .. })));
     }
 }

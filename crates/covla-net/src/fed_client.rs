@@ -181,7 +181,9 @@ impl FedClient {
         if declared > limit {
             return Err(NetError::TooLarge { bytes: declared, limit });
         }
-        let mut wire: Vec<u8> = Vec::new();
+        // Reserved at the declared size (within this client's own limit, checked above): the
+        // payload is copied once, not regrown; untouched capacity is only address space.
+        let mut wire: Vec<u8> = Vec::with_capacity(usize::try_from(declared).unwrap_or(0));
         while let Some(chunk) = stream.message().await.map_err(rpc_err)? {
             let Some(pb::task_chunk::Body::Data(data)) = chunk.body else {
                 return Err(NetError::Protocol("second header in a task stream".into()));
@@ -202,7 +204,7 @@ impl FedClient {
         let compression = pb::Compression::try_from(header.compression).map_err(|_| {
             NetError::Protocol(format!("unknown compression {}", header.compression))
         })?;
-        let payload = decompress(&wire, compression, limit)?;
+        let payload = decompress(wire, compression, limit)?;
         let deadline = UNIX_EPOCH + Duration::from_millis(header.deadline_unix_ms);
         let task = Task {
             kind,

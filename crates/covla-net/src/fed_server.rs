@@ -175,8 +175,10 @@ async fn receive_upload(
     };
     let declared = header.payload_bytes;
     let idle = hub.config().upload_idle_timeout;
-    // Capacity grows with what actually arrives, so a large declared size costs nothing upfront.
-    let mut wire: Vec<u8> = Vec::new();
+    // Reserved at the declared size (at most max_payload_bytes, checked by begin_upload), so
+    // the payload is copied once, not regrown; untouched capacity is only address space, so
+    // a client that declares much and sends little costs no memory.
+    let mut wire: Vec<u8> = Vec::with_capacity(usize::try_from(declared).unwrap_or(0));
     loop {
         // Each message must come within the idle timeout and before the round's deadline.
         let left = slot.deadline.duration_since(std::time::SystemTime::now()).unwrap_or_default();
@@ -215,7 +217,7 @@ async fn receive_upload(
     let compression = pb::Compression::try_from(header.compression).unwrap_or_default();
     let limit = hub.config().max_payload_bytes;
     // Decompression of large payloads is CPU-bound; keep it off the async workers.
-    let payload = tokio::task::spawn_blocking(move || decompress(&wire, compression, limit))
+    let payload = tokio::task::spawn_blocking(move || decompress(wire, compression, limit))
         .await
         .map_err(|e| Status::internal(format!("decompression task failed: {e}")))?;
     let payload = match payload {

@@ -123,6 +123,7 @@
 //! the caller's thread computes.
 
 pub mod auth;
+pub mod bench;
 mod blocking;
 #[cfg(feature = "codegen")]
 pub mod codegen;

@@ -82,6 +82,13 @@ impl ServerOptions {
     }
 }
 
+/// The HTTP/2 stream window both sides use by default (h2's own is 64 KiB, which held a
+/// 400 MiB stream on loopback to a fifth of a plain socket: `covla bench net`).
+pub const HTTP2_STREAM_WINDOW_BYTES: u32 = 4 << 20;
+
+/// HTTP/2 frames up to this size (h2's default is 16 KiB, its maximum 16 MiB - 1).
+const HTTP2_MAX_FRAME_BYTES: u32 = 1 << 20;
+
 /// Bounds on connections, checked before any token is (a peer needs none to open a socket).
 /// The defaults follow what gRPC servers facing the internet use (gRPC core's 20 s keepalive
 /// timeout, a few hundred concurrent streams, a handshake deadline of seconds).
@@ -101,6 +108,10 @@ pub struct ConnectionLimits {
     pub http2_keepalive_interval: Duration,
     /// See [`Self::http2_keepalive_interval`].
     pub http2_keepalive_timeout: Duration,
+    /// HTTP/2 flow-control window of one stream; a connection's is twice this. It bounds
+    /// what a peer may send before the server reads (memory: `max_connections` x 2 x this),
+    /// and a parameter stream moves at most one window per round trip between the peers.
+    pub http2_stream_window_bytes: u32,
 }
 
 impl Default for ConnectionLimits {
@@ -112,6 +123,7 @@ impl Default for ConnectionLimits {
             tcp_keepalive: Duration::from_secs(60),
             http2_keepalive_interval: Duration::from_secs(30),
             http2_keepalive_timeout: Duration::from_secs(20),
+            http2_stream_window_bytes: HTTP2_STREAM_WINDOW_BYTES,
         }
     }
 }
@@ -134,6 +146,9 @@ pub(crate) fn server_builder(
         .max_concurrent_streams(Some(l.max_streams_per_connection))
         // Streams a peer opens and resets before they are accepted (the "rapid reset" flood).
         .http2_max_pending_accept_reset_streams(Some(l.max_streams_per_connection as usize))
+        .initial_stream_window_size(Some(l.http2_stream_window_bytes))
+        .initial_connection_window_size(Some(l.http2_stream_window_bytes.saturating_mul(2)))
+        .max_frame_size(Some(HTTP2_MAX_FRAME_BYTES))
         .tcp_nodelay(true);
     match &options.security {
         ServerSecurity::Tls { cert_pem, key_pem, client_ca_pem } => {
@@ -331,6 +346,9 @@ pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel,
         .connect_timeout(Duration::from_secs(10))
         .http2_keep_alive_interval(Duration::from_secs(30))
         .keep_alive_while_idle(true)
+        .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(HTTP2_STREAM_WINDOW_BYTES.saturating_mul(2)))
+        .max_frame_size(Some(HTTP2_MAX_FRAME_BYTES))
         .tcp_nodelay(true);
     let endpoint = match uri.scheme_str() {
         Some("https") => {
