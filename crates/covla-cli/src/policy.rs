@@ -129,6 +129,29 @@ pub enum Policy {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// Co-VLA's round overhead over FedAvg on the same model and batch: one client's rounds
+    /// (load x_i, K local steps, the strategy's passes, read x_i back, the server's
+    /// aggregation) for each strategy in turn, interleaved, with local training timed apart.
+    BenchRounds {
+        /// A `policy bench` config (`tiny`, `mid`, ...).
+        #[arg(long, default_value = "tiny")]
+        config: String,
+        /// Batch size.
+        #[arg(long, default_value_t = 8)]
+        batch: i64,
+        /// Local steps per round (the paper's K).
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+        /// Timed rounds per strategy (after one untimed round each).
+        #[arg(long, default_value_t = 10)]
+        pairs: usize,
+        /// Intra-op threads.
+        #[arg(long, default_value_t = 1)]
+        threads: i32,
+        /// Where the config is written (default: a temporary folder).
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+    },
 }
 
 /// The VLM config: `--vlm-config`, else a `vlm_config.json` beside the folder (the golden
@@ -312,6 +335,13 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             let t0 = std::time::Instant::now();
             let info = covla_policies::pretrained::init_random_folder(out, config, vlm, *seed)?;
             print_init(out, info, t0);
+        }
+        Policy::BenchRounds { config, batch, steps, pairs, threads, work_dir } => {
+            let work = work_dir.clone().unwrap_or_else(|| {
+                std::env::temp_dir().join(format!("covla-bench-rounds-{}", std::process::id()))
+            });
+            tch::set_num_threads(*threads);
+            bench_rounds(config, &work.join(config), *batch, *steps, *pairs)?;
         }
         Policy::Bench {
             config,
@@ -625,8 +655,8 @@ fn timed_steps<P: covla_policies::train::TrainablePolicy>(
     Ok(BenchResult { params, trainable, covla, covla_rss_mib, lerobot })
 }
 
-/// Median, min and max of one column of step times.
-fn spread(v: &[StepTimes], col: usize) -> (f64, f64, f64) {
+/// Median, min and max of one column of rows of times.
+fn spread<const N: usize>(v: &[[f64; N]], col: usize) -> (f64, f64, f64) {
     let xs: Vec<f64> = v.iter().map(|t| t[col]).collect();
     let min = xs.iter().copied().fold(f64::INFINITY, f64::min);
     let max = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
@@ -849,4 +879,136 @@ impl LeRobotSide {
         let _ = self.child.wait();
         v["peak_rss_mib"].as_f64().with_context(|| format!("no peak RSS in {v}"))
     }
+}
+
+/// A [`covla_fed::LocalTrainer`] that adds the time spent in `train` to a counter.
+struct TimedTrainer<'a, T: covla_fed::LocalTrainer> {
+    inner: &'a mut T,
+    train_s: f64,
+}
+
+impl<T: covla_fed::LocalTrainer> covla_fed::LocalTrainer for TimedTrainer<'_, T> {
+    fn load(&mut self, params: &covla_fed::ParamSet) -> Result<(), covla_fed::TrainError> {
+        self.inner.load(params)
+    }
+    fn params(&self) -> Result<covla_fed::ParamSet, covla_fed::TrainError> {
+        self.inner.params()
+    }
+    fn train(
+        &mut self,
+        job: &covla_fed::LocalJob<'_>,
+    ) -> Result<covla_fed::LocalReport, covla_fed::TrainError> {
+        let t0 = std::time::Instant::now();
+        let r = self.inner.train(job);
+        self.train_s += t0.elapsed().as_secs_f64();
+        r
+    }
+    fn reset_optimizer(&mut self) {
+        self.inner.reset_optimizer();
+    }
+    fn num_samples(&self) -> u64 {
+        self.inner.num_samples()
+    }
+}
+
+/// One strategy's side of [`bench_rounds`]: its two halves and what the client keeps.
+struct RoundSide {
+    name: &'static str,
+    server: Box<dyn covla_fed::ServerStrategy>,
+    client: Box<dyn covla_fed::ClientStrategy>,
+    params: covla_fed::ParamSet,
+    trainer_state: covla_fed::StrategyState,
+    /// Per timed round: total, local training, everything else, the prox term inside local
+    /// training.
+    times: Vec<[f64; 4]>,
+}
+
+fn bench_rounds(name: &str, dir: &Path, b: i64, steps: usize, pairs: usize) -> anyhow::Result<()> {
+    use covla_fed::{ClientInfo, LocalTrainer, StrategyConfig};
+    use covla_policies::smolvla::TrainMode;
+    use covla_policies::train::{AdamWConfig, InMemoryBatches, TrainSettings, Trainer};
+    write_bench_config(name, dir)?;
+    anyhow::ensure!(policy_type(dir)? != "xvla", "bench-rounds runs SmolVLA configs");
+    let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
+    let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
+    let mut p = SmolVlaPolicy::new(cfg, vlm, Device::Cpu)?;
+    p.set_train_mode(TrainMode::ExpertOnly);
+    let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?.into_iter().collect();
+    let settings = TrainSettings {
+        adamw: AdamWConfig::from_smolvla(&p.config),
+        schedule: None,
+        grad_accumulation: 1,
+        noise_seed: Some(0),
+    };
+    let mut trainer = Trainer::new(p, InMemoryBatches::new(vec![batch], b as u64), settings);
+    let init = trainer.params().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let clients = [ClientInfo { num_samples: b as u64 }];
+    let mut sides = Vec::new();
+    for (label, strategy) in [
+        ("fedavg", StrategyConfig::FedAvg { persist_optimizer: true }),
+        ("co_vla", StrategyConfig::CoVla(Default::default())),
+    ] {
+        sides.push(RoundSide {
+            name: label,
+            server: strategy.server(&init, &clients)?,
+            client: strategy.client(0)?,
+            params: init.clone(),
+            trainer_state: Default::default(),
+            times: Vec::new(),
+        });
+    }
+    for round in 0..=pairs {
+        for side in &mut sides {
+            let t0 = std::time::Instant::now();
+            trainer.load(&side.params).map_err(|e| anyhow::anyhow!("{e}"))?;
+            trainer.load_trainer_state(&side.trainer_state)?;
+            let bc = side.server.broadcast(0)?;
+            let prox0 = trainer.prox_seconds();
+            let mut timed = TimedTrainer { inner: &mut trainer, train_s: 0.0 };
+            let up = side.client.run_round(&bc, &mut timed, steps)?;
+            let train_s = timed.train_s;
+            let prox_s = trainer.prox_seconds() - prox0;
+            side.params = trainer.params().map_err(|e| anyhow::anyhow!("{e}"))?;
+            side.trainer_state = trainer.trainer_state()?;
+            side.server.aggregate(vec![(0, up)])?;
+            let total = t0.elapsed().as_secs_f64();
+            if round > 0 {
+                side.times.push([total, train_s, total - train_s, prox_s]);
+            }
+        }
+    }
+    let n = init.numel();
+    println!(
+        "{name}: {n} trainable parameters, batch {b}, {steps} local steps per round, {pairs} \
+         rounds per strategy interleaved (medians [min, max])"
+    );
+    println!(
+        "{:<8} {:>26} {:>26} {:>26}",
+        "strategy", "round (ms)", "local steps (ms)", "rest (ms)"
+    );
+    for side in &sides {
+        let cell = |c: usize| {
+            let (m, lo, hi) = spread(&side.times, c);
+            format!("{:.2} [{:.2}, {:.2}]", m * 1e3, lo * 1e3, hi * 1e3)
+        };
+        println!("{:<8} {:>26} {:>26} {:>26}", side.name, cell(0), cell(1), cell(2));
+    }
+    let (fed, co) = (&sides[0].times, &sides[1].times);
+    let pct = |c: usize, base: usize| -> Vec<[f64; 4]> {
+        co.iter()
+            .zip(fed)
+            .map(|(c_, f)| [100.0 * (c_[c] - f[c]) / f[base], 0.0, 0.0, 0.0])
+            .collect()
+    };
+    // Local steps vary by tens of percent from round to round on a shared machine, so the
+    // prox term is timed where it runs and the passes as everything outside local training.
+    for (what, c) in [
+        ("round (noisy: local steps vary)", 0),
+        ("the prox term, timed in the step", 3),
+        ("rest (load, passes, copies, aggregation)", 2),
+    ] {
+        let (m, lo, hi) = spread(&pct(c, 0), 0);
+        println!("co_vla over fedavg, {what}: {m:+.2}% [{lo:+.2}, {hi:+.2}] of fedavg's round");
+    }
+    Ok(())
 }

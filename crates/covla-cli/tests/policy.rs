@@ -129,3 +129,37 @@ fn bench_runs_on_the_tiny_config() {
     assert!(cols[4].parse::<f64>().unwrap() > 0.0, "{out}");
     assert!(work.join("tiny/batch.safetensors").is_file());
 }
+
+#[test]
+fn bench_rounds_times_fedavg_and_co_vla_on_the_tiny_config() {
+    let work = tempdir().join("bench-rounds");
+    let out = covla(&[
+        "policy",
+        "bench-rounds",
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--pairs",
+        "2",
+        "--work-dir",
+        work.to_str().unwrap(),
+    ]);
+    for strategy in ["fedavg", "co_vla"] {
+        let row = out.lines().find(|l| l.starts_with(strategy)).expect("a row per strategy");
+        let ms: f64 = row.split_whitespace().nth(1).unwrap().parse().unwrap();
+        assert!(ms > 0.0, "{out}");
+    }
+    // Co-VLA's proximal term is timed where it runs; FedAvg has none, so its share is > 0.
+    let prox = out.lines().find(|l| l.contains("the prox term")).expect("a prox line");
+    let pct: f64 = prox.split(": ").nth(1).unwrap().split('%').next().unwrap().parse().unwrap();
+    assert!(pct > 0.0, "{out}");
+}
+
+#[test]
+fn bench_net_moves_a_payload_over_tls() {
+    let out = covla(&["bench", "net", "--mib", "2", "--repeats", "1"]);
+    for what in ["plain TCP socket copy", "pull: task over TLS gRPC", "push: upload over TLS gRPC"] {
+        assert!(out.lines().any(|l| l.starts_with(what)), "{what}: {out}");
+    }
+}

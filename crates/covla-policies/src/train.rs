@@ -457,12 +457,21 @@ pub struct Trainer<P, S> {
     /// Which noise stream of `settings.noise_seed` this trainer draws from (federated clients
     /// sharing one device model each keep their own; part of [`Trainer::trainer_state`]).
     pub noise_stream: u64,
+    /// Seconds spent adding proximal gradients, for benchmarks (not state).
+    prox_s: f64,
 }
 
 impl<P: TrainablePolicy, S: BatchSource> Trainer<P, S> {
     /// A trainer; the policy's trainable variables are what it optimises and exchanges.
     pub fn new(policy: P, source: S, settings: TrainSettings) -> Self {
-        Self { policy, source, opt: AdamW::new(settings.adamw), settings, step: 0, noise_stream: 0 }
+        let opt = AdamW::new(settings.adamw);
+        Self { policy, source, opt, settings, step: 0, noise_stream: 0, prox_s: 0.0 }
+    }
+
+    /// Seconds spent so far adding proximal-term gradients (Co-VLA's and FedProx's cost per
+    /// step over plain local training).
+    pub fn prox_seconds(&self) -> f64 {
+        self.prox_s
     }
 
     /// Optimiser steps taken so far (drives the schedule).
@@ -495,16 +504,19 @@ impl<P: TrainablePolicy, S: BatchSource> Trainer<P, S> {
         if let Some((rho, center)) = prox {
             // ∇ rho/2‖x − c‖² = rho (x − c), added where backward left the loss gradient.
             let _g = tch::no_grad_guard();
+            let t0 = std::time::Instant::now();
             for (name, p) in &params {
                 let Some(c) = center.get(*name) else { continue };
                 let mut g = p.grad();
-                let d = p.f_sub(c)?.f_mul_scalar(rho)?;
+                let mut d = p.f_sub(c)?;
+                let _ = d.f_mul_scalar_(rho)?;
                 if g.defined() {
                     let _ = g.f_add_(&d)?;
                 } else {
                     return Err(PolicyError::Input(format!("`{name}` has no gradient")));
                 }
             }
+            self.prox_s += t0.elapsed().as_secs_f64();
         }
         if self.settings.adamw.grad_clip_norm > 0.0 {
             clip_grad_norm(&params, self.settings.adamw.grad_clip_norm)?;
