@@ -5,7 +5,8 @@
 #      --device cuda`, every output against LeRobot's golden within the stated tolerance, and
 #      against covla's own CPU result;
 #   3. a training step timed on the GPU (`covla policy bench --device cuda`) for the mid and the
-#      full-size smolvla_base (LIBERO-shaped) configs.
+#      full-size smolvla_base (LIBERO-shaped) configs, interleaved with LeRobot's on the same GPU
+#      when LEROBOT_PYTHON is set.
 # Usage: scripts/gpu-check.sh [OUT_DIR]   (about 15 minutes, most of it the first build)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -59,6 +60,10 @@ print(f"worst relative L2 against the golden: {worst:.2e} (tolerance 1e-3)")
 sys.exit(0 if worst <= 1e-3 else 1)
 EOF
 
-"$BIN" policy bench --config mid,base --batch 8 --steps 10 --warmup 3 --device cuda \
-    --work-dir "$OUT/bench" | tee "$OUT/bench_cuda.txt"
+# Interleaved with LeRobot on the same GPU when LEROBOT_PYTHON names a Python with lerobot
+# 0.6.1 (both sides f32: neither side's mixed precision is wired into the benchmark yet).
+LR=()
+if [ -n "${LEROBOT_PYTHON:-}" ]; then LR=(--lerobot-python "$LEROBOT_PYTHON"); fi
+"$BIN" policy bench --config mid,base --batch 8 --steps 20 --warmup 3 --device cuda \
+    "${LR[@]}" --work-dir "$OUT/bench" | tee "$OUT/bench_cuda.txt"
 echo "gpu-check: OK ($OUT)"

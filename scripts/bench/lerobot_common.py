@@ -31,7 +31,7 @@ def load_config(policy_dir, **overrides):
     cfg.load_vlm_weights = False
     for k, v in overrides.items():
         setattr(cfg, k, v)
-    cfg.device = "cpu"
+    cfg.device = overrides.get("device", "cpu")
     return cfg
 
 
@@ -48,15 +48,23 @@ def one_step(policy, batch, opt, trainable, clip_norm):
     zero_grad. Returns (step, forward, backward, clip + AdamW) seconds."""
     import time
 
-    t0 = time.perf_counter()
+    # CUDA runs asynchronously: a phase ends when the device has finished it.
+    cuda = trainable[0].is_cuda
+
+    def now():
+        if cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter()
+
+    t0 = now()
     loss, _ = policy.forward(batch)
-    t1 = time.perf_counter()
+    t1 = now()
     loss.backward()
-    t2 = time.perf_counter()
+    t2 = now()
     torch.nn.utils.clip_grad_norm_(trainable, clip_norm)
     opt.step()
     opt.zero_grad()
-    t3 = time.perf_counter()
+    t3 = now()
     return t3 - t0, t1 - t0, t2 - t1, t3 - t2
 
 

@@ -31,6 +31,7 @@ def main():
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--serve", action="store_true",
                     help="step on command (stdin `step` / `done`, JSON replies): the interleaved mode")
@@ -40,10 +41,11 @@ def main():
     torch.set_num_threads(a.threads)
     from safetensors.torch import load_file
 
-    policy = build(a.config_dir, os.path.join(a.config_dir, "vlm_config.json"))
+    policy = build(a.config_dir, os.path.join(a.config_dir, "vlm_config.json"), device=a.device)
+    policy.to(a.device)
     policy.train()
     cfg = policy.config
-    batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"))
+    batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"), device=a.device)
     for k in list(batch):
         if k.endswith("attention_mask") or k.endswith("_is_pad") or k.endswith("_padding_mask"):
             batch[k] = batch[k].bool()

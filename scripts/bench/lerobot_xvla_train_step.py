@@ -32,6 +32,7 @@ def main():
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     ap.add_argument("--json", action="store_true", help="print one JSON line")
     ap.add_argument("--serve", action="store_true",
                     help="step on command (stdin `step` / `done`, JSON replies): the interleaved mode")
@@ -43,11 +44,12 @@ def main():
     from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
 
     cfg = PreTrainedConfig.from_pretrained(a.config_dir)
-    cfg.device = "cpu"
+    cfg.device = a.device
     torch.manual_seed(0)
     policy = XVLAPolicy(cfg)
+    policy.to(a.device)
     policy.train()
-    batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"))
+    batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"), device=a.device)
     params = policy.get_optim_params()
     opt = cfg.get_optimizer_preset().build(params)
     trainable = [p for p in params.values()]

@@ -102,6 +102,7 @@ pub fn run(a: &Args) -> anyhow::Result<()> {
             .map(|c| Series {
                 label: c.label.clone(),
                 points: c.distance.iter().enumerate().map(|(i, d)| ((i + 1) as f64, *d)).collect(),
+                marker: None,
             })
             .collect(),
     };

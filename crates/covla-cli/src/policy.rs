@@ -125,7 +125,7 @@ pub enum Policy {
         /// Where the configs and batches are written (default: a temporary folder).
         #[arg(long)]
         work_dir: Option<PathBuf>,
-        /// covla's device (`cpu`, `cuda`, `cuda:N`); LeRobot's side runs on the CPU.
+        /// The device of both sides (`cpu`, `cuda`, `cuda:N`).
         #[arg(long, default_value = "cpu")]
         device: String,
     },
@@ -577,7 +577,9 @@ fn bench_covla(
         .collect::<anyhow::Result<_>>()?;
     let adamw = AdamWConfig::from_smolvla(&p.config);
     let params = p.store.numel();
-    let side = lerobot.map(|(py, threads)| LeRobotSide::start(py, dir, threads)).transpose()?;
+    let side = lerobot
+        .map(|(py, threads)| LeRobotSide::start(py, dir, threads, &device_arg(device)))
+        .transpose()?;
     timed_steps(&mut p, &batch, adamw, steps, warmup, device, params, side)
 }
 
@@ -780,7 +782,9 @@ fn bench_covla_xvla(
         .collect::<anyhow::Result<_>>()?;
     let adamw = TrainSettings::xvla(&p.config, 1).adamw;
     let params = p.num_parameters();
-    let side = lerobot.map(|(py, threads)| LeRobotSide::start(py, dir, threads)).transpose()?;
+    let side = lerobot
+        .map(|(py, threads)| LeRobotSide::start(py, dir, threads, &device_arg(device)))
+        .transpose()?;
     timed_steps(&mut p, &batch, adamw, steps, warmup, device, params, side)
 }
 
@@ -797,7 +801,7 @@ struct LeRobotSide {
 
 impl LeRobotSide {
     /// Writes the scripts beside the config in `dir`, starts them, waits for the model.
-    fn start(python: &Path, dir: &Path, threads: i32) -> anyhow::Result<Self> {
+    fn start(python: &Path, dir: &Path, threads: i32, device: &str) -> anyhow::Result<Self> {
         use std::process::{Command, Stdio};
         // The script imports lerobot_common from its own folder: both go beside the configs.
         let scripts = dir.join("lerobot-bench");
@@ -816,7 +820,7 @@ impl LeRobotSide {
             .arg(&script)
             .arg("--config-dir")
             .arg(dir)
-            .args(["--threads", &threads.to_string(), "--serve"])
+            .args(["--threads", &threads.to_string(), "--serve", "--device", device])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(std::fs::File::create(&log)?)
@@ -1011,4 +1015,12 @@ fn bench_rounds(name: &str, dir: &Path, b: i64, steps: usize, pairs: usize) -> a
         println!("co_vla over fedavg, {what}: {m:+.2}% [{lo:+.2}, {hi:+.2}] of fedavg's round");
     }
     Ok(())
+}
+
+/// A device as PyTorch names it.
+fn device_arg(d: Device) -> String {
+    match d {
+        Device::Cuda(i) => format!("cuda:{i}"),
+        _ => "cpu".to_owned(),
+    }
 }

@@ -159,7 +159,8 @@ fn bench_rounds_times_fedavg_and_co_vla_on_the_tiny_config() {
 #[test]
 fn bench_net_moves_a_payload_over_tls() {
     let out = covla(&["bench", "net", "--mib", "2", "--repeats", "1"]);
-    for what in ["plain TCP socket copy", "pull: task over TLS gRPC", "push: upload over TLS gRPC"] {
+    for what in ["plain TCP socket copy", "pull: task over TLS gRPC", "push: upload over TLS gRPC"]
+    {
         assert!(out.lines().any(|l| l.starts_with(what)), "{what}: {out}");
     }
 }

@@ -480,11 +480,7 @@ impl<P: TrainablePolicy, S: BatchSource> Trainer<P, S> {
     }
 
     /// One optimiser step on `loss_scale·f + rho/2‖x − c‖²`; returns the unscaled mean loss.
-    pub fn train_step(
-        &mut self,
-        loss_scale: f64,
-        prox: Option<(f64, &HashMap<String, Tensor>)>,
-    ) -> Result<f64> {
+    pub fn train_step(&mut self, loss_scale: f64, prox: Option<&ProxTerm>) -> Result<f64> {
         self.policy.store_mut().zero_grad();
         let accum = self.settings.grad_accumulation.max(1);
         let mut total = 0.0;
@@ -501,20 +497,19 @@ impl<P: TrainablePolicy, S: BatchSource> Trainer<P, S> {
             loss.f_mul_scalar(loss_scale / accum as f64)?.f_backward()?;
         }
         let params: Vec<(&str, &Tensor)> = self.policy.store().trainable();
-        if let Some((rho, center)) = prox {
-            // ∇ rho/2‖x − c‖² = rho (x − c), added where backward left the loss gradient.
+        if let Some(prox) = prox {
+            // ∇ rho/2‖x − c‖² = rho (x − c), added where backward left the loss gradient: two
+            // kernels per variable into a buffer kept for the job, no allocation per step.
             let _g = tch::no_grad_guard();
             let t0 = std::time::Instant::now();
             for (name, p) in &params {
-                let Some(c) = center.get(*name) else { continue };
+                let Some((c, d)) = prox.centers.get(*name) else { continue };
                 let mut g = p.grad();
-                let mut d = p.f_sub(c)?;
-                let _ = d.f_mul_scalar_(rho)?;
-                if g.defined() {
-                    let _ = g.f_add_(&d)?;
-                } else {
+                if !g.defined() {
                     return Err(PolicyError::Input(format!("`{name}` has no gradient")));
                 }
+                let _ = p.f_sub_out(d, c)?;
+                let _ = g.f_addcmul_(d, &prox.rho)?;
             }
             self.prox_s += t0.elapsed().as_secs_f64();
         }
@@ -572,9 +567,9 @@ impl<P: TrainablePolicy, S: BatchSource> LocalTrainer for Trainer<P, S> {
     }
 
     fn train(&mut self, job: &LocalJob<'_>) -> std::result::Result<LocalReport, TrainError> {
-        let center = match &job.prox {
+        let prox = match &job.prox {
             Some(p) => {
-                let mut m = HashMap::new();
+                let mut centers = HashMap::new();
                 for (name, t) in p.center.iter() {
                     let Some(var) = self.policy.store().get(name) else {
                         return Err(Box::new(PolicyError::Input(format!(
@@ -582,18 +577,19 @@ impl<P: TrainablePolicy, S: BatchSource> LocalTrainer for Trainer<P, S> {
                         ))));
                     };
                     let kind: Kind = var.tensor.kind();
-                    m.insert(
-                        name.to_string(),
-                        tensor_from_param(t, self.policy.store().device())?.f_to_kind(kind)?,
-                    );
+                    let c = tensor_from_param(t, self.policy.store().device())?.f_to_kind(kind)?;
+                    let scratch = c.f_empty_like()?;
+                    centers.insert(name.to_string(), (c, scratch));
                 }
-                Some((p.rho, m))
+                let rho = Tensor::f_from_slice(&[p.rho])?
+                    .f_to_device(self.policy.store().device().tch())?;
+                Some(ProxTerm { rho: rho.f_reshape([] as [i64; 0])?, centers })
             }
             None => None,
         };
         let mut sum = 0.0;
         for _ in 0..job.steps {
-            sum += self.train_step(job.loss_scale, center.as_ref().map(|(r, m)| (*r, m)))?;
+            sum += self.train_step(job.loss_scale, prox.as_ref())?;
         }
         Ok(LocalReport {
             steps: job.steps,
@@ -608,6 +604,17 @@ impl<P: TrainablePolicy, S: BatchSource> LocalTrainer for Trainer<P, S> {
     fn num_samples(&self) -> u64 {
         self.source.num_samples()
     }
+}
+
+/// A proximal term `rho/2‖x − c‖²` for [`Trainer::train_step`]: rho as a 0-d tensor (f64, so
+/// it scales any variable's kind without rounding rho), and per variable its centre and a
+/// scratch buffer of its shape.
+#[derive(Debug)]
+pub struct ProxTerm {
+    /// rho, 0-d.
+    pub rho: Tensor,
+    /// Variable name -> (centre, scratch).
+    pub centers: HashMap<String, (Tensor, Tensor)>,
 }
 
 /// A fixed list of batches served round-robin (a client whose data fits in memory).

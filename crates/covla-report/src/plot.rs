@@ -42,6 +42,8 @@ pub struct Series {
     pub label: String,
     /// (x, y) points; non-finite points (and non-positive ones on a log axis) are skipped.
     pub points: Vec<(f64, f64)>,
+    /// The x of one point to mark with a dot (a run's plateau round).
+    pub marker: Option<f64>,
 }
 
 /// A line chart of several series.
@@ -59,6 +61,9 @@ pub struct LineChart {
     pub series: Vec<Series>,
 }
 
+/// A series' label, drawable points, and its marked point if that point is drawable.
+type CleanSeries = (String, Vec<(f64, f64)>, Option<(f64, f64)>);
+
 const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
@@ -71,7 +76,7 @@ const COLORS: [RGBColor; 8] = [
 ];
 
 impl LineChart {
-    fn clean(&self) -> Vec<(String, Vec<(f64, f64)>)> {
+    fn clean(&self) -> Vec<CleanSeries> {
         self.series
             .iter()
             .map(|s| {
@@ -80,8 +85,9 @@ impl LineChart {
                     .iter()
                     .copied()
                     .filter(|(x, y)| x.is_finite() && y.is_finite() && (!self.log_y || *y > 0.0))
-                    .collect();
-                (s.label.clone(), pts)
+                    .collect::<Vec<_>>();
+                let mark = s.marker.and_then(|m| pts.iter().copied().find(|(x, _)| *x == m));
+                (s.label.clone(), pts, mark)
             })
             .collect()
     }
@@ -94,7 +100,7 @@ impl LineChart {
         DB::ErrorType: 'static,
     {
         let series = self.clean();
-        let all: Vec<(f64, f64)> = series.iter().flat_map(|(_, p)| p.iter().copied()).collect();
+        let all: Vec<(f64, f64)> = series.iter().flat_map(|(_, p, _)| p.iter().copied()).collect();
         let (x0, x1) = bounds(all.iter().map(|p| p.0));
         let (y0, y1) = bounds(all.iter().map(|p| p.1));
         root.fill(&WHITE).map_err(|e| e.to_string())?;
@@ -118,8 +124,13 @@ impl LineChart {
                     .axis_desc_style(font(16))
                     .draw()
                     .map_err(|e| e.to_string())?;
-                for (i, (label, pts)) in series.iter().enumerate() {
+                for (i, (label, pts, mark)) in series.iter().enumerate() {
                     let color = COLORS[i % COLORS.len()];
+                    if let Some(p) = mark {
+                        chart
+                            .draw_series(std::iter::once(Circle::new(*p, 6, color.filled())))
+                            .map_err(|e| e.to_string())?;
+                    }
                     chart
                         .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
                         .map_err(|e| e.to_string())?
@@ -156,7 +167,7 @@ impl LineChart {
             // The bundled font is valid; a failure would only mean text falls back to nothing.
             let _ = plotters::style::register_font(FAMILY, FontStyle::Normal, FONT);
         });
-        if self.clean().iter().all(|(_, p)| p.is_empty()) {
+        if self.clean().iter().all(|(_, p, _)| p.is_empty()) {
             return Err(ReportError::Empty(self.title.clone()));
         }
         Ok(())
@@ -211,7 +222,7 @@ pub fn metric_chart(records: &[Record], metric: &str, title: &str, y_log: bool) 
             pts.dedup_by_key(|p| p.0);
             pts.reverse();
             let points = pts.into_iter().map(|(x, y)| (x as f64, y)).collect();
-            Series { label, points }
+            Series { label, points, marker: None }
         })
         .collect();
     LineChart {
@@ -292,10 +303,12 @@ mod tests {
                 Series {
                     label: "co_vla".into(),
                     points: (1..50).map(|i| (f64::from(i), 0.8f64.powi(i))).collect(),
+                    marker: Some(10.0),
                 },
                 Series {
                     label: "fedavg".into(),
                     points: (1..50).map(|i| (f64::from(i), 0.3 + 0.5f64.powi(i))).collect(),
+                    marker: None,
                 },
             ],
         };
@@ -320,6 +333,26 @@ mod tests {
             wall_s: 0.0,
             values: loss.map(|l| ("loss".to_string(), l)).into_iter().collect(),
         }
+    }
+
+    #[test]
+    fn a_marker_sits_on_its_curve_or_nowhere() {
+        let series = |marker| Series {
+            label: "run".into(),
+            points: vec![(1.0, 4.0), (2.0, 2.0), (3.0, 1.9)],
+            marker,
+        };
+        let chart = |marker| LineChart {
+            title: "t".into(),
+            x_label: "round".into(),
+            y_label: "loss".into(),
+            log_y: true,
+            series: vec![series(marker)],
+        };
+        assert_eq!(chart(Some(3.0)).clean()[0].2, Some((3.0, 1.9)));
+        // A marker at a round the curve lacks draws nothing rather than a stray dot.
+        assert_eq!(chart(Some(7.0)).clean()[0].2, None);
+        assert_eq!(chart(None).clean()[0].2, None);
     }
 
     #[test]

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use covla_report::{markdown_table, plot_metric, read_jsonl};
+use covla_report::{markdown_table, metric_chart, read_jsonl};
 
 use crate::config::ExperimentConfig;
 use covla_policies::write_atomic;
@@ -105,9 +105,22 @@ pub fn write_report(
         {
             continue;
         }
-        let png = plots.join(format!("{metric}.png"));
-        plot_metric(&records, metric, title, log, &png, &plots.join(format!("{metric}.svg")))
-            .map_err(|e| RuntimeError::Report(e.to_string()))?;
+        let mut chart = metric_chart(&records, metric, title, log);
+        if metric == "global_loss" {
+            // Each run's plateau (the table's rule) as a dot on its curve.
+            for s in &mut chart.series {
+                let ys: Vec<f64> = s.points.iter().map(|p| p.1).collect();
+                if let Some(x) = plateau_round(&ys, PLATEAU_TOLERANCE)
+                    .and_then(|k| s.points.get(k - 1).map(|p| p.0))
+                {
+                    s.marker = Some(x);
+                    s.label = format!("{} (plateau: round {x})", s.label);
+                }
+            }
+        }
+        let report = |e: covla_report::ReportError| RuntimeError::Report(e.to_string());
+        chart.save_png(&plots.join(format!("{metric}.png")), 900, 560).map_err(report)?;
+        chart.save_svg(&plots.join(format!("{metric}.svg")), 900, 560).map_err(report)?;
         images.push(metric);
     }
     let (headers, rows) = table_rows(runs, random);
