@@ -254,9 +254,32 @@ pub struct TrainConfig {
     pub warmup_steps: usize,
     /// Final learning rate of the cosine schedule.
     pub decay_lr: f64,
-    /// Optimiser steps of the centralized run (`None`: rounds × local_steps × clients, the
-    /// federated runs' total compute).
+    /// Optimiser steps of the centralized run (`None`: set by `budget`).
     pub centralized_steps: Option<usize>,
+    /// How the centralized run's steps compare with the federated runs'.
+    pub budget: Budget,
+}
+
+/// The centralized run's budget against the federated runs' (`train.budget`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Budget {
+    /// rounds × local_steps × clients steps: the samples every federated run sees in total.
+    #[default]
+    EqualSamples,
+    /// rounds × local_steps steps: the sequential updates of each client and of the global
+    /// model (the paper's round budget), on the pooled data.
+    EqualDepth,
+}
+
+impl Budget {
+    /// Optimiser steps of the centralized run for `clients` clients.
+    pub fn centralized_steps(self, rounds: usize, local_steps: usize, clients: usize) -> usize {
+        match self {
+            Self::EqualSamples => rounds * local_steps * clients,
+            Self::EqualDepth => rounds * local_steps,
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -270,6 +293,7 @@ impl Default for TrainConfig {
             warmup_steps: 50,
             decay_lr: 5e-5,
             centralized_steps: None,
+            budget: Budget::EqualSamples,
         }
     }
 }
@@ -682,6 +706,26 @@ mod tests {
         )
         .unwrap_err();
         assert!(e.to_string().contains("participation"), "{e}");
+    }
+
+    #[test]
+    fn the_centralized_budget_is_equal_samples_unless_equal_depth_is_asked_for() {
+        let c = ExperimentConfig::preset("tabletop-spatial").unwrap();
+        assert_eq!(c.train.budget, Budget::EqualSamples);
+        assert_eq!(c.train.budget.centralized_steps(24, 10, 10), 2400);
+        let c = ExperimentConfig::from_toml(
+            "preset = \"tabletop-spatial\"\n[train]\nbudget = \"equal_depth\"\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(c.train.budget, Budget::EqualDepth);
+        assert_eq!(c.train.budget.centralized_steps(24, 10, 10), 240);
+        let e = ExperimentConfig::from_toml(
+            "preset = \"tabletop-spatial\"\n[train]\nbudget = \"equal\"\n",
+            "t",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("equal_depth"), "{e}");
     }
 
     #[test]

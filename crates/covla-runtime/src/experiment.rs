@@ -460,7 +460,9 @@ pub fn run_shape(
     let n = prep.data.clients.len();
     let rounds = cfg.federation.rounds;
     if is_centralized(run) {
-        let total = cfg.train.centralized_steps.unwrap_or(rounds * cfg.federation.local_steps * n);
+        let total = cfg.train.centralized_steps.unwrap_or_else(|| {
+            cfg.train.budget.centralized_steps(rounds, cfg.federation.local_steps, n)
+        });
         // The same number of rounds, so curves line up; each "round" is a slice of steps.
         (rounds, total.div_ceil(rounds).max(1), 1)
     } else {

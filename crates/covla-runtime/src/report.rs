@@ -138,6 +138,19 @@ pub fn write_report(
         cfg.train.batch_size,
         cfg.seed
     ));
+    if runs.iter().any(|r| r.strategy == "centralized") {
+        use crate::config::Budget;
+        md.push_str(&format!(
+            "Centralized budget: {}.\n\n",
+            match (cfg.train.centralized_steps, cfg.train.budget) {
+                (Some(s), _) => format!("{s} steps (`train.centralized_steps`)"),
+                (None, Budget::EqualSamples) =>
+                    "equal samples (rounds x local steps x clients)".to_owned(),
+                (None, Budget::EqualDepth) =>
+                    "equal sequential depth (rounds x local steps)".to_owned(),
+            }
+        ));
+    }
     if cfg.eval.episodes_per_task > 0 {
         md.push_str(&format!(
             "Closed-loop success: {} episodes per task, evaluation seed {}.\n\n",
