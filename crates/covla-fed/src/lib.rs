@@ -12,6 +12,7 @@
 //! | Co-VLA consensus ADMM (full, LoRA, SoRA; partial participation) | [`admm`] |
 //! | FedAvg, FedProx, FedAvgM, FedAdam, FedYogi, FedAdagrad, DiLoCo, centralized | [`fedopt`] |
 //! | FLoRA, FlexLoRA, SoRA pruning, LoRA layout | [`lora`] |
+//! | robust aggregation, client-level differential privacy (rules in front of any server) | [`robust`], [`privacy`] |
 
 pub mod admm;
 pub mod bench;
@@ -23,6 +24,7 @@ pub mod linalg;
 pub mod lora;
 mod message;
 pub mod optim;
+pub mod privacy;
 pub mod reclaim;
 pub mod robust;
 pub mod sim;
@@ -36,7 +38,7 @@ pub use error::{FedError, TrainError};
 pub use message::{AggregateReport, Broadcast, ClientInfo, Upload};
 pub use state::StrategyState;
 pub use strategy::{
-    ClientStrategy, ServerStrategy, check_upload_headers, check_uploads, first_nonfinite_upload,
-    known_client,
+    ClientStrategy, RuledServer, ServerStrategy, UploadRule, check_upload_headers, check_uploads,
+    first_nonfinite_upload, known_client,
 };
 pub use trainer::{LocalJob, LocalReport, LocalTrainer, Prox};

@@ -31,10 +31,7 @@
 use covla_params::{Data, ParamSet, ParamSpec};
 use serde::{Deserialize, Serialize};
 
-use crate::{
-    AggregateReport, Broadcast, ClientInfo, FedError, ServerStrategy, StrategyState, Upload,
-    check_uploads,
-};
+use crate::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
 
 /// A robust aggregation rule.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
@@ -90,12 +87,9 @@ impl RobustRule {
 }
 
 /// A server strategy with a robust rule applied to every round's uploads.
-pub struct RobustServer {
-    inner: Box<dyn ServerStrategy>,
-    rule: RobustRule,
-}
+pub type RobustServer = RuledServer<RobustRule>;
 
-impl RobustServer {
+impl RuledServer<RobustRule> {
     /// Wraps `inner` (with [`RobustRule::None`] it behaves exactly as `inner`).
     pub fn new(inner: Box<dyn ServerStrategy>, rule: RobustRule) -> Result<Self, FedError> {
         rule.validate()?;
@@ -114,7 +108,7 @@ impl RobustServer {
     }
 }
 
-fn flat(p: &ParamSet) -> Vec<f64> {
+pub(crate) fn flat(p: &ParamSet) -> Vec<f64> {
     let mut v = Vec::with_capacity(p.numel());
     for (_, t) in p.iter() {
         v.extend(t.data().to_f64_vec());
@@ -124,7 +118,7 @@ fn flat(p: &ParamSet) -> Vec<f64> {
 
 /// Writes `values` (the concatenation of every tensor) into a copy of `like`, each tensor in
 /// its own dtype.
-fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
+pub(crate) fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
     let mut out = like.clone();
     let mut at = 0;
     for (name, t) in out.iter_mut() {
@@ -149,24 +143,39 @@ fn trimmed_mean_of(v: &mut [f64], beta: f64) -> f64 {
     kept.iter().sum::<f64>() / kept.len().max(1) as f64
 }
 
-fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }
 
-impl RobustServer {
-    fn transform(&self, uploads: &mut [(usize, Upload)]) -> Result<(), FedError> {
+impl UploadRule for RobustRule {
+    fn apply(
+        &self,
+        inner: &dyn ServerStrategy,
+        uploads: &mut [(usize, Upload)],
+    ) -> Result<std::collections::BTreeMap<String, f64>, FedError> {
+        self.transform(inner, uploads)?;
+        Ok(std::collections::BTreeMap::from([(format!("robust_{}", self.name()), 1.0)]))
+    }
+}
+
+impl RobustRule {
+    fn transform(
+        &self,
+        inner: &dyn ServerStrategy,
+        uploads: &mut [(usize, Upload)],
+    ) -> Result<(), FedError> {
         let n = uploads.len();
         if n == 0 {
             return Ok(());
         }
         let specs: Vec<ParamSpec> =
-            uploads.iter().map(|(i, _)| self.inner.upload_spec(*i)).collect::<Result<_, _>>()?;
+            uploads.iter().map(|(i, _)| inner.upload_spec(*i)).collect::<Result<_, _>>()?;
         if specs.windows(2).any(|w| w[0] != w[1]) {
             return Err(FedError::Config(format!(
                 "robust rule `{}` needs every client to upload the same layout ({} does not: \
                  FLoRA's stacked ranks or per-client ranks)",
-                self.rule.name(),
-                self.inner.name()
+                self.name(),
+                inner.name()
             )));
         }
         for (_, up) in uploads.iter_mut() {
@@ -175,10 +184,10 @@ impl RobustServer {
         }
         let xs: Vec<Vec<f64>> = uploads.iter().map(|(_, u)| flat(&u.params)).collect();
         let dim = xs[0].len();
-        let estimate: Vec<f64> = match self.rule {
+        let estimate: Vec<f64> = match *self {
             RobustRule::None => return Ok(()),
             RobustRule::Clip { radius } => {
-                let z = self.inner.global().into_order(&specs[0], " (global model)")?;
+                let z = inner.global().into_order(&specs[0], " (global model)")?;
                 let z = flat(&z);
                 for ((_, up), x) in uploads.iter_mut().zip(&xs) {
                     let norm = sq_dist(x, &z).sqrt();
@@ -199,7 +208,7 @@ impl RobustServer {
                         for (c, x) in col.iter_mut().zip(&xs) {
                             *c = x[j];
                         }
-                        match self.rule {
+                        match *self {
                             RobustRule::TrimmedMean { beta } => trimmed_mean_of(&mut col, beta),
                             _ => median_of(&mut col),
                         }
@@ -231,60 +240,5 @@ impl RobustServer {
             up.params = unflat(&up.params, &estimate)?;
         }
         Ok(())
-    }
-}
-
-impl ServerStrategy for RobustServer {
-    fn name(&self) -> &'static str {
-        self.inner.name()
-    }
-
-    fn num_clients(&self) -> usize {
-        self.inner.num_clients()
-    }
-
-    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
-        self.inner.client_info(client)
-    }
-
-    fn round(&self) -> u64 {
-        self.inner.round()
-    }
-
-    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
-        self.inner.broadcast(client)
-    }
-
-    fn broadcast_is_shared(&self) -> bool {
-        self.inner.broadcast_is_shared()
-    }
-
-    fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
-        self.inner.upload_spec(client)
-    }
-
-    /// Validates every upload (known clients, round, layout, finite values) before the rule
-    /// reads them; the inner strategy validates again and commits only on success.
-    fn aggregate(
-        &mut self,
-        mut uploads: Vec<(usize, Upload)>,
-    ) -> Result<AggregateReport, FedError> {
-        check_uploads(self.inner.as_ref(), &uploads)?;
-        self.transform(&mut uploads)?;
-        let mut report = self.inner.aggregate(uploads)?;
-        report.metrics.insert(format!("robust_{}", self.rule.name()), 1.0);
-        Ok(report)
-    }
-
-    fn global(&self) -> ParamSet {
-        self.inner.global()
-    }
-
-    fn state(&self) -> Result<StrategyState, FedError> {
-        self.inner.state()
-    }
-
-    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
-        self.inner.restore(state)
     }
 }

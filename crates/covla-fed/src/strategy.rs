@@ -132,3 +132,77 @@ pub fn first_nonfinite_upload<'a>(
         p.check_finite().err().map(|e| FedError::Rejected { client, reason: e.to_string() })
     })
 }
+
+/// A rule run on a round's validated uploads before the wrapped strategy aggregates them
+/// (robust aggregation, differential privacy).
+pub trait UploadRule: Send {
+    /// Rewrites `uploads` in place (or refuses the round, before any state changes); returns
+    /// scalars for the round's report.
+    fn apply(
+        &self,
+        inner: &dyn ServerStrategy,
+        uploads: &mut [(usize, Upload)],
+    ) -> Result<std::collections::BTreeMap<String, f64>, FedError>;
+}
+
+/// A server strategy with an [`UploadRule`] in front of its aggregation; everything else is
+/// the inner strategy's.
+pub struct RuledServer<R> {
+    pub(crate) inner: Box<dyn ServerStrategy>,
+    pub(crate) rule: R,
+}
+
+impl<R: UploadRule> ServerStrategy for RuledServer<R> {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+
+    fn num_clients(&self) -> usize {
+        self.inner.num_clients()
+    }
+
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.inner.client_info(client)
+    }
+
+    fn round(&self) -> u64 {
+        self.inner.round()
+    }
+
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
+        self.inner.broadcast(client)
+    }
+
+    fn broadcast_is_shared(&self) -> bool {
+        self.inner.broadcast_is_shared()
+    }
+
+    fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
+        self.inner.upload_spec(client)
+    }
+
+    /// Validates every upload (known clients, round, layout, finite values) before the rule
+    /// reads them; the inner strategy validates again and commits only on success.
+    fn aggregate(
+        &mut self,
+        mut uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        check_uploads(self.inner.as_ref(), &uploads)?;
+        let metrics = self.rule.apply(self.inner.as_ref(), &mut uploads)?;
+        let mut report = self.inner.aggregate(uploads)?;
+        report.metrics.extend(metrics);
+        Ok(report)
+    }
+
+    fn global(&self) -> covla_params::ParamSet {
+        self.inner.global()
+    }
+
+    fn state(&self) -> Result<StrategyState, FedError> {
+        self.inner.state()
+    }
+
+    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
+        self.inner.restore(state)
+    }
+}
