@@ -111,6 +111,10 @@ pub struct ClosedLoop {
     /// Camera resolution (32 to 256).
     #[arg(long, default_value_t = 64)]
     resolution: usize,
+    /// A built-in robot (canonical, opposite, wide-fast, side-small): its cameras, action
+    /// frame, control rate and image size (replacing --resolution).
+    #[arg(long)]
+    robot: Option<String>,
     /// Episodes run in lock step (the policy's batch size).
     #[arg(long, default_value_t = 16)]
     batch: usize,
@@ -144,8 +148,12 @@ pub fn run(e: &Eval) -> anyhow::Result<()> {
             .map(|s| s.trim().parse::<Suite>().map_err(anyhow::Error::from))
             .collect::<anyhow::Result<_>>()?
     };
+    let env = match &a.robot {
+        Some(name) => covla_tabletop::embodiment::builtin(name)?,
+        None => EnvConfig { resolution: a.resolution, ..EnvConfig::default() },
+    };
     let mut policy: Box<dyn covla_tabletop::Policy> =
-        match covla_tabletop::policy::builtin(&a.policy) {
+        match covla_tabletop::policy::builtin_on(&a.policy, env.embodiment) {
             Ok(p) => p,
             Err(_) if std::path::Path::new(&a.policy).is_dir() => {
                 let device = covla_policies::nn::Device::parse(&a.device).with_context(|| {
@@ -172,7 +180,7 @@ pub fn run(e: &Eval) -> anyhow::Result<()> {
         batch_size: a.batch,
         threads: a.threads,
         max_actions_per_chunk: None,
-        env: EnvConfig { resolution: a.resolution, ..EnvConfig::default() },
+        env,
         record: a
             .gif_dir
             .as_ref()

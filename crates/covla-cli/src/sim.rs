@@ -25,14 +25,25 @@ pub enum Sim {
         /// Seed of the initial states and the expert's noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// A built-in robot (canonical, opposite, wide-fast, side-small) to record: its
+        /// cameras, action frame, control rate (the dataset's fps) and image size (replacing
+        /// --resolution).
+        #[arg(long)]
+        robot: Option<String>,
     },
 }
 
 pub fn run(s: &Sim) -> anyhow::Result<()> {
-    let Sim::Record { suite, episodes_per_task, out, video, resolution, seed } = s;
+    let Sim::Record { suite, episodes_per_task, out, video, resolution, seed, robot } = s;
     let suite: Suite = suite.parse()?;
-    let r =
-        covla_tabletop::record::record(suite, *episodes_per_task, *seed, out, *video, *resolution)?;
+    let env = match robot {
+        Some(name) => covla_tabletop::embodiment::builtin(name)?,
+        None => covla_tabletop::EnvConfig { resolution: *resolution, ..Default::default() },
+    };
+    let r = covla_tabletop::record_with(&covla_tabletop::DemoConfig {
+        video: *video,
+        ..covla_tabletop::DemoConfig::new(suite, *episodes_per_task, *seed, out, &env)
+    })?;
     println!(
         "wrote {} episodes ({} frames, {} discarded expert failures) of the {} suite to {} in {:.1} s",
         r.episodes.len(),

@@ -36,6 +36,11 @@ pub struct Args {
     /// and spread, success over every episode with its 95% interval (`seeds.md`).
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
+    /// Instead of the runs: the cross-task loss matrix (the initial policy fine-tuned this
+    /// many steps on each task alone, evaluated on every task), as a heat map and a table
+    /// in `<out>/cross_task/`.
+    #[arg(long, value_name = "STEPS", conflicts_with = "seeds")]
+    cross_task: Option<usize>,
     /// Train on this LeRobot dataset folder (`data.source = "lerobot"`, `data.path`).
     #[arg(long)]
     data: Option<PathBuf>,
@@ -102,6 +107,30 @@ fn run_cfg(cfg: &ExperimentConfig, a: &Args) -> anyhow::Result<()> {
         stop_after_rounds: a.stop_after_rounds,
     };
     let t = std::time::Instant::now();
+    if let Some(steps) = a.cross_task {
+        let m = covla_runtime::cross_task::run(cfg, steps, &mut progress)
+            .with_context(|| format!("cross-task matrix of `{}`", cfg.name))?;
+        let mut headers = vec!["fine-tuned on".to_owned()];
+        headers.extend((0..m.tasks.len()).map(|j| format!("t{j}")));
+        let rows: Vec<Vec<String>> = m
+            .loss
+            .iter()
+            .enumerate()
+            .map(|(i, row)| {
+                let mut r = vec![format!("t{i}")];
+                r.extend(row.iter().map(|v| format!("{v:.3}")));
+                r
+            })
+            .collect();
+        let header_refs: Vec<&str> = headers.iter().map(String::as_str).collect();
+        println!("{}", covla_report::text_table(&header_refs, &rows));
+        println!(
+            "cross-task matrix: {}  (heat map cross_task.png, matrix.json; {:.0} s)",
+            m.dir.join("matrix.md").display(),
+            t.elapsed().as_secs_f64()
+        );
+        return Ok(());
+    }
     if !a.seeds.is_empty() {
         let summary = covla_runtime::seeds::run_seeds(cfg, &a.seeds, &opts, &mut progress)
             .with_context(|| format!("experiment `{}` over seeds {:?}", cfg.name, a.seeds))?;

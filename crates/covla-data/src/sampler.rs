@@ -95,6 +95,25 @@ pub fn epoch_batches(frames: &[usize], cfg: &SamplerConfig) -> Vec<Vec<usize>> {
     order.chunks(bs).filter(|c| !cfg.drop_last || c.len() == bs).map(<[usize]>::to_vec).collect()
 }
 
+/// The batches of one epoch over several datasets (`parts[k]`: frames of dataset `k`), each
+/// batch drawn from one dataset: every part is cut as [`epoch_batches`] cuts it (part `k > 0`
+/// with its own shuffle seed), then the batches are interleaved in a seeded order, so a
+/// dataset contributes batches in proportion to its frames. One part gives exactly
+/// [`epoch_batches`], tagged 0.
+pub fn epoch_batches_of_parts(parts: &[&[usize]], cfg: &SamplerConfig) -> Vec<(usize, Vec<usize>)> {
+    let mut out: Vec<(usize, Vec<usize>)> = Vec::new();
+    for (k, frames) in parts.iter().enumerate() {
+        let seed = cfg.seed ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let part_cfg = SamplerConfig { seed, ..cfg.clone() };
+        out.extend(epoch_batches(frames, &part_cfg).into_iter().map(|b| (k, b)));
+    }
+    if parts.len() > 1 && cfg.shuffle {
+        let seed = cfg.seed ^ cfg.epoch.wrapping_mul(0xA076_1D64_78BD_642F) ^ 0x5EED_0FA2;
+        out.shuffle(&mut StdRng::seed_from_u64(seed));
+    }
+    out
+}
+
 /// All frames of the given episodes, in order.
 pub fn frames_of_episodes(ds: &LeRobotDataset, episodes: &[usize]) -> Result<Vec<usize>> {
     let mut out = Vec::new();
@@ -180,9 +199,10 @@ fn transform_image(
 /// `w, w + W, ...` into its own bounded channel, so the order is fixed by the seed alone and at
 /// most `W * (prefetch_per_worker + 1)` batches exist at once.
 pub struct BatchLoader {
-    ds: Arc<LeRobotDataset>,
+    ds: Arc<Vec<Arc<LeRobotDataset>>>,
     cfg: Arc<SamplerConfig>,
-    batches: Arc<Vec<Vec<usize>>>,
+    /// (dataset, frame indices) of each batch.
+    batches: Arc<Vec<(usize, Vec<usize>)>>,
     next: usize,
     receivers: Vec<Receiver<Result<Batch>>>,
     handles: Vec<JoinHandle<()>>,
@@ -211,11 +231,25 @@ impl BatchLoader {
         cfg: SamplerConfig,
         first: usize,
     ) -> Result<Self> {
-        if let Some(&bad) = frames.iter().find(|&&i| i >= ds.len()) {
-            return Err(DataError::IndexOutOfRange { index: bad, len: ds.len() });
+        Self::of_parts(vec![(ds, frames)], cfg, first)
+    }
+
+    /// One epoch over several datasets (`(dataset, its frames)`), batched and ordered by
+    /// [`epoch_batches_of_parts`], skipping the first `first` batches.
+    pub fn of_parts(
+        parts: Vec<(Arc<LeRobotDataset>, &[usize])>,
+        cfg: SamplerConfig,
+        first: usize,
+    ) -> Result<Self> {
+        for (ds, frames) in &parts {
+            if let Some(&bad) = frames.iter().find(|&&i| i >= ds.len()) {
+                return Err(DataError::IndexOutOfRange { index: bad, len: ds.len() });
+            }
         }
-        let mut all = epoch_batches(frames, &cfg);
+        let frames: Vec<&[usize]> = parts.iter().map(|p| p.1).collect();
+        let mut all = epoch_batches_of_parts(&frames, &cfg);
         all.drain(..first.min(all.len()));
+        let ds: Arc<Vec<Arc<LeRobotDataset>>> = Arc::new(parts.into_iter().map(|p| p.0).collect());
         let batches = Arc::new(all);
         let cfg = Arc::new(cfg);
         let mut receivers = Vec::new();
@@ -230,8 +264,9 @@ impl BatchLoader {
                 .spawn(move || {
                     let mut b = w;
                     while b < batches.len() {
+                        let (k, idx) = &batches[b];
                         // A closed channel means the loader was dropped: stop quietly.
-                        if tx.send(build_batch(&ds, &batches[b], &cfg)).is_err() {
+                        if tx.send(build_batch(&ds[*k], idx, &cfg)).is_err() {
                             return;
                         }
                         b += workers;
@@ -262,7 +297,8 @@ impl Iterator for BatchLoader {
         let b = self.next;
         self.next += 1;
         if self.receivers.is_empty() {
-            return Some(build_batch(&self.ds, &self.batches[b], &self.cfg));
+            let (k, idx) = &self.batches[b];
+            return Some(build_batch(&self.ds[*k], idx, &self.cfg));
         }
         let rx = &self.receivers[b % self.receivers.len()];
         Some(rx.recv().unwrap_or_else(|_| {
@@ -278,5 +314,35 @@ impl Drop for BatchLoader {
         for h in self.handles.drain(..) {
             let _ = h.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parts_are_batched_apart_and_interleaved_by_the_seed() {
+        let cfg = SamplerConfig { batch_size: 3, seed: 5, ..SamplerConfig::default() };
+        let a: Vec<usize> = (0..10).collect();
+        let b: Vec<usize> = (0..7).collect();
+        let one = epoch_batches_of_parts(&[&a], &cfg);
+        let plain: Vec<(usize, Vec<usize>)> =
+            epoch_batches(&a, &cfg).into_iter().map(|x| (0, x)).collect();
+        assert_eq!(one, plain);
+        let two = epoch_batches_of_parts(&[&a, &b], &cfg);
+        assert_eq!(two, epoch_batches_of_parts(&[&a, &b], &cfg));
+        assert_eq!(two.len(), 4 + 3);
+        for (k, frames) in [(0, &a), (1, &b)] {
+            let mut got: Vec<usize> =
+                two.iter().filter(|(p, _)| *p == k).flat_map(|(_, x)| x.clone()).collect();
+            got.sort_unstable();
+            assert_eq!(&got, frames);
+        }
+        // Interleaved, not one dataset after the other, and another epoch another order.
+        let tags: Vec<usize> = two.iter().map(|(k, _)| *k).collect();
+        assert_ne!(tags, [0, 0, 0, 0, 1, 1, 1]);
+        let next = epoch_batches_of_parts(&[&a, &b], &SamplerConfig { epoch: 1, ..cfg.clone() });
+        assert_ne!(next, two);
     }
 }

@@ -2,6 +2,7 @@
 //! plots rendered without system fonts (a DejaVu Sans copy is embedded), so a fresh machine or a
 //! headless server draws the same pictures.
 
+pub mod heatmap;
 pub mod metrics;
 mod plot;
 pub mod stats;

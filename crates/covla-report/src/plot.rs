@@ -6,9 +6,9 @@ use plotters::prelude::*;
 use crate::metrics::Record;
 
 /// DejaVu Sans (Bitstream Vera licence, see assets/DejaVuSans-LICENSE.txt).
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
-const FAMILY: &str = "covla-sans";
-static REGISTER: Once = Once::new();
+pub(crate) static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+pub(crate) const FAMILY: &str = "covla-sans";
+pub(crate) static REGISTER: Once = Once::new();
 
 /// Errors while drawing or writing a chart.
 #[derive(Debug, thiserror::Error)]
@@ -269,12 +269,16 @@ fn bounds(it: impl Iterator<Item = f64>) -> (f64, f64) {
     if hi > lo { (lo, hi) } else { (lo - 0.5, hi + 0.5) }
 }
 
-fn temp_path(path: &Path, ext: &str) -> PathBuf {
+pub(crate) fn temp_path(path: &Path, ext: &str) -> PathBuf {
     let name = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
     path.with_file_name(format!(".{name}.tmp-{}.{ext}", std::process::id()))
 }
 
-fn finish(result: Result<(), String>, tmp: &Path, path: &Path) -> Result<(), ReportError> {
+pub(crate) fn finish(
+    result: Result<(), String>,
+    tmp: &Path,
+    path: &Path,
+) -> Result<(), ReportError> {
     let shown = path.display().to_string();
     if let Err(message) = result {
         let _ = std::fs::remove_file(tmp);

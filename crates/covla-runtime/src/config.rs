@@ -108,6 +108,13 @@ pub struct DataConfig {
     pub heldout_fraction: f64,
     /// Background threads decoding and batching per client.
     pub loader_workers: usize,
+    /// Tabletop: record the suite once per named robot (`covla_tabletop::embodiment::BUILTIN`:
+    /// canonical, opposite, wide-fast, side-small), each as its own LeRobot dataset in
+    /// `<path or out_dir/data>/<suite>-<robot>` at that robot's rate and image size, one client
+    /// per dataset; closed-loop evaluation runs every robot on the suite. Empty: one canonical
+    /// dataset split one client per task.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub embodiments: Vec<String>,
 }
 
 impl Default for DataConfig {
@@ -121,6 +128,7 @@ impl Default for DataConfig {
             clients: None,
             heldout_fraction: 0.1,
             loader_workers: 1,
+            embodiments: Vec::new(),
         }
     }
 }
@@ -340,6 +348,13 @@ pub struct RunConfig {
     /// `{ rule = "krum", byzantine = 1 }`; default none).
     #[serde(default, skip_serializing_if = "is_none_rule")]
     pub robust: covla_fed::robust::RobustRule,
+    /// Client-level differential privacy (`{ clip_norm = 1.0, noise_multiplier = 1.0,
+    /// delta = 1e-5, max_epsilon = 8.0 }`): each upload's difference from the global model
+    /// clipped to `clip_norm`, Gaussian noise of `noise_multiplier * clip_norm` on their sum,
+    /// ε reported per round (`dp_epsilon`); with `max_epsilon` the run stops at the last round
+    /// within budget. The noise seed is the experiment's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub privacy: Option<covla_fed::privacy::DpConfig>,
 }
 
 fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
@@ -349,24 +364,68 @@ fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
 impl RunConfig {
     /// The centralized baseline (no robust rule), labelled `label` or `centralized`.
     pub fn centralized(label: Option<String>) -> Self {
-        Self { label, strategy: StrategyConfig::Centralized, robust: Default::default() }
+        Self {
+            label,
+            strategy: StrategyConfig::Centralized,
+            robust: Default::default(),
+            privacy: None,
+        }
     }
 
     /// The label, or the strategy's name (with the robust rule when there is one).
     pub fn label(&self) -> String {
-        self.label.clone().unwrap_or_else(|| match self.robust {
-            covla_fed::robust::RobustRule::None => self.strategy.name().to_owned(),
-            r => format!("{}+{}", self.strategy.name(), r.name()),
+        self.label.clone().unwrap_or_else(|| {
+            let mut l = match self.robust {
+                covla_fed::robust::RobustRule::None => self.strategy.name().to_owned(),
+                r => format!("{}+{}", self.strategy.name(), r.name()),
+            };
+            if self.privacy.is_some() {
+                l.push_str("+dp");
+            }
+            l
         })
     }
 
-    /// The server half of the run's strategy, behind its robust rule.
+    /// The server half of the run's strategy, behind its robust rule and its privacy
+    /// (`participation`: the fraction of clients per round, the accountant's sampling rate;
+    /// `seed`: the noise's).
     pub fn server(
         &self,
         init: &covla_fed::ParamSet,
         clients: &[covla_fed::ClientInfo],
+        participation: f64,
+        seed: u64,
     ) -> std::result::Result<Box<dyn covla_fed::ServerStrategy>, covla_fed::FedError> {
-        covla_fed::robust::RobustServer::wrap(self.strategy.server(init, clients)?, self.robust)
+        let s = covla_fed::robust::RobustServer::wrap(
+            self.strategy.server(init, clients)?,
+            self.robust,
+        )?;
+        Ok(match self.privacy {
+            None => s,
+            Some(dp) => Box::new(covla_fed::privacy::DpServer::new(
+                s,
+                covla_fed::privacy::DpConfig { seed: dp.seed ^ seed, ..dp },
+                participation,
+            )?),
+        })
+    }
+
+    /// Rounds this run may take of `rounds`: all of them, or under `privacy.max_epsilon` the
+    /// most whose ε stays within budget.
+    pub fn rounds_within_budget(&self, rounds: usize, participation: f64) -> usize {
+        match self.privacy {
+            Some(dp) => match dp.max_epsilon {
+                Some(max) => {
+                    let acc = covla_fed::privacy::Accountant::new(
+                        participation.clamp(f64::MIN_POSITIVE, 1.0),
+                        dp.noise_multiplier,
+                    );
+                    acc.max_rounds(max, dp.delta, rounds as u64) as usize
+                }
+                None => rounds,
+            },
+            None => rounds,
+        }
     }
 
     /// The adapters this run trains: `model.lora`, with SoRA gates only where the strategy
@@ -465,6 +524,11 @@ pub const PRESETS: &[(&str, &str, &str)] = &[
         "the main job with the tiny X-VLA (LeRobot's X-VLA processors): tabletop spatial suite, 10 clients, Co-VLA vs FedAvg vs centralized",
     ),
     (
+        "tabletop-embodiments",
+        include_str!("../presets/tabletop-embodiments.toml"),
+        "cross-embodiment: the spatial suite recorded by four tabletop robots (camera pose and field of view, action axes and scale, control rate, image size), one LeRobot dataset and one client per robot, on the main job's pretrained policy",
+    ),
+    (
         "libero-paper-lora",
         include_str!("../presets/libero-paper-lora.toml"),
         "libero-paper with the paper's LoRA fine-tuning: rank 64 on all linear layers, lr 1e-3, Co-VLA lora/sora, FLoRA, FlexLoRA, FedAvg, DiLoCo",
@@ -516,6 +580,21 @@ impl ExperimentConfig {
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             self.validate_lora(r)
                 .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
+            if let Some(dp) = &r.privacy {
+                let at =
+                    |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
+                dp.validate().map_err(|e| at(e.to_string()))?;
+                if matches!(r.strategy, StrategyConfig::Centralized) {
+                    return Err(at("privacy protects clients' uploads; the centralized baseline \
+                                   has none"
+                        .into()));
+                }
+                if matches!(r.strategy, StrategyConfig::Flora(_)) {
+                    return Err(at("privacy clips uploads around the global model; FLoRA \
+                                   uploads stacked factors of another layout"
+                        .into()));
+                }
+            }
         }
         if self.federation.rounds == 0 || self.federation.local_steps == 0 {
             return bad("federation.rounds and federation.local_steps must be at least 1".into());
@@ -534,6 +613,26 @@ impl ExperimentConfig {
         }
         if self.data.source == DataSource::Lerobot && self.data.path.is_none() {
             return bad("data.source = \"lerobot\" needs data.path".into());
+        }
+        if !self.data.embodiments.is_empty() {
+            if self.data.source != DataSource::Tabletop {
+                return bad("data.embodiments records tabletop robots: data.source must be \
+                            tabletop"
+                    .into());
+            }
+            if self.data.clients.is_some() {
+                return bad("data.clients counts tasks; with data.embodiments there is one \
+                            client per robot"
+                    .into());
+            }
+            for (i, e) in self.data.embodiments.iter().enumerate() {
+                if let Err(err) = covla_tabletop::embodiment::builtin(e) {
+                    return bad(format!("data.embodiments[{i}]: {err}"));
+                }
+                if self.data.embodiments[..i].contains(e) {
+                    return bad(format!("data.embodiments names {e:?} twice"));
+                }
+            }
         }
         if let Some(p) = &self.pretrain {
             if self.data.source != DataSource::Tabletop {

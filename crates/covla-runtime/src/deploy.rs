@@ -366,10 +366,13 @@ pub fn serve_experiment(
             .collect::<Vec<_>>()
             .join(", ")
     )));
-    let rounds = cfg.federation.rounds;
+    let rounds = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation);
     let local_steps = cfg.federation.local_steps;
-    let mut coord =
-        Coordinator { server: run.server(&server_init, &infos)?, local_steps, min_clients };
+    let mut coord = Coordinator {
+        server: run.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?,
+        local_steps,
+        min_clients,
+    };
 
     let ckpt_dir = run_dir.join("checkpoint");
     let metrics_path = run_dir.join("metrics.jsonl");
@@ -758,7 +761,7 @@ pub fn run_client(
         None,
     )?;
     let frames = match opts.task {
-        Some(i) => data.train_frames(i)?,
+        Some(i) => vec![(data.dataset_of(i)?.clone(), data.train_frames(i)?)],
         None => data.pooled_frames()?,
     };
     let tokenizer = Arc::new(model.language_tokenizer()?);
@@ -768,7 +771,8 @@ pub fn run_client(
     };
     let device = resolve_devices(&cfg.runtime.devices)?.first().copied().unwrap_or_default();
     let seed = cfg.seed;
-    let total_local = cfg.federation.rounds * cfg.federation.local_steps;
+    let total_local = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation)
+        * cfg.federation.local_steps;
     let mut worker = DeviceWorker {
         device,
         trainer: VlaTrainer::new(
@@ -797,7 +801,7 @@ pub fn run_client(
             }
         }
     }
-    let num_samples = frames.len() as u64;
+    let num_samples: u64 = frames.iter().map(|(_, f)| f.len() as u64).sum();
     let rejoin = |progress: &mut dyn FnMut(DeployProgress)| {
         join_with_retry(credential, num_samples, max_payload, opts.reconnect, progress)
     };
@@ -875,8 +879,7 @@ pub fn run_client(
                     ))
                     .into());
                 }
-                let src = DatasetSource::new(
-                    data.ds.clone(),
+                let src = DatasetSource::of_parts(
                     frames.take().unwrap_or_default(),
                     sampler_config(cfg, &host_norm, index),
                     tokenizer.clone(),

@@ -146,38 +146,76 @@ pub fn resolve_devices(names: &[String]) -> Result<Vec<Device>> {
 /// Records or opens the data and builds the model config for it.
 pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Result<Prepared> {
     let out = cfg.out_dir();
-    let (root, tabletop) = match cfg.data.source {
+    let (roots, tabletop) = match cfg.data.source {
         DataSource::Tabletop => {
-            let root = cfg
-                .data
-                .path
-                .clone()
-                .unwrap_or_else(|| out.join("data").join(cfg.data.suite.name()));
-            let stamp = DemoStamp {
-                suite: cfg.data.suite,
-                episodes_per_task: cfg.data.episodes_per_task,
-                seed: cfg.seed,
-                resolution: cfg.data.resolution,
+            let robots: Vec<Option<&str>> = if cfg.data.embodiments.is_empty() {
+                vec![None]
+            } else {
+                cfg.data.embodiments.iter().map(|e| Some(e.as_str())).collect()
             };
-            progress(Progress::Phase(format!("expert demonstrations in {}", root.display())));
-            ensure_demos(&stamp, &root)?;
-            (root, true)
+            let mut roots = Vec::new();
+            for (k, robot) in robots.into_iter().enumerate() {
+                let (root, stamp) = match robot {
+                    None => (
+                        cfg.data
+                            .path
+                            .clone()
+                            .unwrap_or_else(|| out.join("data").join(cfg.data.suite.name())),
+                        DemoStamp {
+                            suite: cfg.data.suite,
+                            episodes_per_task: cfg.data.episodes_per_task,
+                            seed: cfg.seed,
+                            resolution: cfg.data.resolution,
+                            embodiment: None,
+                        },
+                    ),
+                    Some(name) => {
+                        let base = cfg.data.path.clone().unwrap_or_else(|| out.join("data"));
+                        // Each robot records its own episodes, as separate labs would.
+                        let seed = cfg.seed.wrapping_add(1_000_003 * k as u64);
+                        let env = covla_tabletop::embodiment::builtin(name)?;
+                        (
+                            base.join(format!("{}-{name}", cfg.data.suite.name())),
+                            DemoStamp {
+                                suite: cfg.data.suite,
+                                episodes_per_task: cfg.data.episodes_per_task,
+                                seed,
+                                resolution: env.resolution,
+                                embodiment: Some(name.to_owned()),
+                            },
+                        )
+                    }
+                };
+                progress(Progress::Phase(format!("expert demonstrations in {}", root.display())));
+                ensure_demos(&stamp, &root)?;
+                roots.push(root);
+            }
+            (roots, true)
         }
         DataSource::Lerobot => {
             let p = cfg.data.path.clone().ok_or_else(|| {
                 RuntimeError::Config("data.source = \"lerobot\" needs data.path".into())
             })?;
-            (p, false)
+            (vec![p], false)
         }
     };
-    let model = ModelSetup::resolve(cfg, tabletop, &root)?;
-    let data = ClientData::open(
-        &root,
-        model.chunk_size(),
-        cfg.data.heldout_fraction,
-        cfg.seed,
-        cfg.data.clients,
-    )?;
+    let model = ModelSetup::resolve(cfg, tabletop, &roots[0])?;
+    let data = if cfg.data.embodiments.is_empty() {
+        ClientData::open(
+            &roots[0],
+            model.chunk_size(),
+            cfg.data.heldout_fraction,
+            cfg.seed,
+            cfg.data.clients,
+        )?
+    } else {
+        ClientData::open_by_dataset(
+            &roots,
+            model.chunk_size(),
+            cfg.data.heldout_fraction,
+            cfg.seed,
+        )?
+    };
     let tokenizer = Arc::new(model.language_tokenizer()?);
     let devices = resolve_devices(&cfg.runtime.devices)?;
     Ok(Prepared { data, model, tokenizer, devices })
@@ -333,16 +371,16 @@ fn save_adapter_atomic(policy: &mut VlaPolicy, dir: &Path, base_name: &str) -> R
 
 /// Deterministic evaluation inputs of one client: a fixed batch, and the seed of the noise
 /// and times its loss draws (the same every round).
-struct EvalProbe {
+pub(crate) struct EvalProbe {
     batch: Batch,
     seed: u64,
 }
 
-fn probe(src: &DatasetSource, size: usize, seed: u64) -> Result<EvalProbe> {
+pub(crate) fn probe(src: &DatasetSource, size: usize, seed: u64) -> Result<EvalProbe> {
     Ok(EvalProbe { batch: src.fixed_batch(size)?, seed })
 }
 
-fn global_losses(policy: &VlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
+pub(crate) fn global_losses(policy: &VlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
     probes
         .iter()
         .map(|p| {
@@ -406,12 +444,13 @@ pub fn run_experiment(
     Ok(summary)
 }
 
-/// Closed-loop evaluation of a policy on the experiment's suite.
+/// Closed-loop evaluation of a policy on the experiment's suite: once with the canonical
+/// robot, or once per robot of `data.embodiments` (task ids then read `<robot>/<task>`).
 pub fn closed_loop(
     cfg: &ExperimentConfig,
     policy: &mut dyn covla_tabletop::Policy,
 ) -> Result<EvalReport> {
-    let ec = covla_tabletop::EvalConfig {
+    let mut ec = covla_tabletop::EvalConfig {
         episodes_per_task: cfg.eval.episodes_per_task,
         seed: cfg.eval.seed,
         batch_size: cfg.eval.batch_size.max(1),
@@ -426,7 +465,19 @@ pub fn closed_loop(
         Some(n) => cfg.data.suite.tasks().into_iter().take(n).collect(),
         None => cfg.data.suite.tasks(),
     };
-    let reports = covla_tabletop::eval::evaluate_tasks(policy, &tasks, &ec)?;
+    let reports = if cfg.data.embodiments.is_empty() {
+        covla_tabletop::eval::evaluate_tasks(policy, &tasks, &ec)?
+    } else {
+        let mut all = Vec::new();
+        for name in &cfg.data.embodiments {
+            ec.env = covla_tabletop::embodiment::builtin(name)?;
+            for mut t in covla_tabletop::eval::evaluate_tasks(policy, &tasks, &ec)? {
+                t.task_id = format!("{name}/{}", t.task_id);
+                all.push(t);
+            }
+        }
+        all
+    };
     let success_rate =
         reports.iter().map(|t| t.success_rate).sum::<f64>() / reports.len().max(1) as f64;
     Ok(EvalReport {
@@ -466,25 +517,32 @@ pub fn run_shape(
         // The same number of rounds, so curves line up; each "round" is a slice of steps.
         (rounds, total.div_ceil(rounds).max(1), 1)
     } else {
-        (rounds, cfg.federation.local_steps, n)
+        (
+            run.rounds_within_budget(rounds, cfg.federation.participation),
+            cfg.federation.local_steps,
+            n,
+        )
     }
 }
 
 /// Client `client`'s training frames as a batch source; `None`: every client's, pooled.
-fn data_source(
+pub(crate) fn data_source(
     cfg: &ExperimentConfig,
     prep: &Prepared,
     host_norm: &covla_data::normalize::Normalizer,
     client: Option<usize>,
     device: Device,
 ) -> Result<DatasetSource> {
-    let (frames, stream, steps) = match client {
-        Some(c) => (prep.data.train_frames(c)?, c, prep.model.steps_for(c)?),
+    let (parts, stream, steps) = match client {
+        Some(c) => (
+            vec![(prep.data.dataset_of(c)?.clone(), prep.data.train_frames(c)?)],
+            c,
+            prep.model.steps_for(c)?,
+        ),
         None => (prep.data.pooled_frames()?, usize::MAX, prep.model.steps()),
     };
-    Ok(DatasetSource::new(
-        prep.data.ds.clone(),
-        frames,
+    Ok(DatasetSource::of_parts(
+        parts,
         sampler_config(cfg, host_norm, stream),
         prep.tokenizer.clone(),
         device,
@@ -577,7 +635,7 @@ fn evaluate_init(
 
 /// Runs the pretraining stage (centralized on `p.suite`) in `<out_dir>/pretrain`, or reuses
 /// the policy a finished stage of the same settings left there; returns its policy folder.
-fn pretrain_stage(
+pub(crate) fn pretrain_stage(
     cfg: &ExperimentConfig,
     p: &crate::config::PretrainConfig,
     opts: &RunOptions,
@@ -591,6 +649,7 @@ fn pretrain_stage(
     c.data.suite = p.suite;
     c.data.path = None;
     c.data.clients = None;
+    c.data.embodiments.clear();
     c.data.episodes_per_task = p.episodes_per_task.unwrap_or(cfg.data.episodes_per_task);
     c.train.warmup_steps = p.warmup_steps;
     c.train.centralized_steps = Some(p.steps);
@@ -668,7 +727,7 @@ fn run_one(
             num_samples: covla_policies::train::BatchSource::num_samples(s),
         })
         .collect();
-    let server = run.server(&server_init, &infos)?;
+    let server = run.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?;
     let mut nodes: Vec<ClientNode> = nodes
         .into_iter()
         .enumerate()

@@ -5,6 +5,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod coordinator;
+pub mod cross_task;
 pub mod data;
 pub mod deploy;
 pub mod error;

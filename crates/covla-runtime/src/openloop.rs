@@ -81,15 +81,16 @@ pub fn evaluate(cfg: &OpenLoopConfig) -> Result<Vec<OpenLoopResult>> {
                 cfg.heldout_fraction
             )));
         }
-        let frames: Vec<usize> = covla_data::sampler::frames_of_episodes(&data.ds, &episodes)?
-            .into_iter()
-            .step_by(cfg.stride.max(1))
-            .collect();
+        let frames: Vec<usize> =
+            covla_data::sampler::frames_of_episodes(&data.datasets[0], &episodes)?
+                .into_iter()
+                .step_by(cfg.stride.max(1))
+                .collect();
         let sc = SamplerConfig { shuffle: false, num_workers: 0, ..SamplerConfig::default() };
         let (mut sum, mut count) = (vec![0.0f64; action_dim], 0.0f64);
         let mut n_frames = 0;
         for chunk in frames.chunks(cfg.batch_size.max(1)) {
-            let host = build_batch(&data.ds, chunk, &sc)?;
+            let host = build_batch(&data.datasets[0], chunk, &sc)?;
             let mut batch = batch_from_host(&host, cfg.device)?;
             let gt = batch.remove(ACTION).ok_or_else(|| {
                 RuntimeError::Config(format!("{}: no `action`", ds_path.display()))

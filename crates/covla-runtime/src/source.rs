@@ -14,10 +14,12 @@ use covla_policies::tokenizer::LanguageTokenizer;
 use covla_policies::train::{BatchSource, batch_from_host};
 use covla_policies::{PolicyError, Result};
 
-/// Batches of one client's frames, epoch after epoch, with a seeded order.
+/// Batches of one client's frames, epoch after epoch, with a seeded order. The frames may
+/// span several datasets (the centralized baseline over a split by dataset); each batch then
+/// comes from one of them.
 pub struct DatasetSource {
-    ds: Arc<LeRobotDataset>,
-    frames: Arc<Vec<usize>>,
+    /// (dataset, its frames), never empty.
+    parts: Vec<(Arc<LeRobotDataset>, Vec<usize>)>,
     cfg: SamplerConfig,
     tokenizer: Arc<LanguageTokenizer>,
     device: Device,
@@ -35,7 +37,7 @@ pub struct DatasetSource {
 impl std::fmt::Debug for DatasetSource {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("DatasetSource")
-            .field("frames", &self.frames.len())
+            .field("frames", &self.num_samples())
             .field("epoch", &self.epoch)
             .field("consumed", &self.consumed)
             .finish()
@@ -51,13 +53,22 @@ impl DatasetSource {
         tokenizer: Arc<LanguageTokenizer>,
         device: Device,
     ) -> Result<Self> {
-        if frames.is_empty() {
+        Self::of_parts(vec![(ds, frames)], cfg, tokenizer, device)
+    }
+
+    /// A source over frames of several datasets (`(dataset, its frames)`).
+    pub fn of_parts(
+        parts: Vec<(Arc<LeRobotDataset>, Vec<usize>)>,
+        cfg: SamplerConfig,
+        tokenizer: Arc<LanguageTokenizer>,
+        device: Device,
+    ) -> Result<Self> {
+        if parts.is_empty() || parts.iter().any(|p| p.1.is_empty()) {
             return Err(PolicyError::Input("a client has no training frames".into()));
         }
         let epoch = cfg.epoch;
         Ok(Self {
-            ds,
-            frames: Arc::new(frames),
+            parts,
             cfg,
             tokenizer,
             device,
@@ -95,18 +106,21 @@ impl DatasetSource {
 
     fn start_epoch(&mut self) -> Result<()> {
         let cfg = SamplerConfig { epoch: self.epoch, ..self.cfg.clone() };
-        let loader = BatchLoader::starting_at(self.ds.clone(), &self.frames, cfg, self.consumed)
+        let parts = self.parts.iter().map(|(ds, f)| (ds.clone(), f.as_slice())).collect();
+        let loader = BatchLoader::of_parts(parts, cfg, self.consumed)
             .map_err(|e| PolicyError::Input(e.to_string()))?;
         self.loader = Some(loader);
         Ok(())
     }
 
-    /// The `n`-th batch of a fixed, unshuffled pass (a client's evaluation batch).
+    /// A fixed batch of evenly spaced frames (a client's evaluation batch; of the first
+    /// dataset when the frames span several).
     pub fn fixed_batch(&self, size: usize) -> Result<Batch> {
-        let n = size.min(self.frames.len());
+        let (ds, frames) = &self.parts[0];
+        let n = size.min(frames.len());
         // Evenly spaced frames, so the batch spans the client's episodes.
-        let idx: Vec<usize> = (0..n).map(|i| self.frames[i * self.frames.len() / n]).collect();
-        let b = covla_data::sampler::build_batch(&self.ds, &idx, &self.cfg)
+        let idx: Vec<usize> = (0..n).map(|i| frames[i * frames.len() / n]).collect();
+        let b = covla_data::sampler::build_batch(ds, &idx, &self.cfg)
             .map_err(|e| PolicyError::Input(e.to_string()))?;
         self.to_device(&b)
     }
@@ -152,6 +166,6 @@ impl BatchSource for DatasetSource {
     }
 
     fn num_samples(&self) -> u64 {
-        self.frames.len() as u64
+        self.parts.iter().map(|p| p.1.len() as u64).sum()
     }
 }

@@ -139,7 +139,7 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
             strategy: run.strategy.client(i).unwrap(),
             source: Some(
                 covla_runtime::source::DatasetSource::new(
-                    prep.data.ds.clone(),
+                    prep.data.dataset_of(i).unwrap().clone(),
                     prep.data.train_frames(i).unwrap(),
                     sampler_config(&cfg, &host, i),
                     prep.tokenizer.clone(),
@@ -352,5 +352,118 @@ fn a_pretraining_stage_is_run_once_and_fine_tuned_by_every_run() {
     let mut both = cfg.clone();
     both.model.init = Some(out.join("x"));
     assert!(both.validate("test").unwrap_err().to_string().contains("model.init"));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `covla simulate --cross-task`: one copy fine-tuned per task, every copy evaluated on every
+/// task; fine-tuning on a task lowers that task's loss below the initial policy's, and the
+/// matrix, its table and its heatmap are written (the same numbers on a second run).
+#[test]
+fn the_cross_task_matrix_fine_tunes_one_copy_per_task_and_evaluates_it_on_every_task() {
+    let out = tmp("cross-task");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.validate("test").unwrap();
+    let m = covla_runtime::cross_task::run(&cfg, 20, &mut |_| {}).unwrap();
+    let n = m.tasks.len();
+    assert!(n >= 2);
+    assert_eq!(m.loss.len(), n);
+    assert!(m.loss.iter().all(|r| r.len() == n && r.iter().all(|v| v.is_finite() && *v > 0.0)));
+    assert_eq!(m.initial.len(), n);
+    for i in 0..n {
+        assert!(m.loss[i][i] < m.initial[i], "task {i}: {} vs {}", m.loss[i][i], m.initial[i]);
+    }
+    for f in ["matrix.json", "matrix.md", "cross_task.png", "cross_task.svg"] {
+        assert!(std::fs::metadata(m.dir.join(f)).unwrap().len() > 0, "{f}");
+    }
+    let md = std::fs::read_to_string(m.dir.join("matrix.md")).unwrap();
+    assert!(md.contains("(initial policy)") && md.contains(&m.tasks[0]));
+    let again = covla_runtime::cross_task::run(&cfg, 20, &mut |_| {}).unwrap();
+    assert_eq!(again.loss, m.loss);
+    assert!(covla_runtime::cross_task::run(&cfg, 0, &mut |_| {}).is_err());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `data.embodiments`: the suite recorded once per robot as its own LeRobot dataset (that
+/// robot's fps and image size), one client per dataset, the centralized run over all of them,
+/// and every robot evaluated closed loop on the suite.
+#[test]
+fn a_split_by_robot_records_one_dataset_per_robot_and_evaluates_every_robot() {
+    let out = tmp("robots");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.data.clients = None;
+    cfg.data.episodes_per_task = 1;
+    cfg.data.embodiments = vec!["canonical".into(), "side-small".into()];
+    cfg.federation.min_clients = 2;
+    cfg.runs.retain(|r| r.label() != "fedavg");
+    cfg.validate("test").unwrap();
+    let summary = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
+    for (robot, fps, side) in [("canonical", 10.0, 64), ("side-small", 15.0, 48)] {
+        let ds =
+            covla_data::LeRobotDataset::open(out.join(format!("data/spatial-{robot}"))).unwrap();
+        assert_eq!(ds.fps(), fps);
+        let top = &ds.meta().info.features["observation.images.top"];
+        assert_eq!(top.shape, vec![side, side, 3]);
+        assert_eq!(ds.meta().episodes.len(), 10);
+    }
+    let labels: Vec<_> = summary.runs.iter().map(|r| r.label.as_str()).collect();
+    assert_eq!(labels, ["co_vla", "centralized"]);
+    for r in &summary.runs {
+        assert!(r.final_loss.is_finite(), "{}", r.label);
+        assert_eq!(r.episodes, 20, "{}", r.label);
+        assert!(r.task_success.iter().any(|(t, _)| t == "side-small/spatial_00"), "{}", r.label);
+    }
+    // One client per robot, in the order named.
+    let global = std::fs::read_to_string(out.join("runs/co_vla/metrics.jsonl")).unwrap();
+    assert!(global.contains("client_01_global_loss") && !global.contains("client_02_"));
+    // A robot that does not exist, or clients set beside robots, is refused.
+    let mut bad = cfg.clone();
+    bad.data.embodiments = vec!["hexapod".into()];
+    assert!(bad.validate("test").unwrap_err().to_string().contains("hexapod"));
+    let mut both = cfg.clone();
+    both.data.clients = Some(2);
+    assert!(both.validate("test").unwrap_err().to_string().contains("one client per robot"));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+/// `privacy = {...}` on a run: uploads clipped and noised, ε logged per round, and the run
+/// stops at the last round within `max_epsilon`; the same seed gives the same model.
+#[test]
+fn a_private_run_logs_epsilon_and_stops_at_its_budget() {
+    let out = tmp("dp");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.eval.episodes_per_task = 0;
+    cfg.federation.rounds = 3;
+    cfg.runs.retain(|r| r.label() == "co_vla");
+    let dp = covla_fed::privacy::DpConfig {
+        clip_norm: 1.0,
+        noise_multiplier: 1.0,
+        delta: 1e-5,
+        max_epsilon: Some(7.0),
+        seed: 0,
+    };
+    cfg.runs[0].privacy = Some(dp);
+    cfg.validate("test").unwrap();
+    assert_eq!(cfg.runs[0].label(), "co_vla+dp");
+    let acc = covla_fed::privacy::Accountant::new(1.0, 1.0);
+    let allowed = acc.max_rounds(7.0, 1e-5, 3);
+    assert!((1..3).contains(&allowed), "{allowed}");
+    let s = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
+    assert_eq!(s.runs[0].rounds as u64, allowed);
+    let rows = covla_report::read_jsonl(&out.join("runs/co_vla+dp/metrics.jsonl")).unwrap();
+    let eps: Vec<f64> = rows.iter().filter_map(|r| r.values.get("dp_epsilon").copied()).collect();
+    assert_eq!(eps.len() as u64, allowed);
+    assert_eq!(eps.last().copied().unwrap(), acc.epsilon(allowed, 1e-5));
+    let first = model_bytes(&out, "co_vla+dp");
+    run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
+    assert_eq!(model_bytes(&out, "co_vla+dp"), first);
+    let mut central = cfg.clone();
+    central.runs = vec![covla_runtime::config::RunConfig {
+        privacy: Some(dp),
+        ..covla_runtime::config::RunConfig::centralized(None)
+    }];
+    assert!(central.validate("test").unwrap_err().to_string().contains("centralized"));
     let _ = std::fs::remove_dir_all(&out);
 }

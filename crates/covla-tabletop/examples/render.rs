@@ -1,5 +1,6 @@
 //! Saves README frames: top and wrist views of a few tasks at the start, mid-grasp and at the
-//! goal (64x64 per camera, what policies see), plus a 128x128 close-up.
+//! goal (64x64 per camera, what policies see), a 128x128 close-up, and the first frame of one
+//! episode as each built-in robot sees it (top | wrist per robot, resampled to 96 px).
 //! Usage: `cargo run -p covla-tabletop --example render [DIR] [UPSCALE]` (default
 //! `docs/images`, 1). The PNGs are uncompressed, so the committed ones are kept at native size.
 
@@ -20,6 +21,18 @@ fn upscale(img: &Image, k: usize) -> Result<Image, TabletopError> {
         }
     }
     Image::from_raw(w, h, data)
+}
+
+/// Nearest-neighbour resample of a square image to `side` pixels.
+fn resample(img: &Image, side: usize) -> Result<Image, TabletopError> {
+    let n = img.width();
+    let mut data = Vec::with_capacity(side * side * 3);
+    for y in 0..side {
+        for x in 0..side {
+            data.extend(img.pixel(x * n / side, y * n / side).unwrap_or([0, 0, 0]));
+        }
+    }
+    Image::from_raw(side, side, data)
 }
 
 fn main() -> Result<(), TabletopError> {
@@ -59,6 +72,24 @@ fn main() -> Result<(), TabletopError> {
         let path = dir.join("tabletop_goal_05_128.png");
         write_png(&path, &upscale(&obs.top.hstack(&obs.wrist)?, k)?)?;
         println!("{} ({})", path.display(), task.instruction());
+    }
+    let task = Suite::Spatial.task(0)?;
+    let mut row: Option<Image> = None;
+    for name in covla_tabletop::embodiment::BUILTIN {
+        let env = covla_tabletop::embodiment::builtin(name)?;
+        let mut robot = ExpertPolicy::new(ExpertConfig::default()).for_robot(env.embodiment);
+        let rec = run_episode(&mut robot, &task, &env, 7, true)?;
+        let Some(obs) = rec.observations.first() else { continue };
+        let pair = resample(&obs.top, 96)?.hstack(&resample(&obs.wrist, 96)?)?;
+        row = Some(match row {
+            None => pair,
+            Some(r) => r.hstack(&pair)?,
+        });
+    }
+    if let Some(row) = row {
+        let path = dir.join("tabletop_robots.png");
+        write_png(&path, &upscale(&row, k)?)?;
+        println!("{} ({})", path.display(), covla_tabletop::embodiment::BUILTIN.join(", "));
     }
     Ok(())
 }

@@ -2,34 +2,43 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::embodiment::Embodiment;
 use crate::render::{Camera, DEFAULT_RESOLUTION, DEFAULT_WRIST_HALF_EXTENT, Image, Renderer};
 use crate::scene::{Action, Scene};
 use crate::suites::Task;
 use crate::{STATE_DIM, TabletopError};
 
-/// Rendering settings shared by every episode of an evaluation.
+/// Rendering and robot settings shared by every episode of an evaluation.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct EnvConfig {
     /// Side length of both (square) cameras, in [`crate::render::MIN_RESOLUTION`]..=[`crate::render::MAX_RESOLUTION`].
     pub resolution: usize,
     /// Half side of the wrist camera's view in table units (the top camera sees all of `[-1, 1]^2`).
     pub wrist_half_extent: f32,
+    /// How the robot sees and drives the table (default: the canonical robot).
+    #[serde(default)]
+    pub embodiment: Embodiment,
 }
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        Self { resolution: DEFAULT_RESOLUTION, wrist_half_extent: DEFAULT_WRIST_HALF_EXTENT }
+        Self {
+            resolution: DEFAULT_RESOLUTION,
+            wrist_half_extent: DEFAULT_WRIST_HALF_EXTENT,
+            embodiment: Embodiment::default(),
+        }
     }
 }
 
 /// What a policy perceives at one instant.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
-    /// Top camera over the whole table, `resolution x resolution` RGB.
+    /// Top camera (over the whole table for the canonical robot), `resolution x resolution` RGB.
     pub top: Image,
     /// Wrist camera centred on the gripper, `resolution x resolution` RGB.
     pub wrist: Image,
-    /// Proprioceptive state, [`STATE_DIM`] values laid out as documented there.
+    /// Proprioceptive state, [`STATE_DIM`] values laid out as documented there, positions in
+    /// the robot's axes.
     pub state: Vec<f32>,
 }
 
@@ -51,6 +60,7 @@ pub struct StepOutcome {
 pub struct Env {
     task: Task,
     renderer: Renderer,
+    embodiment: Embodiment,
     scene: Scene,
     steps: usize,
     success: bool,
@@ -61,8 +71,17 @@ impl Env {
     /// An environment for `task`, reset to the initial state drawn from `seed`.
     pub fn new(task: Task, config: &EnvConfig, seed: u64) -> Result<Self, TabletopError> {
         let renderer = Renderer::new(config.resolution, config.wrist_half_extent)?;
+        config.embodiment.validate()?;
         let scene = task.sample_scene(seed);
-        Ok(Self { task, renderer, scene, steps: 0, success: false, seed })
+        Ok(Self {
+            task,
+            renderer,
+            embodiment: config.embodiment,
+            scene,
+            steps: 0,
+            success: false,
+            seed,
+        })
     }
 
     /// Starts a new episode from the initial state drawn from `seed`; returns its first observation.
@@ -74,7 +93,8 @@ impl Env {
         self.observe()
     }
 
-    /// Applies one action; errors on non-finite actions and after the episode is over.
+    /// Applies one robot action (mapped through the embodiment); errors on non-finite actions
+    /// and after the episode is over.
     pub fn step(&mut self, action: &Action) -> Result<StepOutcome, TabletopError> {
         if self.is_done() {
             return Err(TabletopError::EpisodeOver);
@@ -82,7 +102,8 @@ impl Env {
         if !action.is_finite() {
             return Err(TabletopError::NonFiniteAction(action.to_array()));
         }
-        self.scene.apply(action);
+        let e = &self.embodiment;
+        self.scene.apply_scaled(&e.to_canonical(action), e.step_scale());
         self.steps += 1;
         self.success = self.task.is_success(&self.scene);
         Ok(StepOutcome {
@@ -95,15 +116,27 @@ impl Env {
 
     /// Renders the current observation.
     pub fn observe(&mut self) -> Observation {
-        let top = self.renderer.render(&self.scene, &Camera::top());
+        let e = self.embodiment;
+        let top_cam = Camera { centre: e.top_centre, half_extent: e.top_half_extent };
+        let top = e.mount(self.renderer.render(&self.scene, &top_cam));
         let wrist_cam = self.renderer.wrist_camera(&self.scene);
-        let wrist = self.renderer.render(&self.scene, &wrist_cam);
+        let wrist = e.mount(self.renderer.render(&self.scene, &wrist_cam));
         Observation { top, wrist, state: self.state().to_vec() }
     }
 
-    /// The proprioceptive state (without rendering).
+    /// The proprioceptive state in the robot's axes (without rendering).
     pub fn state(&self) -> [f32; STATE_DIM] {
-        self.scene.state_vector()
+        self.embodiment.state(self.scene.state_vector())
+    }
+
+    /// The robot this environment is driven as.
+    pub fn embodiment(&self) -> &Embodiment {
+        &self.embodiment
+    }
+
+    /// Steps an episode may take: the task's limit at this robot's control rate.
+    pub fn max_steps(&self) -> usize {
+        self.embodiment.max_steps(self.task.max_steps())
     }
 
     /// The ground-truth world state (privileged; for experts, tests and debugging).
@@ -133,7 +166,7 @@ impl Env {
 
     /// Whether the episode is over: success or the task's step limit.
     pub fn is_done(&self) -> bool {
-        self.success || self.steps >= self.task.max_steps()
+        self.success || self.steps >= self.max_steps()
     }
 }
 

@@ -17,6 +17,9 @@ pub enum TabletopError {
         /// Largest supported side length.
         max: usize,
     },
+    /// An embodiment setting out of range.
+    #[error("invalid embodiment: {0}")]
+    Embodiment(String),
     /// Wrist camera field of view is not a positive finite number.
     #[error("wrist camera half-extent {0} must be finite and in (0, 1]")]
     WristExtent(f32),

@@ -20,7 +20,7 @@ use crate::render::Image;
 use crate::rng::derive_seed;
 use crate::scene::Action;
 use crate::suites::{Suite, Task};
-use crate::{FPS, STATE_DIM, TabletopError};
+use crate::{STATE_DIM, TabletopError};
 
 /// Where and how many rollouts to save as animated GIFs (top | wrist side by side).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -427,7 +427,7 @@ fn run_jobs(
                 let j = &jobs[job];
                 let tag = if success { "success" } else { "fail" };
                 let path = rec.dir.join(format!("{}_ep{:03}_{tag}.gif", j.task.id(), j.episode));
-                write_gif(&path, &frames, FPS)?;
+                write_gif(&path, &frames, config.env.embodiment.fps)?;
             }
             *entry = if next < jobs.len() {
                 next += 1;

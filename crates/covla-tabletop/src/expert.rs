@@ -6,6 +6,7 @@
 //! the episode seed, so demonstrations are reproducible yet diverse. It reads the ground
 //! truth through [`PolicyInput::privileged`].
 
+use crate::embodiment::Embodiment;
 use crate::policy::{Policy, PolicyError, PolicyInput};
 use crate::rng::SplitMix64;
 use crate::scene::{Action, MAX_STEP, Scene};
@@ -45,13 +46,20 @@ struct SlotState {
 #[derive(Debug, Clone, Default)]
 pub struct ExpertPolicy {
     config: ExpertConfig,
+    embodiment: Embodiment,
     slots: Vec<Option<SlotState>>,
 }
 
 impl ExpertPolicy {
     /// An expert with the given settings.
     pub fn new(config: ExpertConfig) -> Self {
-        Self { config, slots: Vec::new() }
+        Self { config, embodiment: Embodiment::default(), slots: Vec::new() }
+    }
+
+    /// The expert driving `embodiment`: it plans on the table and emits that robot's actions.
+    pub fn for_robot(mut self, embodiment: Embodiment) -> Self {
+        self.embodiment = embodiment;
+        self
     }
 
     fn slot_mut(&mut self, slot: usize) -> Result<&mut SlotState, PolicyError> {
@@ -139,13 +147,14 @@ impl Policy for ExpertPolicy {
 
     fn act(&mut self, input: &PolicyInput<'_>) -> Result<Vec<Action>, PolicyError> {
         let ExpertConfig { noise_std, chunk, .. } = self.config;
+        let e = self.embodiment;
         let st = self.slot_mut(input.slot)?;
         let mut sim = input.privileged.clone();
         let mut out = Vec::with_capacity(chunk.max(1));
         for _ in 0..chunk.max(1) {
             let a = expert_action(&sim, st, noise_std);
-            sim.apply(&a);
-            out.push(a);
+            sim.apply_scaled(&a, e.step_scale());
+            out.push(e.to_robot(&a));
         }
         Ok(out)
     }

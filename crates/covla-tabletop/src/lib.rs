@@ -16,11 +16,13 @@
 //! ```
 //!
 //! Modules: [`scene`] (state, coordinate frame, kinematic rules), [`render`] (cameras and image
-//! layout), [`env`](mod@env) (episodes and observations), [`suites`] (tasks), [`expert`] and
+//! layout), [`embodiment`] (robots that see and drive the table differently), [`env`](mod@env)
+//! (episodes and observations), [`suites`] (tasks), [`expert`] and
 //! [`policy`] (policies), [`eval`] (closed-loop evaluation), [`record`](mod@record)
 //! (expert demonstrations as a LeRobot dataset), [`image_io`] (PNG/GIF), [`bench`](mod@bench).
 
 pub mod bench;
+pub mod embodiment;
 pub mod env;
 pub mod error;
 pub mod eval;
@@ -33,6 +35,7 @@ pub mod rng;
 pub mod scene;
 pub mod suites;
 
+pub use embodiment::Embodiment;
 pub use env::{Env, EnvConfig, Observation, StepOutcome};
 pub use error::TabletopError;
 pub use eval::{
@@ -52,5 +55,5 @@ pub const ACTION_DIM: usize = 3;
 /// Values in the proprioceptive state: `[gripper_x, gripper_y, closed (0/1), holding (0/1)]`,
 /// positions in table units (see [`scene`]).
 pub const STATE_DIM: usize = 4;
-/// Control rate: one action per 1/`FPS` seconds.
+/// The canonical robot's control rate: one action per 1/`FPS` seconds.
 pub const FPS: u32 = 10;

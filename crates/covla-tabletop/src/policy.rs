@@ -111,8 +111,13 @@ pub const BUILTIN_POLICIES: [&str; 2] = ["expert", "random"];
 
 /// A built-in policy by name (`expert` or `random`), e.g. for `covla eval closed-loop --policy expert`.
 pub fn builtin(name: &str) -> Result<Box<dyn Policy>, TabletopError> {
+    builtin_on(name, crate::Embodiment::default())
+}
+
+/// [`builtin`] driving `robot` (the expert emits that robot's actions).
+pub fn builtin_on(name: &str, robot: crate::Embodiment) -> Result<Box<dyn Policy>, TabletopError> {
     match name {
-        "expert" => Ok(Box::new(ExpertPolicy::new(ExpertConfig::default()))),
+        "expert" => Ok(Box::new(ExpertPolicy::new(ExpertConfig::default()).for_robot(robot))),
         "random" => Ok(Box::new(RandomPolicy::new())),
         other => Err(TabletopError::UnknownPolicy(other.to_owned())),
     }

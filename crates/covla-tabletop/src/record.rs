@@ -16,12 +16,13 @@ use covla_data::write::{DatasetWriter, Frame, FrameValue};
 use serde::Serialize;
 use serde_json::{Value, json};
 
+use crate::embodiment::Embodiment;
 use crate::env::EnvConfig;
 use crate::eval::{episode_seed, run_episode};
 use crate::expert::{ExpertConfig, ExpertPolicy};
 use crate::render::Image;
 use crate::suites::Suite;
-use crate::{ACTION_DIM, FPS, STATE_DIM, TabletopError};
+use crate::{ACTION_DIM, STATE_DIM, TabletopError};
 
 /// `robot_type` written to `meta/info.json`.
 pub const ROBOT_TYPE: &str = "covla_tabletop";
@@ -53,6 +54,9 @@ pub struct DemoConfig {
     pub video: bool,
     /// Camera side length in pixels.
     pub resolution: usize,
+    /// The robot recorded (its cameras, action frame and control rate, which becomes the
+    /// dataset's `fps`).
+    pub embodiment: Embodiment,
     /// The expert's settings.
     pub expert: ExpertConfig,
     /// Attempts allowed per kept episode before giving up on a task.
@@ -104,15 +108,39 @@ pub fn record(
     resolution: usize,
 ) -> Result<RecordReport, TabletopError> {
     record_with(&DemoConfig {
-        suite,
-        episodes_per_task,
-        seed,
-        out_dir: out_dir.to_path_buf(),
         video,
-        resolution,
-        expert: ExpertConfig::default(),
-        max_attempts_per_episode: 20,
+        ..DemoConfig::new(
+            suite,
+            episodes_per_task,
+            seed,
+            out_dir,
+            &EnvConfig { resolution, ..EnvConfig::default() },
+        )
     })
+}
+
+impl DemoConfig {
+    /// PNG frames of `env`'s robot at its resolution, the default expert, 20 attempts per
+    /// kept episode.
+    pub fn new(
+        suite: Suite,
+        episodes_per_task: usize,
+        seed: u64,
+        out_dir: &Path,
+        env: &EnvConfig,
+    ) -> Self {
+        Self {
+            suite,
+            episodes_per_task,
+            seed,
+            out_dir: out_dir.to_path_buf(),
+            video: false,
+            resolution: env.resolution,
+            embodiment: env.embodiment,
+            expert: ExpertConfig::default(),
+            max_attempts_per_episode: 20,
+        }
+    }
 }
 
 /// The dataset features: two HWC cameras, state and action with channel names.
@@ -152,16 +180,21 @@ pub fn record_with(config: &DemoConfig) -> Result<RecordReport, TabletopError> {
     if config.episodes_per_task == 0 {
         return Err(TabletopError::EvalConfig("episodes_per_task must be at least 1".into()));
     }
-    let env = EnvConfig { resolution: config.resolution, ..EnvConfig::default() };
-    // Validate the resolution before creating any file.
+    let env = EnvConfig {
+        resolution: config.resolution,
+        embodiment: config.embodiment,
+        ..EnvConfig::default()
+    };
+    // Validate the settings before creating any file.
     crate::render::Renderer::new(env.resolution, env.wrist_half_extent)?;
+    config.embodiment.validate()?;
     let mut writer = DatasetWriter::create(
         &config.out_dir,
-        FPS,
+        config.embodiment.fps,
         ROBOT_TYPE,
         features(config.resolution, config.video),
     )?;
-    let mut expert = ExpertPolicy::new(config.expert);
+    let mut expert = ExpertPolicy::new(config.expert).for_robot(config.embodiment);
     let mut episodes = Vec::new();
     let mut discarded = 0;
     let mut frames = 0;

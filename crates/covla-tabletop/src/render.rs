@@ -103,6 +103,31 @@ impl Image {
         Some([self.data[i], self.data[i + 1], self.data[i + 2]])
     }
 
+    /// The image turned `quarter_turns` x 90 degrees counter-clockwise (a square image keeps
+    /// its size; a non-square one swaps width and height on odd turns).
+    pub fn rotated(self, quarter_turns: u8) -> Image {
+        let (w, h) = (self.width, self.height);
+        let turns = quarter_turns % 4;
+        if turns == 0 {
+            return self;
+        }
+        let (ow, oh) = if turns % 2 == 1 { (h, w) } else { (w, h) };
+        let mut data = vec![0; self.data.len()];
+        for r in 0..oh {
+            for c in 0..ow {
+                // Source pixel of output (r, c) under each turn.
+                let (sr, sc) = match turns {
+                    1 => (c, w - 1 - r),
+                    2 => (h - 1 - r, w - 1 - c),
+                    _ => (h - 1 - c, r),
+                };
+                let (o, i) = ((r * ow + c) * 3, (sr * w + sc) * 3);
+                data[o..o + 3].copy_from_slice(&self.data[i..i + 3]);
+            }
+        }
+        Image { width: ow, height: oh, data }
+    }
+
     /// Places `self` and `right` side by side (heights must match), e.g. top | wrist.
     pub fn hstack(&self, right: &Image) -> Result<Image, TabletopError> {
         if self.height != right.height {

@@ -286,9 +286,15 @@ impl Scene {
 
     /// Applies one action (which must be finite; [`crate::Env::step`] checks) per the module rules.
     pub fn apply(&mut self, action: &Action) {
+        self.apply_scaled(action, 1.0);
+    }
+
+    /// [`Scene::apply`] with the motion scaled by `scale` (a robot at another control rate
+    /// moves less per action; see [`crate::embodiment`]).
+    pub fn apply_scaled(&mut self, action: &Action, scale: f32) {
         let g = &mut self.gripper;
-        let dx = action.dx.clamp(-1.0, 1.0) * MAX_STEP;
-        let dy = action.dy.clamp(-1.0, 1.0) * MAX_STEP;
+        let dx = action.dx.clamp(-1.0, 1.0) * MAX_STEP * scale;
+        let dy = action.dy.clamp(-1.0, 1.0) * MAX_STEP * scale;
         g.pos[0] = (g.pos[0] + dx).clamp(-GRIPPER_LIMIT, GRIPPER_LIMIT);
         g.pos[1] = (g.pos[1] + dy).clamp(-GRIPPER_LIMIT, GRIPPER_LIMIT);
         let pos = g.pos;

@@ -109,6 +109,7 @@ fn failed_expert_episodes_are_discarded_and_retried_with_the_next_seed() {
         out_dir: scratch("discard"),
         video: false,
         resolution: 32,
+        embodiment: Default::default(),
         expert,
         max_attempts_per_episode: 50,
     };
@@ -146,4 +147,50 @@ fn recorded_video_dataset_decodes_close_to_the_rendered_frames() {
     // order and content are checked exactly by the PNG test; here states, actions and tasks
     // are still exact.
     check_against_env(&report, ExpertConfig::default(), 32, 0.05);
+}
+
+/// Each built-in robot's demonstrations: the dataset has that robot's fps and image size, its
+/// actions replayed open loop in that robot's env reproduce the recorded states and succeed,
+/// and the same actions mean different motions on different robots.
+#[test]
+fn every_builtin_robot_is_recorded_with_its_rate_size_and_action_frame() {
+    let mut lengths = Vec::new();
+    for name in covla_tabletop::embodiment::BUILTIN {
+        let env = covla_tabletop::embodiment::builtin(name).unwrap();
+        let out = scratch(&format!("robot-{name}"));
+        let cfg = DemoConfig::new(Suite::Spatial, 1, 11, &out, &env);
+        let report = record_with(&cfg).unwrap();
+        let ds = LeRobotDataset::open(&report.out_dir).unwrap();
+        assert_eq!(ds.fps(), f64::from(env.embodiment.fps), "{name}");
+        let tasks = Suite::Spatial.tasks();
+        for ep in &report.episodes {
+            let task = tasks.iter().find(|t| t.id() == ep.task_id).unwrap();
+            let mut e = covla_tabletop::Env::new(task.clone(), &env, ep.seed).unwrap();
+            let rows = ds.episode_range(ep.episode_index).unwrap();
+            let mut last = None;
+            for (f, row) in rows.enumerate() {
+                let item = ds.get(row).unwrap();
+                let t = &item.tensors;
+                assert_eq!(t[TOP_KEY].shape, vec![3, env.resolution, env.resolution]);
+                assert_eq!(t[STATE_KEY].as_f32().unwrap(), &e.state()[..], "{name} frame {f}");
+                let a = t[ACTION_KEY].as_f32().unwrap();
+                last = Some(e.step(&covla_tabletop::Action::new(a[0], a[1], a[2])).unwrap());
+            }
+            assert!(last.unwrap().success, "{name}: {}", ep.task_id);
+        }
+        lengths.push(report.frames);
+        // The canonical robot's first demonstration, replayed on this robot, fails.
+        if name != "canonical" {
+            let canon = covla_tabletop::embodiment::builtin("canonical").unwrap();
+            let task = &tasks[0];
+            let seed = report.episodes[0].seed;
+            let mut expert = ExpertPolicy::new(ExpertConfig::default());
+            let demo = run_episode(&mut expert, task, &canon, seed, false).unwrap();
+            let mut e = covla_tabletop::Env::new(task.clone(), &env, seed).unwrap();
+            let ok = demo.actions.iter().any(|a| e.step(a).is_ok_and(|o| o.success));
+            assert!(!ok, "{name} replays the canonical robot's actions to success");
+        }
+    }
+    // The faster robots take more steps for the same tasks.
+    assert!(lengths[2] > lengths[0] && lengths[3] > lengths[0], "{lengths:?}");
 }
