@@ -16,6 +16,25 @@ pub enum Bench {
         #[arg(long, default_value_t = 9)]
         repeats: usize,
     },
+    /// One secure-aggregation round (keys and shares, masking, the server's unmasking) against
+    /// the plain sum of the same vectors, timed in the same repeat.
+    Secagg {
+        /// f32 parameters per client.
+        #[arg(long, default_value_t = 1_000_000)]
+        params: usize,
+        /// Clients.
+        #[arg(long, default_value_t = 10)]
+        clients: usize,
+        /// Shamir threshold t (at most clients - t may drop out).
+        #[arg(long, default_value_t = 6)]
+        threshold: usize,
+        /// Clients that drop out after the shares (their masks are rebuilt by the server).
+        #[arg(long, default_value_t = 1)]
+        dropped: usize,
+        /// Repeats (medians reported).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+    },
     /// Parameter streaming over TLS loopback: a set pulled as a task and pushed as an upload
     /// by the real federation client and server, against a plain TCP socket copy timed in
     /// the same repeat.
@@ -79,6 +98,25 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
             Ok(())
         }
         &Bench::Net { mib, repeats, zstd } => bench_net(mib, repeats, zstd),
+        &Bench::Secagg { params, clients, threshold, dropped, repeats } => {
+            let r = covla_secagg::bench::round(params, clients, threshold, dropped, repeats)?;
+            println!(
+                "{clients} clients ({dropped} dropped after the shares), threshold {threshold}, \
+                 {params} f32 parameters, {} fractional bits, {repeats} repeats (medians)",
+                r.bits
+            );
+            println!("{:<48} {:>10} {:>10}", "phase", "seconds", "vs plain");
+            for (name, s) in [
+                ("keys and shares (all clients)", r.setup_s),
+                ("encode and mask (one client)", r.mask_s),
+                ("server: sum, unmask, decode", r.server_s),
+                ("plain sum of the same vectors (baseline)", r.plain_s),
+            ] {
+                println!("{name:<48} {s:>10.4} {:>10.2}", s / r.plain_s);
+            }
+            println!("worst |decoded - plain| of the sum: {:.3e}", r.worst_error);
+            Ok(())
+        }
         Bench::Data { frames, workers, lerobot_python, resize } => {
             bench_data(*frames, *workers, lerobot_python.as_deref(), *resize)
         }

@@ -152,6 +152,13 @@ pub struct RuledServer<R> {
     pub(crate) rule: R,
 }
 
+impl<R: UploadRule> RuledServer<R> {
+    /// `inner` behind `rule` (the rule's own constructors validate their settings first).
+    pub fn with_rule(inner: Box<dyn ServerStrategy>, rule: R) -> Self {
+        Self { inner, rule }
+    }
+}
+
 impl<R: UploadRule> ServerStrategy for RuledServer<R> {
     fn name(&self) -> &'static str {
         self.inner.name()

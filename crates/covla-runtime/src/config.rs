@@ -780,6 +780,24 @@ mod tests {
         }
     }
 
+    /// The README's DP measurement config: four private Co-VLA runs whose ε budgets allow
+    /// 24, 24, 24 and 23 of the main job's rounds.
+    #[test]
+    fn the_dp_example_config_parses_with_its_budgets() {
+        let c = ExperimentConfig::from_toml(
+            include_str!("../../../examples/configs/tabletop_dp.toml"),
+            "tabletop_dp.toml",
+        )
+        .unwrap();
+        let rounds: Vec<usize> = c
+            .runs
+            .iter()
+            .map(|r| r.rounds_within_budget(c.federation.rounds, c.federation.participation))
+            .collect();
+        assert_eq!(rounds, [24, 24, 24, 23]);
+        assert!(c.runs.iter().all(|r| r.privacy.is_some()));
+    }
+
     #[test]
     fn file_overrides_preset_and_typos_are_errors() {
         let c = ExperimentConfig::from_toml(

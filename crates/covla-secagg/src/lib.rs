@@ -1,0 +1,511 @@
+//! Secure aggregation of federated updates in the SecAgg family (Bonawitz et al. 2017; SecAgg+
+//! of Bell et al. 2020 restricts the pairs to a sparse graph, here every pair is masked): the
+//! server learns the sum of the surviving clients' vectors and nothing else about any one of
+//! them, and up to `n − t` clients may drop out after uploading their keys.
+//!
+//! One round, with `n` clients and threshold `t`:
+//!
+//! 1. **keys**: client i draws two X25519 key pairs, `c` (to encrypt the shares it sends) and
+//!    `s` (to agree pairwise masks), and publishes both public keys ([`Client::advertise`]).
+//! 2. **shares**: client i draws a 32-byte self-mask seed `b_i`, Shamir-shares `b_i` and its
+//!    mask secret key `s_i` among all n clients with threshold t (GF(256), `sharks`), and sends
+//!    share j to client j encrypted with ChaCha20 under `KDF(DH(c_i, c_j))`, relayed by the
+//!    server, which cannot read it ([`Client::share`]).
+//! 3. **masked input**: y_i = enc(x_i) + PRG(b_i) + Σ_{j>i} PRG(s_ij) − Σ_{j<i} PRG(s_ij)
+//!    mod 2^32, with `s_ij = KDF(DH(s_i, s_j), round)` and PRG the ChaCha20 keystream
+//!    ([`Client::masked_input`]). Only the survivors' y_i reach the server.
+//! 4. **unmasking**: the server names the survivors; each answering survivor reveals its
+//!    share of b_i for every survivor i and of s_d for every dropped client d
+//!    ([`Client::unmask`]). With at least t answers the server rebuilds them, removes the
+//!    self-masks and the dropped clients' pairwise masks, and decodes the sum
+//!    ([`Server::aggregate`]). With fewer it fails with [`SecAggError::BelowThreshold`] and the
+//!    round is retried.
+//!
+//! Encoding ([`FixedPoint`]): each value is clipped to `[-range, range]` and rounded to a
+//! multiple of `2^-bits`, two's complement in `u32`; the sum of `n` values decodes exactly
+//! while `n·range·2^bits < 2^31`. The decoded sum is within `n·2^-(bits+1)` of the true sum of
+//! the clipped values, the mean within `2^-(bits+1)`.
+//!
+//! Threat model: an honest-but-curious server and clients that follow the protocol. The
+//! share ciphertexts carry no authentication tag, so a server that tampers with them is not
+//! detected (Bonawitz et al. add signatures and authenticated encryption for the active case).
+
+use std::collections::BTreeMap;
+
+use chacha20::ChaCha20;
+use chacha20::cipher::{KeyIvInit, StreamCipher};
+use sha2::{Digest, Sha256};
+use x25519_dalek::{PublicKey, StaticSecret};
+
+/// What can fail in a round.
+#[derive(Debug, thiserror::Error)]
+pub enum SecAggError {
+    /// Too few survivors answered the unmasking to rebuild the seeds.
+    #[error(
+        "secure aggregation: {got} clients answered the unmasking, the threshold is {threshold}; retry the round"
+    )]
+    BelowThreshold {
+        /// Answers received.
+        got: usize,
+        /// Shares needed.
+        threshold: usize,
+    },
+    /// A setting or message that cannot work.
+    #[error("secure aggregation: {0}")]
+    Invalid(String),
+}
+
+type Result<T> = std::result::Result<T, SecAggError>;
+
+fn bad<T>(m: String) -> Result<T> {
+    Err(SecAggError::Invalid(m))
+}
+
+/// Fixed-point encoding of f32 values into `Z_{2^32}`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FixedPoint {
+    /// Fractional bits: values are multiples of `2^-bits`.
+    pub bits: u32,
+    /// Values are clipped to `[-range, range]` before encoding.
+    pub range: f32,
+}
+
+impl FixedPoint {
+    /// The finest encoding whose sum over `clients` values in `[-range, range]` cannot wrap.
+    pub fn for_clients(clients: usize, range: f32) -> Result<Self> {
+        if !(range.is_finite() && range > 0.0) || clients == 0 {
+            return bad(format!("no encoding for {clients} clients and range {range}"));
+        }
+        let room = (2f64.powi(31) - 1.0) / (clients as f64 * f64::from(range));
+        if room < 1.0 {
+            return bad(format!("{clients} clients of range {range} overflow 32 bits"));
+        }
+        Ok(Self { bits: room.log2().floor().min(30.0) as u32, range })
+    }
+
+    /// Largest error of one decoded value (half a step).
+    pub fn step_error(&self) -> f64 {
+        0.5 / 2f64.powi(self.bits as i32)
+    }
+
+    fn encode(&self, v: f32) -> u32 {
+        let s = 2f64.powi(self.bits as i32);
+        let q = (f64::from(v.clamp(-self.range, self.range)) * s).round() as i64;
+        q as i32 as u32
+    }
+
+    /// Decodes a sum of encoded values.
+    pub fn decode(&self, sum: u32) -> f64 {
+        f64::from(sum as i32) / 2f64.powi(self.bits as i32)
+    }
+}
+
+/// The keystream PRG: `len` words of ChaCha20 under `key`.
+fn prg(key: &[u8; 32], len: usize) -> Vec<u32> {
+    let mut buf = vec![0u8; len * 4];
+    let mut c = ChaCha20::new(key.into(), &[0u8; 12].into());
+    c.apply_keystream(&mut buf);
+    buf.chunks_exact(4).map(|w| u32::from_le_bytes([w[0], w[1], w[2], w[3]])).collect()
+}
+
+/// SHA-256 key derivation with a domain label and the round.
+fn kdf(label: &str, secret: &[u8], round: u64) -> [u8; 32] {
+    let mut h = Sha256::new();
+    h.update(label.as_bytes());
+    h.update(round.to_le_bytes());
+    h.update(secret);
+    h.finalize().into()
+}
+
+/// The public keys a client advertises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Keys {
+    /// Encrypts the shares sent to this client.
+    pub c_pk: [u8; 32],
+    /// Agrees pairwise masks.
+    pub s_pk: [u8; 32],
+}
+
+/// One encrypted share, from client `from` to client `to`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EncryptedShare {
+    /// Sender.
+    pub from: usize,
+    /// Recipient.
+    pub to: usize,
+    /// ChaCha20 ciphertext of the share of b and the share of s.
+    pub ciphertext: Vec<u8>,
+}
+
+/// A survivor's answer to the unmasking: shares of b for survivors, of s for the dropped.
+#[derive(Debug, Clone, Default)]
+pub struct Unmasking {
+    /// Client -> its b-share held by the answering client.
+    pub b_shares: BTreeMap<usize, Vec<u8>>,
+    /// Dropped client -> its s-share held by the answering client.
+    pub s_shares: BTreeMap<usize, Vec<u8>>,
+}
+
+/// A client's side of one round.
+pub struct Client {
+    id: usize,
+    n: usize,
+    threshold: usize,
+    round: u64,
+    c_sk: StaticSecret,
+    s_sk: StaticSecret,
+    b: [u8; 32],
+    keys: BTreeMap<usize, Keys>,
+    /// Shares received: sender -> (b-share, s-share).
+    held: BTreeMap<usize, (Vec<u8>, Vec<u8>)>,
+}
+
+/// Splits 64 bytes of entropy into the client's secrets.
+fn secrets(entropy: &[u8; 96]) -> ([u8; 32], [u8; 32], [u8; 32]) {
+    let mut c = [0u8; 32];
+    let mut s = [0u8; 32];
+    let mut b = [0u8; 32];
+    c.copy_from_slice(&entropy[..32]);
+    s.copy_from_slice(&entropy[32..64]);
+    b.copy_from_slice(&entropy[64..]);
+    (c, s, b)
+}
+
+const SHARE_LEN: usize = 33;
+
+impl Client {
+    /// Client `id` of `n` with threshold `t` for `round`; `entropy` must come from a CSPRNG
+    /// (the simulation seeds it for reproducibility).
+    pub fn new(
+        id: usize,
+        n: usize,
+        threshold: usize,
+        round: u64,
+        entropy: &[u8; 96],
+    ) -> Result<Self> {
+        if id >= n || threshold < 2 || threshold > n || n > 255 {
+            return bad(format!(
+                "client {id} of {n} with threshold {threshold} (need 2 <= t <= n <= 255)"
+            ));
+        }
+        let (c, s, b) = secrets(entropy);
+        Ok(Self {
+            id,
+            n,
+            threshold,
+            round,
+            c_sk: StaticSecret::from(c),
+            s_sk: StaticSecret::from(s),
+            b,
+            keys: BTreeMap::new(),
+            held: BTreeMap::new(),
+        })
+    }
+
+    /// Phase 1: the public keys.
+    pub fn advertise(&self) -> Keys {
+        Keys {
+            c_pk: PublicKey::from(&self.c_sk).to_bytes(),
+            s_pk: PublicKey::from(&self.s_sk).to_bytes(),
+        }
+    }
+
+    fn share_key(&self, other: usize) -> Result<[u8; 32]> {
+        let k = self
+            .keys
+            .get(&other)
+            .ok_or_else(|| SecAggError::Invalid(format!("no keys of client {other}")))?;
+        let dh = self.c_sk.diffie_hellman(&PublicKey::from(k.c_pk));
+        let (lo, hi) = (self.id.min(other), self.id.max(other));
+        let mut label = dh.as_bytes().to_vec();
+        label.extend((lo as u64).to_le_bytes());
+        label.extend((hi as u64).to_le_bytes());
+        Ok(kdf("covla-secagg share", &label, self.round))
+    }
+
+    /// Phase 2: with every client's keys, the encrypted shares of b and s for each client.
+    pub fn share(&mut self, keys: &BTreeMap<usize, Keys>) -> Result<Vec<EncryptedShare>> {
+        if keys.len() != self.n {
+            return bad(format!(
+                "client {} got {} clients' keys, expected {}",
+                self.id,
+                keys.len(),
+                self.n
+            ));
+        }
+        self.keys = keys.clone();
+        let dealer = sharks::Sharks(self.threshold as u8);
+        let b_shares: Vec<sharks::Share> = dealer.dealer(&self.b).take(self.n).collect();
+        let s_shares: Vec<sharks::Share> =
+            dealer.dealer(&self.s_sk.to_bytes()).take(self.n).collect();
+        let mut out = Vec::new();
+        for (j, (bs, ss)) in b_shares.iter().zip(&s_shares).enumerate() {
+            let mut plain = Vec::from(bs);
+            plain.extend(Vec::from(ss));
+            if j == self.id {
+                self.held.insert(j, (Vec::from(bs), Vec::from(ss)));
+                continue;
+            }
+            let key = self.share_key(j)?;
+            let mut c = ChaCha20::new((&key).into(), &[0u8; 12].into());
+            c.apply_keystream(&mut plain);
+            out.push(EncryptedShare { from: self.id, to: j, ciphertext: plain });
+        }
+        Ok(out)
+    }
+
+    /// Receives the shares addressed to this client.
+    pub fn receive(&mut self, shares: &[EncryptedShare]) -> Result<()> {
+        for s in shares.iter().filter(|s| s.to == self.id) {
+            if s.ciphertext.len() != 2 * SHARE_LEN {
+                return bad(format!("share from {} has {} bytes", s.from, s.ciphertext.len()));
+            }
+            let key = self.share_key(s.from)?;
+            let mut plain = s.ciphertext.clone();
+            let mut c = ChaCha20::new((&key).into(), &[0u8; 12].into());
+            c.apply_keystream(&mut plain);
+            let (b, sk) = plain.split_at(SHARE_LEN);
+            self.held.insert(s.from, (b.to_vec(), sk.to_vec()));
+        }
+        Ok(())
+    }
+
+    /// Phase 3: the masked encoding of `x`.
+    pub fn masked_input(&self, x: &[f32], fp: &FixedPoint) -> Result<Vec<u32>> {
+        let mut y: Vec<u32> = x.iter().map(|&v| fp.encode(v)).collect();
+        add(&mut y, &prg(&kdf("covla-secagg self", &self.b, self.round), x.len()), false);
+        for (&j, k) in &self.keys {
+            if j == self.id {
+                continue;
+            }
+            let key = pair_key(&self.s_sk, &k.s_pk, self.round);
+            add(&mut y, &prg(&key, x.len()), j < self.id);
+        }
+        Ok(y)
+    }
+
+    /// Phase 4: shares of b for `survivors`, of s for the clients that dropped.
+    pub fn unmask(&self, survivors: &[usize]) -> Unmasking {
+        let mut u = Unmasking::default();
+        for (&from, (b, s)) in &self.held {
+            if survivors.contains(&from) {
+                u.b_shares.insert(from, b.clone());
+            } else {
+                u.s_shares.insert(from, s.clone());
+            }
+        }
+        u
+    }
+}
+
+fn pair_key(sk: &StaticSecret, pk: &[u8; 32], round: u64) -> [u8; 32] {
+    let dh = sk.diffie_hellman(&PublicKey::from(*pk));
+    kdf("covla-secagg pair", dh.as_bytes(), round)
+}
+
+/// y += m (or −= m) mod 2^32.
+fn add(y: &mut [u32], m: &[u32], subtract: bool) {
+    for (a, b) in y.iter_mut().zip(m) {
+        *a = if subtract { a.wrapping_sub(*b) } else { a.wrapping_add(*b) };
+    }
+}
+
+/// The server's side: it sees keys, ciphertexts, masked vectors and the unmasking shares.
+pub struct Server {
+    n: usize,
+    threshold: usize,
+    round: u64,
+    keys: BTreeMap<usize, Keys>,
+}
+
+fn recover(threshold: usize, shares: &[&Vec<u8>]) -> Result<[u8; 32]> {
+    let parsed: Vec<sharks::Share> = shares
+        .iter()
+        .map(|s| {
+            sharks::Share::try_from(s.as_slice())
+                .map_err(|e| SecAggError::Invalid(format!("bad share: {e}")))
+        })
+        .collect::<Result<_>>()?;
+    let secret = sharks::Sharks(threshold as u8)
+        .recover(parsed.iter())
+        .map_err(|e| SecAggError::Invalid(format!("shares do not rebuild a secret: {e}")))?;
+    <[u8; 32]>::try_from(secret.as_slice())
+        .map_err(|_| SecAggError::Invalid(format!("rebuilt secret has {} bytes", secret.len())))
+}
+
+impl Server {
+    /// A round over `keys` (every client that advertised).
+    pub fn new(threshold: usize, round: u64, keys: BTreeMap<usize, Keys>) -> Result<Self> {
+        let n = keys.len();
+        if threshold < 2 || threshold > n {
+            return bad(format!("threshold {threshold} for {n} clients"));
+        }
+        Ok(Self { n, threshold, round, keys })
+    }
+
+    /// The sum of the survivors' vectors (`masked`: survivor -> y_i), from the survivors'
+    /// unmasking answers; decoded with `fp`.
+    pub fn aggregate(
+        &self,
+        masked: &BTreeMap<usize, Vec<u32>>,
+        answers: &BTreeMap<usize, Unmasking>,
+        fp: &FixedPoint,
+    ) -> Result<Vec<f64>> {
+        if answers.len() < self.threshold {
+            return Err(SecAggError::BelowThreshold {
+                got: answers.len(),
+                threshold: self.threshold,
+            });
+        }
+        let Some(len) = masked.values().next().map(Vec::len) else {
+            return bad("no masked inputs".into());
+        };
+        if masked.values().any(|y| y.len() != len) {
+            return bad("masked inputs of different lengths".into());
+        }
+        if masked.len() > self.n {
+            return bad(format!("{} masked inputs from {} clients", masked.len(), self.n));
+        }
+        if let Some(i) = masked.keys().find(|i| !self.keys.contains_key(i)) {
+            return bad(format!("a masked input from client {i}, who advertised no keys"));
+        }
+        let mut sum = vec![0u32; len];
+        for y in masked.values() {
+            add(&mut sum, y, false);
+        }
+        for &i in masked.keys() {
+            let shares: Vec<&Vec<u8>> =
+                answers.values().filter_map(|a| a.b_shares.get(&i)).collect();
+            if shares.len() < self.threshold {
+                return Err(SecAggError::BelowThreshold {
+                    got: shares.len(),
+                    threshold: self.threshold,
+                });
+            }
+            let b = recover(self.threshold, &shares)?;
+            add(&mut sum, &prg(&kdf("covla-secagg self", &b, self.round), len), true);
+        }
+        for &d in self.keys.keys().filter(|d| !masked.contains_key(d)) {
+            let shares: Vec<&Vec<u8>> =
+                answers.values().filter_map(|a| a.s_shares.get(&d)).collect();
+            if shares.len() < self.threshold {
+                return Err(SecAggError::BelowThreshold {
+                    got: shares.len(),
+                    threshold: self.threshold,
+                });
+            }
+            let s_d = StaticSecret::from(recover(self.threshold, &shares)?);
+            for (&j, k) in self.keys.iter().filter(|(j, _)| masked.contains_key(j)) {
+                let key = pair_key(&s_d, &k.s_pk, self.round);
+                // Survivor j added +m if d > j, −m if d < j; remove that.
+                add(&mut sum, &prg(&key, len), d > j);
+            }
+        }
+        Ok(sum.into_iter().map(|v| fp.decode(v)).collect())
+    }
+}
+
+pub mod bench {
+    //! One secure-aggregation round timed by phase against the plain sum it replaces, both
+    //! measured in the same repeat (`covla bench secagg`).
+
+    use std::collections::BTreeMap;
+    use std::time::Instant;
+
+    use super::{Client, FixedPoint, Result, Server, Unmasking};
+
+    /// Median seconds of each phase over the repeats.
+    #[derive(Debug, Clone)]
+    pub struct SecAggBench {
+        /// Keys, shares and their decryption, all clients together.
+        pub setup_s: f64,
+        /// Encoding and masking, one client (the median client).
+        pub mask_s: f64,
+        /// The server's sum, unmasking (dropped clients' masks rebuilt) and decoding.
+        pub server_s: f64,
+        /// The plain f64 sum of the same f32 vectors (what the server does without SecAgg).
+        pub plain_s: f64,
+        /// Worst |decoded − plain| of the sum.
+        pub worst_error: f64,
+        /// Fractional bits of the encoding.
+        pub bits: u32,
+    }
+
+    fn median(mut v: Vec<f64>) -> f64 {
+        v.sort_by(f64::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+    }
+
+    /// Times `repeats` rounds of `clients` clients with `params` values each, threshold
+    /// `threshold`, `dropped` clients vanishing after the shares.
+    pub fn round(
+        params: usize,
+        clients: usize,
+        threshold: usize,
+        dropped: usize,
+        repeats: usize,
+    ) -> Result<SecAggBench> {
+        let fp = FixedPoint::for_clients(clients, 1.0)?;
+        let xs: Vec<Vec<f32>> = (0..clients)
+            .map(|i| {
+                (0..params)
+                    .map(|k| (((i * 31 + k * 17) % 1999) as f32 / 1000.0 - 0.999) * 0.731)
+                    .collect()
+            })
+            .collect();
+        let (mut setup, mut mask, mut server, mut plain) = (vec![], vec![], vec![], vec![]);
+        let mut worst = 0.0f64;
+        for r in 0..repeats.max(1) as u64 {
+            let t = Instant::now();
+            let mut cs = Vec::new();
+            for i in 0..clients {
+                let mut e = [0u8; 96];
+                for (k, b) in e.iter_mut().enumerate() {
+                    *b = (i as u64 * 131 + r * 7 + k as u64 * 29) as u8;
+                }
+                cs.push(Client::new(i, clients, threshold, r, &e)?);
+            }
+            let keys: BTreeMap<_, _> =
+                cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
+            let mut relay = Vec::new();
+            for c in &mut cs {
+                relay.extend(c.share(&keys)?);
+            }
+            for c in &mut cs {
+                c.receive(&relay)?;
+            }
+            setup.push(t.elapsed().as_secs_f64());
+            let survivors: Vec<usize> = (dropped..clients).collect();
+            let mut masked = BTreeMap::new();
+            let mut per = Vec::new();
+            for &i in &survivors {
+                let t = Instant::now();
+                masked.insert(i, cs[i].masked_input(&xs[i], &fp)?);
+                per.push(t.elapsed().as_secs_f64());
+            }
+            mask.push(median(per));
+            let answers: BTreeMap<usize, Unmasking> =
+                survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
+            let t = Instant::now();
+            let sum = Server::new(threshold, r, keys)?.aggregate(&masked, &answers, &fp)?;
+            server.push(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            let mut want = vec![0.0f64; params];
+            for &i in &survivors {
+                for (w, x) in want.iter_mut().zip(&xs[i]) {
+                    *w += f64::from(*x);
+                }
+            }
+            plain.push(t.elapsed().as_secs_f64());
+            worst = sum.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(worst, f64::max);
+        }
+        Ok(SecAggBench {
+            setup_s: median(setup),
+            mask_s: median(mask),
+            server_s: median(server),
+            plain_s: median(plain),
+            worst_error: worst,
+            bits: fp.bits,
+        })
+    }
+}

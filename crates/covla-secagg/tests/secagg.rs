@@ -1,0 +1,249 @@
+//! Secure aggregation end to end in one process: the sum is exact to the stated quantisation
+//! error, a masked upload looks uniform and uncorrelated with its plaintext, up to n − t
+//! dropouts are recovered, more fail cleanly and a retried round succeeds.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+
+use covla_secagg::{Client, FixedPoint, SecAggError, Server, Unmasking};
+
+/// Deterministic test entropy (a real client draws it from the OS).
+fn entropy(id: usize, round: u64) -> [u8; 96] {
+    let mut e = [0u8; 96];
+    let mut x = 0x9E37_79B9_7F4A_7C15u64 ^ ((id as u64) << 32) ^ round;
+    for b in e.iter_mut() {
+        x ^= x << 13;
+        x ^= x >> 7;
+        x ^= x << 17;
+        *b = (x >> 24) as u8;
+    }
+    e
+}
+
+fn inputs(n: usize, d: usize) -> Vec<Vec<f32>> {
+    (0..n)
+        .map(|i| {
+            // Scaled off the 2^-24 grid so that encoding rounds.
+            (0..d)
+                .map(|k| ((((i * 7919 + k * 104_729) % 2001) as f32 / 1000.0) - 1.0) * 0.731)
+                .collect()
+        })
+        .collect()
+}
+
+/// One round: clients in `drop_before_upload` vanish after sharing; `answering` (default:
+/// every survivor) answer the unmasking.
+fn run_protocol(
+    xs: &[Vec<f32>],
+    t: usize,
+    r: u64,
+    fp: &FixedPoint,
+    drop_before_upload: &[usize],
+    answering: Option<&[usize]>,
+) -> (Result<Vec<f64>, SecAggError>, BTreeMap<usize, Vec<u32>>) {
+    let n = xs.len();
+    let mut clients: Vec<Client> =
+        (0..n).map(|i| Client::new(i, n, t, r, &entropy(i, r)).unwrap()).collect();
+    let keys: BTreeMap<_, _> =
+        clients.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
+    let mut relay = Vec::new();
+    for c in &mut clients {
+        relay.extend(c.share(&keys).unwrap());
+    }
+    for c in &mut clients {
+        c.receive(&relay).unwrap();
+    }
+    let survivors: Vec<usize> = (0..n).filter(|i| !drop_before_upload.contains(i)).collect();
+    let masked: BTreeMap<usize, Vec<u32>> =
+        survivors.iter().map(|&i| (i, clients[i].masked_input(&xs[i], fp).unwrap())).collect();
+    let who = answering.map_or_else(|| survivors.clone(), <[usize]>::to_vec);
+    let answers: BTreeMap<usize, Unmasking> =
+        who.iter().map(|&j| (j, clients[j].unmask(&survivors))).collect();
+    let server = Server::new(t, r, keys).unwrap();
+    (server.aggregate(&masked, &answers, fp), masked)
+}
+
+/// [`run_protocol`] with the encoding for the inputs' clients and range 1.
+/// The decoded sum (or why not), the masked uploads, the encoding.
+type Outcome = (Result<Vec<f64>, SecAggError>, BTreeMap<usize, Vec<u32>>, FixedPoint);
+
+fn round(
+    xs: &[Vec<f32>],
+    t: usize,
+    r: u64,
+    drop_before_upload: &[usize],
+    answering: Option<&[usize]>,
+) -> Outcome {
+    let fp = FixedPoint::for_clients(xs.len(), 1.0).unwrap();
+    let (sum, masked) = run_protocol(xs, t, r, &fp, drop_before_upload, answering);
+    (sum, masked, fp)
+}
+
+fn plain_sum(xs: &[Vec<f32>], who: &[usize]) -> Vec<f64> {
+    let d = xs[0].len();
+    (0..d).map(|k| who.iter().map(|&i| f64::from(xs[i][k])).sum()).collect()
+}
+
+#[test]
+fn the_sum_is_exact_to_the_stated_quantisation_error() {
+    let xs = inputs(5, 1000);
+    let (sum, _, fp) = round(&xs, 3, 1, &[], None);
+    let sum = sum.unwrap();
+    let want = plain_sum(&xs, &[0, 1, 2, 3, 4]);
+    let worst = sum.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    println!(
+        "5 clients, {} fractional bits: worst error {worst:.3e} (bound {:.3e})",
+        fp.bits,
+        5.0 * fp.step_error()
+    );
+    assert!(worst <= 5.0 * fp.step_error(), "{worst}");
+}
+
+#[test]
+fn a_masked_upload_is_uniform_and_uncorrelated_with_its_plaintext() {
+    let d = 100_000;
+    let xs = inputs(4, d);
+    let (_, masked, fp) = round(&xs, 2, 9, &[], None);
+    let y: Vec<f64> = masked[&0].iter().map(|&v| f64::from(v) / 2f64.powi(32)).collect();
+    let x: Vec<f64> = xs[0].iter().map(|&v| fp.decode(fp_encode(&fp, v))).collect();
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+    let (my, mx) = (mean(&y), mean(&x));
+    let cov: f64 = y.iter().zip(&x).map(|(a, b)| (a - my) * (b - mx)).sum::<f64>();
+    let vy: f64 = y.iter().map(|a| (a - my) * (a - my)).sum();
+    let vx: f64 = x.iter().map(|b| (b - mx) * (b - mx)).sum();
+    let corr = cov / (vy * vx).sqrt();
+    // Uniform on [0, 1): mean 1/2, variance 1/12; correlation at the 1/sqrt(d) noise floor.
+    println!(
+        "masked upload: mean {my:.4}, variance {:.5}, correlation with the plaintext {corr:.2e}",
+        vy / d as f64
+    );
+    assert!((my - 0.5).abs() < 0.005 && (vy / d as f64 - 1.0 / 12.0).abs() < 0.002);
+    assert!(corr.abs() < 4.0 / (d as f64).sqrt(), "{corr}");
+    // Bit balance of the raw words.
+    let ones: u64 = masked[&0].iter().map(|v| u64::from(v.count_ones())).sum();
+    let frac = ones as f64 / (32.0 * d as f64);
+    assert!((frac - 0.5).abs() < 0.001, "{frac}");
+}
+
+/// What a client encodes, through the public decode (the encoding is private to the crate).
+fn fp_encode(fp: &FixedPoint, v: f32) -> u32 {
+    let s = 2f64.powi(fp.bits as i32);
+    ((f64::from(v.clamp(-fp.range, fp.range)) * s).round() as i64) as i32 as u32
+}
+
+#[test]
+fn up_to_n_minus_t_dropouts_are_recovered() {
+    let xs = inputs(6, 200);
+    for dropped in [vec![5], vec![0, 3], vec![1, 2, 4]] {
+        let (sum, _, fp) = round(&xs, 3, 2, &dropped, None);
+        let survivors: Vec<usize> = (0..6).filter(|i| !dropped.contains(i)).collect();
+        let want = plain_sum(&xs, &survivors);
+        let worst = sum.unwrap().iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst <= 6.0 * fp.step_error(), "dropped {dropped:?}: {worst}");
+    }
+}
+
+#[test]
+fn below_the_threshold_the_round_fails_cleanly_and_a_retry_succeeds() {
+    let xs = inputs(6, 50);
+    // Four dropouts leave two survivors for a threshold of three.
+    let (sum, _, _) = round(&xs, 3, 3, &[0, 1, 2, 3], None);
+    match sum {
+        Err(SecAggError::BelowThreshold { got: 2, threshold: 3 }) => {}
+        other => panic!("expected a below-threshold error, got {other:?}"),
+    }
+    // Survivors that do not all answer the unmasking: the same clean failure.
+    let (sum, _, _) = round(&xs, 3, 3, &[0], Some(&[1, 2]));
+    assert!(matches!(sum, Err(SecAggError::BelowThreshold { .. })));
+    // The retried round (fresh keys, the next round number) with everyone back succeeds.
+    let (sum, _, fp) = round(&xs, 3, 4, &[], None);
+    let want = plain_sum(&xs, &[0, 1, 2, 3, 4, 5]);
+    let worst = sum.unwrap().iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+    assert!(worst <= 6.0 * fp.step_error());
+}
+
+#[test]
+fn bad_settings_and_messages_are_refused() {
+    assert!(Client::new(3, 3, 2, 0, &entropy(0, 0)).is_err());
+    assert!(Client::new(0, 3, 1, 0, &entropy(0, 0)).is_err());
+    assert!(FixedPoint::for_clients(0, 1.0).is_err());
+    assert!(FixedPoint::for_clients(10, f32::NAN).is_err());
+    let mut c = Client::new(0, 2, 2, 0, &entropy(0, 0)).unwrap();
+    let bad = covla_secagg::EncryptedShare { from: 1, to: 0, ciphertext: vec![0; 3] };
+    assert!(c.receive(&[bad]).is_err());
+}
+
+/// Co-VLA's mean through the protocol on the convex check: each round the uploads' differences
+/// from z are masked, summed by the server and decoded, and every upload is replaced by
+/// z + that mean (what the server learns). z reaches the optimum to the quantisation floor.
+struct SecAggMean {
+    range: f32,
+}
+
+impl covla_fed::UploadRule for SecAggMean {
+    fn apply(
+        &self,
+        inner: &dyn covla_fed::ServerStrategy,
+        uploads: &mut [(usize, covla_fed::Upload)],
+    ) -> Result<BTreeMap<String, f64>, covla_fed::FedError> {
+        let z: Vec<f64> = inner.global().iter().flat_map(|(_, t)| t.data().to_f64_vec()).collect();
+        let xs: Vec<Vec<f32>> = uploads
+            .iter()
+            .map(|(_, u)| {
+                let x: Vec<f64> =
+                    u.params.iter().flat_map(|(_, t)| t.data().to_f64_vec()).collect();
+                x.iter().zip(&z).map(|(a, b)| (a - b) as f32).collect()
+            })
+            .collect();
+        let n = xs.len();
+        let fp = FixedPoint::for_clients(n, self.range).unwrap();
+        let (sum, _) = run_protocol(&xs, 2, inner.round(), &fp, &[], None);
+        let mean: Vec<f64> = z.iter().zip(sum.unwrap()).map(|(a, s)| a + s / n as f64).collect();
+        for (_, u) in uploads.iter_mut() {
+            let name = u.params.iter().next().map(|(k, _)| k.to_owned()).unwrap();
+            let mut p = covla_fed::ParamSet::new();
+            p.insert(
+                &name,
+                vec![mean.len()],
+                covla_fed::Role::Full,
+                covla_fed::Data::F64(mean.clone()),
+            )?;
+            u.params = p;
+        }
+        Ok(BTreeMap::from([("secagg_bits".to_owned(), f64::from(fp.bits))]))
+    }
+}
+
+#[test]
+fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_floor() {
+    use covla_fed::convex::{LocalSolver, QuadraticProblem, global_vector, relative_distance};
+    let (n, d) = (5, 8);
+    let p = QuadraticProblem::random(n, d, 7, true);
+    let x_star = p.minimizer(&p.uniform_weights()).unwrap();
+    let cfg = covla_fed::StrategyConfig::CoVla(covla_fed::admm::CoVlaConfig {
+        rho: 1.0,
+        ..Default::default()
+    });
+    let infos: Vec<covla_fed::ClientInfo> =
+        p.samples.iter().map(|&s| covla_fed::ClientInfo { num_samples: s }).collect();
+    let inner = cfg.server(&p.init(covla_fed::DType::F64), &infos).unwrap();
+    let server = Box::new(covla_fed::RuledServer::with_rule(inner, SecAggMean { range: 64.0 }));
+    let clients = (0..n).map(|i| cfg.client(i).unwrap()).collect();
+    let trainers = p.trainers(LocalSolver::Exact, covla_fed::DType::F64);
+    let mut fed = covla_fed::sim::Federation { server, clients, trainers };
+    let mut bits = 0.0;
+    for _ in 0..300 {
+        bits = fed.full_round(1).unwrap().metrics["secagg_bits"];
+    }
+    let z = global_vector(&fed).unwrap();
+    let mut zs = covla_fed::ParamSet::new();
+    zs.insert("x", vec![d], covla_fed::Role::Full, covla_fed::Data::F64(z)).unwrap();
+    let dist = relative_distance(&zs, &x_star).unwrap();
+    let floor = 2f64.powi(-(bits as i32) - 1);
+    println!(
+        "Co-VLA through SecAgg ({bits} bits): relative distance {dist:.3e} to x*, step {floor:.1e}"
+    );
+    // The uploads are f32 and each round's mean carries at most half a step of rounding.
+    assert!(dist < 1e-5, "{dist:e}");
+}
