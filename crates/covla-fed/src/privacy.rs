@@ -22,13 +22,12 @@
 //! biases DP-FedAvg. A small ρ makes the duals large (‖u_i‖ ∝ 1/ρ), so ρ and C must be chosen
 //! together. `tests/privacy.rs` measures both on the convex problems.
 
-use covla_params::ParamSpec;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::robust::{flat, sq_dist, unflat};
+use crate::robust::{align_to_global, flat, sq_dist, unflat};
 use crate::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
 
 /// Differential-privacy settings of a run.
@@ -221,19 +220,7 @@ impl UploadRule for DpRule {
             )));
         }
         let n = uploads.len();
-        let spec: ParamSpec = inner.global().spec();
-        for (i, up) in uploads.iter_mut() {
-            if inner.upload_spec(*i)? != spec {
-                return Err(FedError::Config(format!(
-                    "privacy clips uploads around the global model, but {} uploads another \
-                     layout (FLoRA's stacked ranks or per-client ranks)",
-                    inner.name()
-                )));
-            }
-            let p = std::mem::take(&mut up.params);
-            up.params = p.into_order(&spec, "")?;
-        }
-        let z = flat(&inner.global().into_order(&spec, " (global model)")?);
+        let z = align_to_global(inner, uploads, "privacy clips uploads around the global model")?;
         let c = self.config.clip_norm;
         let std = self.config.noise_multiplier * c / (n.max(1) as f64).sqrt();
         let (mut clipped, mut norms) = (0usize, 0.0);

@@ -108,7 +108,8 @@ impl RuledServer<RobustRule> {
     }
 }
 
-pub(crate) fn flat(p: &ParamSet) -> Vec<f64> {
+/// Every tensor of `p`, in order, as one f64 vector.
+pub fn flat(p: &ParamSet) -> Vec<f64> {
     let mut v = Vec::with_capacity(p.numel());
     for (_, t) in p.iter() {
         v.extend(t.data().to_f64_vec());
@@ -118,7 +119,7 @@ pub(crate) fn flat(p: &ParamSet) -> Vec<f64> {
 
 /// Writes `values` (the concatenation of every tensor) into a copy of `like`, each tensor in
 /// its own dtype.
-pub(crate) fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
+pub fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
     let mut out = like.clone();
     let mut at = 0;
     for (name, t) in out.iter_mut() {
@@ -128,6 +129,29 @@ pub(crate) fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedErr
         at += n;
     }
     Ok(out)
+}
+
+/// Puts every upload in the global model's tensor order and returns the global model flat;
+/// an error starting with `why` when a client's upload layout is not the global model's
+/// (FLoRA's stacked ranks, per-client ranks).
+pub fn align_to_global(
+    inner: &dyn ServerStrategy,
+    uploads: &mut [(usize, Upload)],
+    why: &str,
+) -> Result<Vec<f64>, FedError> {
+    let spec: ParamSpec = inner.global().spec();
+    for (i, up) in uploads.iter_mut() {
+        if inner.upload_spec(*i)? != spec {
+            return Err(FedError::Config(format!(
+                "{why}, but {} uploads another layout (FLoRA's stacked ranks or per-client \
+                 ranks)",
+                inner.name()
+            )));
+        }
+        let p = std::mem::take(&mut up.params);
+        up.params = p.into_order(&spec, "")?;
+    }
+    Ok(flat(&inner.global().into_order(&spec, " (global model)")?))
 }
 
 fn median_of(v: &mut [f64]) -> f64 {
@@ -143,6 +167,7 @@ fn trimmed_mean_of(v: &mut [f64], beta: f64) -> f64 {
     kept.iter().sum::<f64>() / kept.len().max(1) as f64
 }
 
+/// Squared Euclidean distance.
 pub(crate) fn sq_dist(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
 }

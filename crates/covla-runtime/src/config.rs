@@ -355,6 +355,13 @@ pub struct RunConfig {
     /// within budget. The noise seed is the experiment's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub privacy: Option<covla_fed::privacy::DpConfig>,
+    /// Secure aggregation of each round's mean (`{ range = 1.0, threshold = 6 }`): the
+    /// uploads' differences from the global model, clipped per value to `range`, are
+    /// encoded, masked and unmasked as the protocol does (`covla_secagg`), in one process;
+    /// `secagg_bits`, `secagg_clipped_values` and `time_secagg_s` are logged per round. With
+    /// `privacy` the DP noise is added first. Simulation only: `covla server` refuses it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub secagg: Option<covla_secagg::rule::SecAggConfig>,
 }
 
 fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
@@ -369,6 +376,7 @@ impl RunConfig {
             strategy: StrategyConfig::Centralized,
             robust: Default::default(),
             privacy: None,
+            secagg: None,
         }
     }
 
@@ -382,11 +390,15 @@ impl RunConfig {
             if self.privacy.is_some() {
                 l.push_str("+dp");
             }
+            if self.secagg.is_some() {
+                l.push_str("+secagg");
+            }
             l
         })
     }
 
-    /// The server half of the run's strategy, behind its robust rule and its privacy
+    /// The server half of the run's strategy, behind its robust rule, its secure aggregation
+    /// and its privacy (applied first)
     /// (`participation`: the fraction of clients per round, the accountant's sampling rate;
     /// `seed`: the noise's).
     pub fn server(
@@ -396,10 +408,16 @@ impl RunConfig {
         participation: f64,
         seed: u64,
     ) -> std::result::Result<Box<dyn covla_fed::ServerStrategy>, covla_fed::FedError> {
-        let s = covla_fed::robust::RobustServer::wrap(
+        let mut s = covla_fed::robust::RobustServer::wrap(
             self.strategy.server(init, clients)?,
             self.robust,
         )?;
+        if let Some(sa) = self.secagg {
+            s = Box::new(covla_secagg::rule::wrap(
+                s,
+                covla_secagg::rule::SecAggConfig { seed: sa.seed ^ seed, ..sa },
+            )?);
+        }
         Ok(match self.privacy {
             None => s,
             Some(dp) => Box::new(covla_fed::privacy::DpServer::new(
@@ -580,6 +598,18 @@ impl ExperimentConfig {
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             self.validate_lora(r)
                 .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
+            if let Some(sa) = &r.secagg {
+                let at =
+                    |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
+                sa.validate().map_err(|e| at(e.to_string()))?;
+                if matches!(r.strategy, StrategyConfig::Centralized | StrategyConfig::Flora(_)) {
+                    return Err(at(
+                        "secure aggregation sums uploads of the global model's layout: \
+                                   not the centralized baseline, not FLoRA's stacked factors"
+                            .into(),
+                    ));
+                }
+            }
             if let Some(dp) = &r.privacy {
                 let at =
                     |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
@@ -796,6 +826,21 @@ mod tests {
             .collect();
         assert_eq!(rounds, [24, 24, 24, 23]);
         assert!(c.runs.iter().all(|r| r.privacy.is_some()));
+    }
+
+    #[test]
+    fn the_secagg_example_config_parses() {
+        let c = ExperimentConfig::from_toml(
+            include_str!("../../../examples/configs/tabletop_secagg.toml"),
+            "tabletop_secagg.toml",
+        )
+        .unwrap();
+        let labels: Vec<String> = c.runs.iter().map(RunConfig::label).collect();
+        assert_eq!(labels, ["co_vla", "co_vla+secagg"]);
+        let mut central = c.clone();
+        central.runs[1].strategy = StrategyConfig::Centralized;
+        let e = central.validate("t").unwrap_err().to_string();
+        assert!(e.contains("secure aggregation"), "{e}");
     }
 
     #[test]

@@ -301,6 +301,13 @@ pub fn serve_experiment(
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
     let label = run.label();
+    if run.secagg.is_some() {
+        return Err(RuntimeError::Config(format!(
+            "run `{label}`: secure aggregation runs in `covla simulate` only; the deployment \
+             protocol has no key-exchange and unmasking phases yet"
+        ))
+        .into());
+    }
     let registry_file = RegistryFile::load(&opts.registry)?;
     // Index = the entry's slot; a revoked client's slot stays empty (it never joins).
     let ids: Vec<String> = registry_file

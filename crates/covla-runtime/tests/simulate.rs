@@ -467,3 +467,50 @@ fn a_private_run_logs_epsilon_and_stops_at_its_budget() {
     assert!(central.validate("test").unwrap_err().to_string().contains("centralized"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+/// `secagg = {...}` on a run: each round's mean goes through the masked protocol; the model
+/// matches the plain run's to the quantisation error, and the round logs its encoding.
+#[test]
+fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
+    let out = tmp("secagg");
+    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    cfg.out_dir = Some(out.clone());
+    cfg.eval.episodes_per_task = 0;
+    cfg.runs.retain(|r| r.label() == "co_vla");
+    let mut sec = cfg.runs[0].clone();
+    sec.secagg = Some(covla_secagg::rule::SecAggConfig { range: 4.0, threshold: None, seed: 0 });
+    cfg.runs.push(sec);
+    cfg.validate("test").unwrap();
+    let s = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
+    assert_eq!(s.runs[1].label, "co_vla+secagg");
+    let (plain, masked) = (s.runs[0].final_loss, s.runs[1].final_loss);
+    assert!(((plain - masked) / plain).abs() < 1e-3, "{plain} vs {masked}");
+    let rows = covla_report::read_jsonl(&out.join("runs/co_vla+secagg/metrics.jsonl")).unwrap();
+    assert!(
+        rows.iter().all(|r| r.values.get("secagg_bits").is_some_and(|b| *b >= 20.0)),
+        "{:?}",
+        rows.iter().map(|r| r.values.keys().cloned().collect::<Vec<_>>()).collect::<Vec<_>>()
+    );
+    assert!(rows.iter().all(|r| r.values.get("secagg_clipped_values") == Some(&0.0)));
+    // With privacy too, each upload is clipped and noised before it is masked (distributed
+    // DP's arithmetic): both rules log their round.
+    let mut both = cfg.clone();
+    both.runs.truncate(1);
+    both.runs[0].secagg =
+        Some(covla_secagg::rule::SecAggConfig { range: 8.0, threshold: Some(2), seed: 0 });
+    both.runs[0].privacy = Some(covla_fed::privacy::DpConfig {
+        clip_norm: 1.0,
+        noise_multiplier: 0.5,
+        delta: 1e-5,
+        max_epsilon: None,
+        seed: 0,
+    });
+    both.validate("test").unwrap();
+    let s = run_experiment(&both, &RunOptions::default(), &mut |_| {}).unwrap();
+    assert_eq!(s.runs[0].label, "co_vla+dp+secagg");
+    let rows = covla_report::read_jsonl(&out.join("runs/co_vla+dp+secagg/metrics.jsonl")).unwrap();
+    for r in &rows {
+        assert!(r.values.contains_key("dp_epsilon") && r.values.contains_key("secagg_bits"));
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -30,6 +30,8 @@
 //! share ciphertexts carry no authentication tag, so a server that tampers with them is not
 //! detected (Bonawitz et al. add signatures and authenticated encryption for the active case).
 
+pub mod rule;
+
 use std::collections::BTreeMap;
 
 use chacha20::ChaCha20;
@@ -405,14 +407,71 @@ impl Server {
     }
 }
 
+/// One round of the protocol in one process, timed by phase: what the simulation and the
+/// benchmark run.
+#[derive(Debug, Clone)]
+pub struct LocalRound {
+    /// The decoded sum of the survivors' inputs.
+    pub sum: Vec<f64>,
+    /// Seconds for every client's keys, shares and decryption.
+    pub setup_s: f64,
+    /// Seconds each survivor took to encode and mask its input.
+    pub mask_s: Vec<f64>,
+    /// Seconds for the server's sum, unmasking and decoding.
+    pub server_s: f64,
+}
+
+/// Runs round `round` for `inputs.len()` clients (client i seeded with `entropy[i]`, which a
+/// deployment draws from the OS) with threshold `threshold`; the clients in `dropped` vanish
+/// after the shares and before their masked input.
+pub fn local_round(
+    inputs: &[Vec<f32>],
+    entropy: &[[u8; 96]],
+    threshold: usize,
+    round: u64,
+    fp: &FixedPoint,
+    dropped: &[usize],
+) -> Result<LocalRound> {
+    let n = inputs.len();
+    if entropy.len() != n {
+        return bad(format!("{} entropy blocks for {n} clients", entropy.len()));
+    }
+    let t = std::time::Instant::now();
+    let mut cs = Vec::with_capacity(n);
+    for (i, e) in entropy.iter().enumerate() {
+        cs.push(Client::new(i, n, threshold, round, e)?);
+    }
+    let keys: BTreeMap<_, _> = cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
+    let mut relay = Vec::new();
+    for c in &mut cs {
+        relay.extend(c.share(&keys)?);
+    }
+    for c in &mut cs {
+        c.receive(&relay)?;
+    }
+    let setup_s = t.elapsed().as_secs_f64();
+    let survivors: Vec<usize> = (0..n).filter(|i| !dropped.contains(i)).collect();
+    let mut masked = BTreeMap::new();
+    let mut mask_s = Vec::with_capacity(survivors.len());
+    for &i in &survivors {
+        let t = std::time::Instant::now();
+        masked.insert(i, cs[i].masked_input(&inputs[i], fp)?);
+        mask_s.push(t.elapsed().as_secs_f64());
+    }
+    let answers: BTreeMap<usize, Unmasking> =
+        survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
+    let t = std::time::Instant::now();
+    let sum = Server::new(threshold, round, keys)?.aggregate(&masked, &answers, fp)?;
+    Ok(LocalRound { sum, setup_s, mask_s, server_s: t.elapsed().as_secs_f64() })
+}
+
 pub mod bench {
     //! One secure-aggregation round timed by phase against the plain sum it replaces, both
     //! measured in the same repeat (`covla bench secagg`).
 
-    use std::collections::BTreeMap;
     use std::time::Instant;
 
-    use super::{Client, FixedPoint, Result, Server, Unmasking};
+    use super::{FixedPoint, Result, local_round};
 
     /// Median seconds of each phase over the repeats.
     #[derive(Debug, Clone)]
@@ -456,39 +515,22 @@ pub mod bench {
         let (mut setup, mut mask, mut server, mut plain) = (vec![], vec![], vec![], vec![]);
         let mut worst = 0.0f64;
         for r in 0..repeats.max(1) as u64 {
-            let t = Instant::now();
-            let mut cs = Vec::new();
-            for i in 0..clients {
-                let mut e = [0u8; 96];
-                for (k, b) in e.iter_mut().enumerate() {
-                    *b = (i as u64 * 131 + r * 7 + k as u64 * 29) as u8;
-                }
-                cs.push(Client::new(i, clients, threshold, r, &e)?);
-            }
-            let keys: BTreeMap<_, _> =
-                cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
-            let mut relay = Vec::new();
-            for c in &mut cs {
-                relay.extend(c.share(&keys)?);
-            }
-            for c in &mut cs {
-                c.receive(&relay)?;
-            }
-            setup.push(t.elapsed().as_secs_f64());
+            let entropy: Vec<[u8; 96]> = (0..clients)
+                .map(|i| {
+                    let mut e = [0u8; 96];
+                    for (k, b) in e.iter_mut().enumerate() {
+                        *b = (i as u64 * 131 + r * 7 + k as u64 * 29) as u8;
+                    }
+                    e
+                })
+                .collect();
+            let dropped_ids: Vec<usize> = (0..dropped).collect();
+            let out = local_round(&xs, &entropy, threshold, r, &fp, &dropped_ids)?;
+            setup.push(out.setup_s);
+            mask.push(median(out.mask_s));
+            server.push(out.server_s);
+            let sum = out.sum;
             let survivors: Vec<usize> = (dropped..clients).collect();
-            let mut masked = BTreeMap::new();
-            let mut per = Vec::new();
-            for &i in &survivors {
-                let t = Instant::now();
-                masked.insert(i, cs[i].masked_input(&xs[i], &fp)?);
-                per.push(t.elapsed().as_secs_f64());
-            }
-            mask.push(median(per));
-            let answers: BTreeMap<usize, Unmasking> =
-                survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
-            let t = Instant::now();
-            let sum = Server::new(threshold, r, keys)?.aggregate(&masked, &answers, &fp)?;
-            server.push(t.elapsed().as_secs_f64());
             let t = Instant::now();
             let mut want = vec![0.0f64; params];
             for &i in &survivors {

@@ -174,47 +174,9 @@ fn bad_settings_and_messages_are_refused() {
     assert!(c.receive(&[bad]).is_err());
 }
 
-/// Co-VLA's mean through the protocol on the convex check: each round the uploads' differences
-/// from z are masked, summed by the server and decoded, and every upload is replaced by
-/// z + that mean (what the server learns). z reaches the optimum to the quantisation floor.
-struct SecAggMean {
-    range: f32,
-}
-
-impl covla_fed::UploadRule for SecAggMean {
-    fn apply(
-        &self,
-        inner: &dyn covla_fed::ServerStrategy,
-        uploads: &mut [(usize, covla_fed::Upload)],
-    ) -> Result<BTreeMap<String, f64>, covla_fed::FedError> {
-        let z: Vec<f64> = inner.global().iter().flat_map(|(_, t)| t.data().to_f64_vec()).collect();
-        let xs: Vec<Vec<f32>> = uploads
-            .iter()
-            .map(|(_, u)| {
-                let x: Vec<f64> =
-                    u.params.iter().flat_map(|(_, t)| t.data().to_f64_vec()).collect();
-                x.iter().zip(&z).map(|(a, b)| (a - b) as f32).collect()
-            })
-            .collect();
-        let n = xs.len();
-        let fp = FixedPoint::for_clients(n, self.range).unwrap();
-        let (sum, _) = run_protocol(&xs, 2, inner.round(), &fp, &[], None);
-        let mean: Vec<f64> = z.iter().zip(sum.unwrap()).map(|(a, s)| a + s / n as f64).collect();
-        for (_, u) in uploads.iter_mut() {
-            let name = u.params.iter().next().map(|(k, _)| k.to_owned()).unwrap();
-            let mut p = covla_fed::ParamSet::new();
-            p.insert(
-                &name,
-                vec![mean.len()],
-                covla_fed::Role::Full,
-                covla_fed::Data::F64(mean.clone()),
-            )?;
-            u.params = p;
-        }
-        Ok(BTreeMap::from([("secagg_bits".to_owned(), f64::from(fp.bits))]))
-    }
-}
-
+/// Co-VLA's mean through the protocol on the convex check (`rule::wrap`): each round the
+/// uploads' differences from z are masked, summed by the server and decoded, and every upload
+/// becomes z + that mean. z reaches the optimum to the quantisation floor.
 #[test]
 fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_floor() {
     use covla_fed::convex::{LocalSolver, QuadraticProblem, global_vector, relative_distance};
@@ -228,7 +190,8 @@ fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_flo
     let infos: Vec<covla_fed::ClientInfo> =
         p.samples.iter().map(|&s| covla_fed::ClientInfo { num_samples: s }).collect();
     let inner = cfg.server(&p.init(covla_fed::DType::F64), &infos).unwrap();
-    let server = Box::new(covla_fed::RuledServer::with_rule(inner, SecAggMean { range: 64.0 }));
+    let config = covla_secagg::rule::SecAggConfig { range: 64.0, threshold: None, seed: 1 };
+    let server = Box::new(covla_secagg::rule::wrap(inner, config).unwrap());
     let clients = (0..n).map(|i| cfg.client(i).unwrap()).collect();
     let trainers = p.trainers(LocalSolver::Exact, covla_fed::DType::F64);
     let mut fed = covla_fed::sim::Federation { server, clients, trainers };
