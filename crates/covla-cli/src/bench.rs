@@ -31,6 +31,9 @@ pub enum Bench {
         /// Clients that drop out after the shares (their masks are rebuilt by the server).
         #[arg(long, default_value_t = 1)]
         dropped: usize,
+        /// SecAgg+ neighbourhood degree (default: every pair).
+        #[arg(long)]
+        degree: Option<usize>,
         /// Repeats (medians reported).
         #[arg(long, default_value_t = 3)]
         repeats: usize,
@@ -98,10 +101,13 @@ pub fn run(b: &Bench) -> anyhow::Result<()> {
             Ok(())
         }
         &Bench::Net { mib, repeats, zstd } => bench_net(mib, repeats, zstd),
-        &Bench::Secagg { params, clients, threshold, dropped, repeats } => {
-            let r = covla_secagg::bench::round(params, clients, threshold, dropped, repeats)?;
+        &Bench::Secagg { params, clients, threshold, dropped, degree, repeats } => {
+            let degree = degree.unwrap_or(clients.saturating_sub(1));
+            let r =
+                covla_secagg::bench::round(params, clients, threshold, degree, dropped, repeats)?;
             println!(
                 "{clients} clients ({dropped} dropped after the shares), threshold {threshold}, \
+                 degree {degree}, \
                  {params} f32 parameters, {} fractional bits, {repeats} repeats (medians)",
                 r.bits
             );

@@ -478,7 +478,12 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
     cfg.eval.episodes_per_task = 0;
     cfg.runs.retain(|r| r.label() == "co_vla");
     let mut sec = cfg.runs[0].clone();
-    sec.secagg = Some(covla_secagg::rule::SecAggConfig { range: 4.0, threshold: None, seed: 0 });
+    sec.secagg = Some(covla_secagg::rule::SecAggConfig {
+        range: 4.0,
+        threshold: None,
+        degree: None,
+        seed: 0,
+    });
     cfg.runs.push(sec);
     cfg.validate("test").unwrap();
     let s = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
@@ -496,8 +501,12 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
     // DP's arithmetic): both rules log their round.
     let mut both = cfg.clone();
     both.runs.truncate(1);
-    both.runs[0].secagg =
-        Some(covla_secagg::rule::SecAggConfig { range: 8.0, threshold: Some(2), seed: 0 });
+    both.runs[0].secagg = Some(covla_secagg::rule::SecAggConfig {
+        range: 8.0,
+        threshold: Some(2),
+        degree: Some(2),
+        seed: 0,
+    });
     both.runs[0].privacy = Some(covla_fed::privacy::DpConfig {
         clip_norm: 1.0,
         noise_multiplier: 0.5,

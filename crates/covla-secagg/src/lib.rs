@@ -1,7 +1,9 @@
-//! Secure aggregation of federated updates in the SecAgg family (Bonawitz et al. 2017; SecAgg+
-//! of Bell et al. 2020 restricts the pairs to a sparse graph, here every pair is masked): the
+//! Secure aggregation of federated updates in the SecAgg family (Bonawitz et al. 2017): the
 //! server learns the sum of the surviving clients' vectors and nothing else about any one of
-//! them, and up to `n − t` clients may drop out after uploading their keys.
+//! them, and up to `n − t` clients may drop out after uploading their keys. Every pair is
+//! masked by default; [`Client::sparse`] restricts masks and shares to a neighbourhood of a
+//! given degree, as SecAgg+ (Bell et al. 2020) does, on a fixed ring ([`neighbours`]) where
+//! SecAgg+ draws a random graph, so a round costs O(degree) per client.
 //!
 //! One round, with `n` clients and threshold `t`:
 //!
@@ -158,8 +160,25 @@ pub struct Client {
     s_sk: StaticSecret,
     b: [u8; 32],
     keys: BTreeMap<usize, Keys>,
+    /// The clients this one masks with and shares to, itself included, sorted.
+    neighbours: Vec<usize>,
     /// Shares received: sender -> (b-share, s-share).
     held: BTreeMap<usize, (Vec<u8>, Vec<u8>)>,
+}
+
+/// Client `id`'s neighbourhood (itself included) among `n` clients in SecAgg+'s sparse graph:
+/// the `degree` nearest on a ring (a Harary graph, `degree / 2` on each side); every client
+/// once `degree >= n - 1`, which is SecAgg's complete graph. Server and clients compute it
+/// alike from (n, degree).
+pub fn neighbours(id: usize, n: usize, degree: usize) -> Vec<usize> {
+    if degree + 1 >= n {
+        return (0..n).collect();
+    }
+    let half = degree.div_ceil(2);
+    let mut v: Vec<usize> = (0..=2 * half).map(|k| (id + n + k - half) % n).collect();
+    v.sort_unstable();
+    v.dedup();
+    v
 }
 
 /// Splits 64 bytes of entropy into the client's secrets.
@@ -185,9 +204,30 @@ impl Client {
         round: u64,
         entropy: &[u8; 96],
     ) -> Result<Self> {
+        Self::sparse(id, n, threshold, round, entropy, n.saturating_sub(1))
+    }
+
+    /// As [`Client::new`] in SecAgg+'s sparse graph of `degree` (see [`neighbours`]): masks
+    /// and shares only with its neighbours, so a round costs O(degree) per client instead of
+    /// O(n); the threshold counts shares among the neighbourhood (at most `degree + 1`).
+    pub fn sparse(
+        id: usize,
+        n: usize,
+        threshold: usize,
+        round: u64,
+        entropy: &[u8; 96],
+        degree: usize,
+    ) -> Result<Self> {
         if id >= n || threshold < 2 || threshold > n || n > 255 {
             return bad(format!(
                 "client {id} of {n} with threshold {threshold} (need 2 <= t <= n <= 255)"
+            ));
+        }
+        let near = neighbours(id, n, degree);
+        if threshold > near.len() {
+            return bad(format!(
+                "threshold {threshold} exceeds the {} clients of a degree-{degree} neighbourhood",
+                near.len()
             ));
         }
         let (c, s, b) = secrets(entropy);
@@ -200,6 +240,7 @@ impl Client {
             s_sk: StaticSecret::from(s),
             b,
             keys: BTreeMap::new(),
+            neighbours: near,
             held: BTreeMap::new(),
         })
     }
@@ -236,12 +277,12 @@ impl Client {
             ));
         }
         self.keys = keys.clone();
+        let m = self.neighbours.len();
         let dealer = sharks::Sharks(self.threshold as u8);
-        let b_shares: Vec<sharks::Share> = dealer.dealer(&self.b).take(self.n).collect();
-        let s_shares: Vec<sharks::Share> =
-            dealer.dealer(&self.s_sk.to_bytes()).take(self.n).collect();
+        let b_shares: Vec<sharks::Share> = dealer.dealer(&self.b).take(m).collect();
+        let s_shares: Vec<sharks::Share> = dealer.dealer(&self.s_sk.to_bytes()).take(m).collect();
         let mut out = Vec::new();
-        for (j, (bs, ss)) in b_shares.iter().zip(&s_shares).enumerate() {
+        for (&j, (bs, ss)) in self.neighbours.clone().iter().zip(b_shares.iter().zip(&s_shares)) {
             let mut plain = Vec::from(bs);
             plain.extend(Vec::from(ss));
             if j == self.id {
@@ -259,6 +300,9 @@ impl Client {
     /// Receives the shares addressed to this client.
     pub fn receive(&mut self, shares: &[EncryptedShare]) -> Result<()> {
         for s in shares.iter().filter(|s| s.to == self.id) {
+            if !self.neighbours.contains(&s.from) {
+                return bad(format!("a share from client {}, not a neighbour", s.from));
+            }
             if s.ciphertext.len() != 2 * SHARE_LEN {
                 return bad(format!("share from {} has {} bytes", s.from, s.ciphertext.len()));
             }
@@ -276,10 +320,14 @@ impl Client {
     pub fn masked_input(&self, x: &[f32], fp: &FixedPoint) -> Result<Vec<u32>> {
         let mut y: Vec<u32> = x.iter().map(|&v| fp.encode(v)).collect();
         add(&mut y, &prg(&kdf("covla-secagg self", &self.b, self.round), x.len()), false);
-        for (&j, k) in &self.keys {
+        for &j in &self.neighbours {
             if j == self.id {
                 continue;
             }
+            let k = self
+                .keys
+                .get(&j)
+                .ok_or_else(|| SecAggError::Invalid(format!("no keys of client {j}")))?;
             let key = pair_key(&self.s_sk, &k.s_pk, self.round);
             add(&mut y, &prg(&key, x.len()), j < self.id);
         }
@@ -318,6 +366,7 @@ pub struct Server {
     threshold: usize,
     round: u64,
     keys: BTreeMap<usize, Keys>,
+    degree: usize,
 }
 
 fn recover(threshold: usize, shares: &[&Vec<u8>]) -> Result<[u8; 32]> {
@@ -338,11 +387,26 @@ fn recover(threshold: usize, shares: &[&Vec<u8>]) -> Result<[u8; 32]> {
 impl Server {
     /// A round over `keys` (every client that advertised).
     pub fn new(threshold: usize, round: u64, keys: BTreeMap<usize, Keys>) -> Result<Self> {
+        let degree = keys.len().saturating_sub(1);
+        Self::sparse(threshold, round, keys, degree)
+    }
+
+    /// As [`Server::new`] for clients in the sparse graph of `degree` ([`Client::sparse`]);
+    /// the clients must be numbered `0..n`.
+    pub fn sparse(
+        threshold: usize,
+        round: u64,
+        keys: BTreeMap<usize, Keys>,
+        degree: usize,
+    ) -> Result<Self> {
         let n = keys.len();
         if threshold < 2 || threshold > n {
             return bad(format!("threshold {threshold} for {n} clients"));
         }
-        Ok(Self { n, threshold, round, keys })
+        if keys.keys().copied().ne(0..n) {
+            return bad("clients must be numbered 0..n".into());
+        }
+        Ok(Self { n, threshold, round, keys, degree })
     }
 
     /// The sum of the survivors' vectors (`masked`: survivor -> y_i), from the survivors'
@@ -397,7 +461,11 @@ impl Server {
                 });
             }
             let s_d = StaticSecret::from(recover(self.threshold, &shares)?);
-            for (&j, k) in self.keys.iter().filter(|(j, _)| masked.contains_key(j)) {
+            for j in neighbours(d, self.n, self.degree) {
+                let Some(k) = self.keys.get(&j).filter(|_| j != d && masked.contains_key(&j))
+                else {
+                    continue;
+                };
                 let key = pair_key(&s_d, &k.s_pk, self.round);
                 // Survivor j added +m if d > j, −m if d < j; remove that.
                 add(&mut sum, &prg(&key, len), d > j);
@@ -422,12 +490,14 @@ pub struct LocalRound {
 }
 
 /// Runs round `round` for `inputs.len()` clients (client i seeded with `entropy[i]`, which a
-/// deployment draws from the OS) with threshold `threshold`; the clients in `dropped` vanish
+/// deployment draws from the OS) with threshold `threshold` in the graph of `degree`
+/// (`n - 1`: every pair); the clients in `dropped` vanish
 /// after the shares and before their masked input.
 pub fn local_round(
     inputs: &[Vec<f32>],
     entropy: &[[u8; 96]],
     threshold: usize,
+    degree: usize,
     round: u64,
     fp: &FixedPoint,
     dropped: &[usize],
@@ -439,7 +509,7 @@ pub fn local_round(
     let t = std::time::Instant::now();
     let mut cs = Vec::with_capacity(n);
     for (i, e) in entropy.iter().enumerate() {
-        cs.push(Client::new(i, n, threshold, round, e)?);
+        cs.push(Client::sparse(i, n, threshold, round, e, degree)?);
     }
     let keys: BTreeMap<_, _> = cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
     let mut relay = Vec::new();
@@ -461,7 +531,7 @@ pub fn local_round(
     let answers: BTreeMap<usize, Unmasking> =
         survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
     let t = std::time::Instant::now();
-    let sum = Server::new(threshold, round, keys)?.aggregate(&masked, &answers, fp)?;
+    let sum = Server::sparse(threshold, round, keys, degree)?.aggregate(&masked, &answers, fp)?;
     Ok(LocalRound { sum, setup_s, mask_s, server_s: t.elapsed().as_secs_f64() })
 }
 
@@ -496,11 +566,12 @@ pub mod bench {
     }
 
     /// Times `repeats` rounds of `clients` clients with `params` values each, threshold
-    /// `threshold`, `dropped` clients vanishing after the shares.
+    /// `threshold` in the graph of `degree`, `dropped` clients vanishing after the shares.
     pub fn round(
         params: usize,
         clients: usize,
         threshold: usize,
+        degree: usize,
         dropped: usize,
         repeats: usize,
     ) -> Result<SecAggBench> {
@@ -525,7 +596,7 @@ pub mod bench {
                 })
                 .collect();
             let dropped_ids: Vec<usize> = (0..dropped).collect();
-            let out = local_round(&xs, &entropy, threshold, r, &fp, &dropped_ids)?;
+            let out = local_round(&xs, &entropy, threshold, degree, r, &fp, &dropped_ids)?;
             setup.push(out.setup_s);
             mask.push(median(out.mask_s));
             server.push(out.server_s);

@@ -25,9 +25,12 @@ pub struct SecAggConfig {
     /// Each value of an upload's difference from the global model is clipped to
     /// `[-range, range]` before encoding.
     pub range: f32,
-    /// Shamir threshold t (`None`: a majority, ⌊n/2⌋ + 1).
+    /// Shamir threshold t (`None`: a majority of a neighbourhood, ⌊m/2⌋ + 1 of its m).
     #[serde(default)]
     pub threshold: Option<usize>,
+    /// SecAgg+'s neighbourhood degree (`None`: every pair, SecAgg).
+    #[serde(default)]
+    pub degree: Option<usize>,
     /// Seed of the clients' key material (a deployment draws it from the OS).
     #[serde(default)]
     pub seed: u64,
@@ -85,7 +88,9 @@ impl UploadRule for SecAggRule {
         if n < 2 {
             return Err(FedError::Config(format!("secure aggregation needs two uploads, got {n}")));
         }
-        let t = self.config.threshold.unwrap_or(n / 2 + 1).min(n);
+        let degree = self.config.degree.unwrap_or(n - 1).min(n - 1);
+        let m = crate::neighbours(0, n, degree).len();
+        let t = self.config.threshold.unwrap_or(m / 2 + 1).min(m).max(2);
         let range = self.config.range;
         let fp = FixedPoint::for_clients(n, range)?;
         let round = inner.round();
@@ -118,7 +123,7 @@ impl UploadRule for SecAggRule {
                 e
             })
             .collect();
-        let sum = local_round(&xs, &entropy, t, round, &fp, &[])?.sum;
+        let sum = local_round(&xs, &entropy, t, degree, round, &fp, &[])?.sum;
         let mean: Vec<f64> = z.iter().zip(&sum).map(|(zi, s)| zi + s / n as f64).collect();
         for (_, u) in uploads.iter_mut() {
             u.params = unflat(&u.params, &mean)?;

@@ -190,7 +190,8 @@ fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_flo
     let infos: Vec<covla_fed::ClientInfo> =
         p.samples.iter().map(|&s| covla_fed::ClientInfo { num_samples: s }).collect();
     let inner = cfg.server(&p.init(covla_fed::DType::F64), &infos).unwrap();
-    let config = covla_secagg::rule::SecAggConfig { range: 64.0, threshold: None, seed: 1 };
+    let config =
+        covla_secagg::rule::SecAggConfig { range: 64.0, threshold: None, degree: None, seed: 1 };
     let server = Box::new(covla_secagg::rule::wrap(inner, config).unwrap());
     let clients = (0..n).map(|i| cfg.client(i).unwrap()).collect();
     let trainers = p.trainers(LocalSolver::Exact, covla_fed::DType::F64);
@@ -209,4 +210,35 @@ fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_flo
     );
     // The uploads are f32 and each round's mean carries at most half a step of rounding.
     assert!(dist < 1e-5, "{dist:e}");
+}
+
+/// SecAgg+'s sparse graph: 20 clients each masking with 6 neighbours give the same sum, and
+/// dropped clients are recovered by their neighbours; a client sharing to a non-neighbour is
+/// refused.
+#[test]
+fn a_sparse_graph_sums_exactly_and_recovers_dropouts_from_neighbours() {
+    let (n, degree, t) = (20usize, 6usize, 4usize);
+    assert_eq!(covla_secagg::neighbours(0, n, degree), vec![0, 1, 2, 3, 17, 18, 19]);
+    assert_eq!(covla_secagg::neighbours(3, 5, 6), vec![0, 1, 2, 3, 4]);
+    let xs = inputs(n, 300);
+    let fp = FixedPoint::for_clients(n, 1.0).unwrap();
+    let entropy: Vec<[u8; 96]> = (0..n).map(|i| entropy(i, 5)).collect();
+    for dropped in [vec![], vec![4], vec![0, 10, 11]] {
+        let out = covla_secagg::local_round(&xs, &entropy, t, degree, 5, &fp, &dropped).unwrap();
+        let survivors: Vec<usize> = (0..n).filter(|i| !dropped.contains(i)).collect();
+        let want = plain_sum(&xs, &survivors);
+        let worst = out.sum.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst <= n as f64 * fp.step_error(), "dropped {dropped:?}: {worst}");
+    }
+    // Four neighbours of client 0 gone (its neighbourhood keeps 3 < t shares of b_0): fails.
+    let gone = vec![1, 2, 18, 19];
+    let out = covla_secagg::local_round(&xs, &entropy, t, degree, 5, &fp, &gone);
+    assert!(matches!(out, Err(SecAggError::BelowThreshold { .. })), "{out:?}");
+    let mut c = Client::sparse(0, n, t, 5, &entropy[0], degree).unwrap();
+    let keys: BTreeMap<_, _> = (0..n)
+        .map(|i| (i, Client::sparse(i, n, t, 5, &entropy[i], degree).unwrap().advertise()))
+        .collect();
+    c.share(&keys).unwrap();
+    let far = covla_secagg::EncryptedShare { from: 9, to: 0, ciphertext: vec![0; 66] };
+    assert!(c.receive(&[far]).unwrap_err().to_string().contains("not a neighbour"));
 }
