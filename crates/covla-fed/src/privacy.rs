@@ -27,8 +27,8 @@ use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-use crate::robust::{align_to_global, flat, sq_dist, unflat};
-use crate::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
+use crate::robust::sq_dist;
+use crate::{FedError, RuledServer, ServerStrategy, Upload, UploadRule, align_to_global};
 
 /// Differential-privacy settings of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -225,7 +225,7 @@ impl UploadRule for DpRule {
         let std = self.config.noise_multiplier * c / (n.max(1) as f64).sqrt();
         let (mut clipped, mut norms) = (0usize, 0.0);
         for (i, up) in uploads.iter_mut() {
-            let x = flat(&up.params);
+            let x = up.params.to_flat_f64();
             let norm = sq_dist(&x, &z).sqrt();
             norms += norm;
             let s = if norm > c {
@@ -247,7 +247,7 @@ impl UploadRule for DpRule {
                     zi + (xi - zi) * s + std * e
                 })
                 .collect();
-            up.params = unflat(&up.params, &out)?;
+            up.params = up.params.with_flat_f64(&out)?;
             up.num_samples = 1;
         }
         let k = n.max(1) as f64;

@@ -28,7 +28,7 @@
 //! - `krum` makes z one client's s_i each round: the iterates follow the most central client.
 //!   `tests/robust.rs` measures each on ten convex clients with one Byzantine.
 
-use covla_params::{Data, ParamSet, ParamSpec};
+use covla_params::ParamSpec;
 use serde::{Deserialize, Serialize};
 
 use crate::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
@@ -108,52 +108,6 @@ impl RuledServer<RobustRule> {
     }
 }
 
-/// Every tensor of `p`, in order, as one f64 vector.
-pub fn flat(p: &ParamSet) -> Vec<f64> {
-    let mut v = Vec::with_capacity(p.numel());
-    for (_, t) in p.iter() {
-        v.extend(t.data().to_f64_vec());
-    }
-    v
-}
-
-/// Writes `values` (the concatenation of every tensor) into a copy of `like`, each tensor in
-/// its own dtype.
-pub fn unflat(like: &ParamSet, values: &[f64]) -> Result<ParamSet, FedError> {
-    let mut out = like.clone();
-    let mut at = 0;
-    for (name, t) in out.iter_mut() {
-        let n = t.numel();
-        let d = Data::from_f64(t.dtype(), &values[at..at + n]);
-        t.set_data(name, d)?;
-        at += n;
-    }
-    Ok(out)
-}
-
-/// Puts every upload in the global model's tensor order and returns the global model flat;
-/// an error starting with `why` when a client's upload layout is not the global model's
-/// (FLoRA's stacked ranks, per-client ranks).
-pub fn align_to_global(
-    inner: &dyn ServerStrategy,
-    uploads: &mut [(usize, Upload)],
-    why: &str,
-) -> Result<Vec<f64>, FedError> {
-    let spec: ParamSpec = inner.global().spec();
-    for (i, up) in uploads.iter_mut() {
-        if inner.upload_spec(*i)? != spec {
-            return Err(FedError::Config(format!(
-                "{why}, but {} uploads another layout (FLoRA's stacked ranks or per-client \
-                 ranks)",
-                inner.name()
-            )));
-        }
-        let p = std::mem::take(&mut up.params);
-        up.params = p.into_order(&spec, "")?;
-    }
-    Ok(flat(&inner.global().into_order(&spec, " (global model)")?))
-}
-
 fn median_of(v: &mut [f64]) -> f64 {
     let n = v.len();
     v.sort_by(f64::total_cmp);
@@ -207,20 +161,20 @@ impl RobustRule {
             let p = std::mem::take(&mut up.params);
             up.params = p.into_order(&specs[0], "")?;
         }
-        let xs: Vec<Vec<f64>> = uploads.iter().map(|(_, u)| flat(&u.params)).collect();
+        let xs: Vec<Vec<f64>> = uploads.iter().map(|(_, u)| u.params.to_flat_f64()).collect();
         let dim = xs[0].len();
         let estimate: Vec<f64> = match *self {
             RobustRule::None => return Ok(()),
             RobustRule::Clip { radius } => {
                 let z = inner.global().into_order(&specs[0], " (global model)")?;
-                let z = flat(&z);
+                let z = z.to_flat_f64();
                 for ((_, up), x) in uploads.iter_mut().zip(&xs) {
                     let norm = sq_dist(x, &z).sqrt();
                     if norm > radius {
                         let s = radius / norm;
                         let clipped: Vec<f64> =
                             x.iter().zip(&z).map(|(xi, zi)| zi + (xi - zi) * s).collect();
-                        up.params = unflat(&up.params, &clipped)?;
+                        up.params = up.params.with_flat_f64(&clipped)?;
                         up.metrics.insert("robust_clip_scale".into(), s);
                     }
                 }
@@ -262,7 +216,7 @@ impl RobustRule {
             }
         };
         for (_, up) in uploads.iter_mut() {
-            up.params = unflat(&up.params, &estimate)?;
+            up.params = up.params.with_flat_f64(&estimate)?;
         }
         Ok(())
     }

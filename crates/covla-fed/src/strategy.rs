@@ -133,6 +133,29 @@ pub fn first_nonfinite_upload<'a>(
     })
 }
 
+/// Puts every upload in the global model's tensor order and returns the global model flat
+/// (what rules that work around the global model need); an error starting with `why` when a
+/// client's upload layout is not the global model's (FLoRA's stacked ranks, per-client ranks).
+pub fn align_to_global(
+    inner: &dyn ServerStrategy,
+    uploads: &mut [(usize, Upload)],
+    why: &str,
+) -> Result<Vec<f64>, FedError> {
+    let spec: ParamSpec = inner.global().spec();
+    for (i, up) in uploads.iter_mut() {
+        if inner.upload_spec(*i)? != spec {
+            return Err(FedError::Config(format!(
+                "{why}, but {} uploads another layout (FLoRA's stacked ranks or per-client \
+                 ranks)",
+                inner.name()
+            )));
+        }
+        let p = std::mem::take(&mut up.params);
+        up.params = p.into_order(&spec, "")?;
+    }
+    Ok(inner.global().into_order(&spec, " (global model)")?.to_flat_f64())
+}
+
 /// A rule run on a round's validated uploads before the wrapped strategy aggregates them
 /// (robust aggregation, differential privacy).
 pub trait UploadRule: Send {

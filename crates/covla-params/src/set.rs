@@ -410,6 +410,34 @@ impl ParamSet {
         Ok(())
     }
 
+    /// Every element, tensor after tensor, as one f64 vector.
+    pub fn to_flat_f64(&self) -> Vec<f64> {
+        let mut v = Vec::with_capacity(self.numel());
+        for (_, t) in self.iter() {
+            v.extend(t.to_f64_vec());
+        }
+        v
+    }
+
+    /// A copy whose elements, tensor after tensor, are `values` (the inverse of
+    /// [`ParamSet::to_flat_f64`]; each tensor keeps its dtype).
+    pub fn with_flat_f64(&self, values: &[f64]) -> Result<Self, ParamError> {
+        if values.len() != self.numel() {
+            return Err(ParamError::Layout {
+                context: " (flat values)".into(),
+                details: format!("{} values for {} elements", values.len(), self.numel()),
+            });
+        }
+        let mut out = self.clone();
+        let mut at = 0;
+        for (name, t) in out.entries.iter_mut() {
+            let n = t.numel();
+            t.set_data(name, crate::Data::from_f64(t.dtype(), &values[at..at + n]))?;
+            at += n;
+        }
+        Ok(out)
+    }
+
     /// Euclidean norm over all elements (accumulated in f64).
     pub fn norm(&self) -> f64 {
         self.iter()
@@ -460,6 +488,19 @@ mod tests {
         p.insert("l.lora_A.weight", vec![1, 3], Role::LoraA, Data::BF16(vec![half::bf16::ONE; 3]))
             .unwrap();
         p
+    }
+
+    #[test]
+    fn flat_values_round_trip_in_each_tensors_dtype() {
+        let p = set();
+        let flat = p.to_flat_f64();
+        assert_eq!(flat, vec![1.0; 9]);
+        let values: Vec<f64> = (0..9).map(f64::from).collect();
+        let q = p.with_flat_f64(&values).unwrap();
+        assert_eq!(q.to_flat_f64(), values);
+        assert_eq!(q.get("l.lora_A.weight").unwrap().dtype(), DType::BF16);
+        let e = p.with_flat_f64(&values[..8]).unwrap_err().to_string();
+        assert!(e.contains("8 values for 9 elements"), "{e}");
     }
 
     #[test]

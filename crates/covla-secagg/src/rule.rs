@@ -12,8 +12,7 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use covla_fed::robust::{align_to_global, unflat};
-use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
+use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule, align_to_global};
 use serde::{Deserialize, Serialize};
 
 use crate::{FixedPoint, kdf, local_round};
@@ -98,7 +97,8 @@ impl UploadRule for SecAggRule {
         let xs: Vec<Vec<f32>> = uploads
             .iter()
             .map(|(_, u)| {
-                covla_fed::robust::flat(&u.params)
+                u.params
+                    .to_flat_f64()
                     .iter()
                     .zip(&z)
                     .map(|(x, zi)| {
@@ -126,7 +126,7 @@ impl UploadRule for SecAggRule {
         let sum = local_round(&xs, &entropy, t, degree, round, &fp, &[])?.sum;
         let mean: Vec<f64> = z.iter().zip(&sum).map(|(zi, s)| zi + s / n as f64).collect();
         for (_, u) in uploads.iter_mut() {
-            u.params = unflat(&u.params, &mean)?;
+            u.params = u.params.with_flat_f64(&mean)?;
             u.num_samples = 1;
         }
         Ok(BTreeMap::from([
