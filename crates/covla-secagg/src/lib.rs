@@ -369,14 +369,17 @@ pub struct Server {
     degree: usize,
 }
 
-fn recover(threshold: usize, shares: &[&Vec<u8>]) -> Result<[u8; 32]> {
+/// Rebuilds a 32-byte secret from the answers' shares of it, or fails below the threshold.
+fn recover<'a>(threshold: usize, shares: impl Iterator<Item = &'a Vec<u8>>) -> Result<[u8; 32]> {
     let parsed: Vec<sharks::Share> = shares
-        .iter()
         .map(|s| {
             sharks::Share::try_from(s.as_slice())
                 .map_err(|e| SecAggError::Invalid(format!("bad share: {e}")))
         })
         .collect::<Result<_>>()?;
+    if parsed.len() < threshold {
+        return Err(SecAggError::BelowThreshold { got: parsed.len(), threshold });
+    }
     let secret = sharks::Sharks(threshold as u8)
         .recover(parsed.iter())
         .map_err(|e| SecAggError::Invalid(format!("shares do not rebuild a secret: {e}")))?;
@@ -440,27 +443,12 @@ impl Server {
             add(&mut sum, y, false);
         }
         for &i in masked.keys() {
-            let shares: Vec<&Vec<u8>> =
-                answers.values().filter_map(|a| a.b_shares.get(&i)).collect();
-            if shares.len() < self.threshold {
-                return Err(SecAggError::BelowThreshold {
-                    got: shares.len(),
-                    threshold: self.threshold,
-                });
-            }
-            let b = recover(self.threshold, &shares)?;
+            let b = recover(self.threshold, answers.values().filter_map(|a| a.b_shares.get(&i)))?;
             add(&mut sum, &prg(&kdf("covla-secagg self", &b, self.round), len), true);
         }
         for &d in self.keys.keys().filter(|d| !masked.contains_key(d)) {
-            let shares: Vec<&Vec<u8>> =
-                answers.values().filter_map(|a| a.s_shares.get(&d)).collect();
-            if shares.len() < self.threshold {
-                return Err(SecAggError::BelowThreshold {
-                    got: shares.len(),
-                    threshold: self.threshold,
-                });
-            }
-            let s_d = StaticSecret::from(recover(self.threshold, &shares)?);
+            let shares = answers.values().filter_map(|a| a.s_shares.get(&d));
+            let s_d = StaticSecret::from(recover(self.threshold, shares)?);
             for j in neighbours(d, self.n, self.degree) {
                 let Some(k) = self.keys.get(&j).filter(|_| j != d && masked.contains_key(&j))
                 else {
