@@ -431,19 +431,15 @@ impl RunConfig {
     /// Rounds this run may take of `rounds`: all of them, or under `privacy.max_epsilon` the
     /// most whose ε stays within budget.
     pub fn rounds_within_budget(&self, rounds: usize, participation: f64) -> usize {
-        match self.privacy {
-            Some(dp) => match dp.max_epsilon {
-                Some(max) => {
-                    let acc = covla_fed::privacy::Accountant::new(
-                        participation.clamp(f64::MIN_POSITIVE, 1.0),
-                        dp.noise_multiplier,
-                    );
-                    acc.max_rounds(max, dp.delta, rounds as u64) as usize
-                }
-                None => rounds,
-            },
-            None => rounds,
-        }
+        let Some((dp, max)) = self.privacy.and_then(|dp| Some((dp, dp.max_epsilon?))) else {
+            return rounds;
+        };
+        let q = participation.clamp(f64::MIN_POSITIVE, 1.0);
+        covla_fed::privacy::Accountant::new(q, dp.noise_multiplier).max_rounds(
+            max,
+            dp.delta,
+            rounds as u64,
+        ) as usize
     }
 
     /// The adapters this run trains: `model.lora`, with SoRA gates only where the strategy
@@ -598,32 +594,29 @@ impl ExperimentConfig {
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             self.validate_lora(r)
                 .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
+            let at =
+                |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
             if let Some(sa) = &r.secagg {
-                let at =
-                    |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
                 sa.validate().map_err(|e| at(e.to_string()))?;
-                if matches!(r.strategy, StrategyConfig::Centralized | StrategyConfig::Flora(_)) {
-                    return Err(at(
-                        "secure aggregation sums uploads of the global model's layout: \
-                                   not the centralized baseline, not FLoRA's stacked factors"
-                            .into(),
-                    ));
-                }
             }
             if let Some(dp) = &r.privacy {
-                let at =
-                    |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
                 dp.validate().map_err(|e| at(e.to_string()))?;
-                if matches!(r.strategy, StrategyConfig::Centralized) {
-                    return Err(at("privacy protects clients' uploads; the centralized baseline \
-                                   has none"
-                        .into()));
-                }
-                if matches!(r.strategy, StrategyConfig::Flora(_)) {
-                    return Err(at("privacy clips uploads around the global model; FLoRA \
-                                   uploads stacked factors of another layout"
-                        .into()));
-                }
+            }
+            let rules: Vec<&str> = [
+                r.privacy.as_ref().map(|_| "privacy"),
+                r.secagg.as_ref().map(|_| "secure aggregation"),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            if !rules.is_empty()
+                && matches!(r.strategy, StrategyConfig::Centralized | StrategyConfig::Flora(_))
+            {
+                return Err(at(format!(
+                    "{} works on clients' uploads in the global model's layout: the centralized \
+                     baseline has none, FLoRA uploads stacked factors",
+                    rules.join(" and ")
+                )));
             }
         }
         if self.federation.rounds == 0 || self.federation.local_steps == 0 {

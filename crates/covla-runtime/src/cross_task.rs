@@ -10,8 +10,8 @@ use std::path::PathBuf;
 
 use crate::config::{ExperimentConfig, RunConfig};
 use crate::experiment::{
-    PRETRAINED_LABEL, RunOptions, data_source, global_losses, prepare, pretrain_stage, probe,
-    train_settings,
+    PRETRAINED_LABEL, RunOptions, client_probes, data_source, global_losses, prepare,
+    train_settings, with_pretrained_init,
 };
 use covla_policies::train::VlaTrainer;
 use covla_policies::write_atomic;
@@ -44,26 +44,14 @@ pub fn run(
         return Err(RuntimeError::Config("the cross-task matrix needs at least 1 step".into()));
     }
     covla_policies::nn::set_num_threads(cfg.runtime.threads.max(1));
-    let staged;
-    let cfg = match &cfg.pretrain {
-        Some(p) => {
-            let mut c = cfg.clone();
-            c.model.init = Some(pretrain_stage(cfg, p, &RunOptions::default(), progress)?);
-            staged = c;
-            &staged
-        }
-        None => cfg,
-    };
+    let staged = with_pretrained_init(cfg, &RunOptions::default(), progress)?;
+    let cfg = staged.as_ref();
     let prep = prepare(cfg, progress)?;
     let run = RunConfig::centralized(Some(PRETRAINED_LABEL.to_owned()));
     let device = prep.devices.first().copied().unwrap_or_default();
     let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
     let n = prep.data.clients.len();
-    let mut probes = Vec::new();
-    for c in 0..n {
-        let src = data_source(cfg, &prep, &host_norm, Some(c), device)?;
-        probes.push(probe(&src, cfg.train.batch_size.max(8), cfg.seed ^ c as u64)?);
-    }
+    let probes = client_probes(cfg, &prep, &host_norm, device)?;
     let initial = global_losses(&prep.model.initial_policy(cfg, &run, device)?, &probes)?;
     let mut loss = Vec::new();
     for i in 0..n {

@@ -155,36 +155,32 @@ pub fn prepare(cfg: &ExperimentConfig, progress: &mut dyn FnMut(Progress)) -> Re
             };
             let mut roots = Vec::new();
             for (k, robot) in robots.into_iter().enumerate() {
-                let (root, stamp) = match robot {
+                let (root, seed, resolution) = match robot {
                     None => (
                         cfg.data
                             .path
                             .clone()
                             .unwrap_or_else(|| out.join("data").join(cfg.data.suite.name())),
-                        DemoStamp {
-                            suite: cfg.data.suite,
-                            episodes_per_task: cfg.data.episodes_per_task,
-                            seed: cfg.seed,
-                            resolution: cfg.data.resolution,
-                            embodiment: None,
-                        },
+                        cfg.seed,
+                        cfg.data.resolution,
                     ),
-                    Some(name) => {
-                        let base = cfg.data.path.clone().unwrap_or_else(|| out.join("data"));
+                    Some(name) => (
+                        cfg.data
+                            .path
+                            .clone()
+                            .unwrap_or_else(|| out.join("data"))
+                            .join(format!("{}-{name}", cfg.data.suite.name())),
                         // Each robot records its own episodes, as separate labs would.
-                        let seed = cfg.seed.wrapping_add(1_000_003 * k as u64);
-                        let env = covla_tabletop::embodiment::builtin(name)?;
-                        (
-                            base.join(format!("{}-{name}", cfg.data.suite.name())),
-                            DemoStamp {
-                                suite: cfg.data.suite,
-                                episodes_per_task: cfg.data.episodes_per_task,
-                                seed,
-                                resolution: env.resolution,
-                                embodiment: Some(name.to_owned()),
-                            },
-                        )
-                    }
+                        cfg.seed.wrapping_add(1_000_003 * k as u64),
+                        covla_tabletop::embodiment::builtin(name)?.resolution,
+                    ),
+                };
+                let stamp = DemoStamp {
+                    suite: cfg.data.suite,
+                    episodes_per_task: cfg.data.episodes_per_task,
+                    seed,
+                    resolution,
+                    embodiment: robot.map(str::to_owned),
                 };
                 progress(Progress::Phase(format!("expert demonstrations in {}", root.display())));
                 ensure_demos(&stamp, &root)?;
@@ -376,8 +372,24 @@ pub(crate) struct EvalProbe {
     seed: u64,
 }
 
-pub(crate) fn probe(src: &DatasetSource, size: usize, seed: u64) -> Result<EvalProbe> {
+fn probe(src: &DatasetSource, size: usize, seed: u64) -> Result<EvalProbe> {
     Ok(EvalProbe { batch: src.fixed_batch(size)?, seed })
+}
+
+/// Every client's evaluation probe, seeded with the experiment's seed (what a run that
+/// trains nothing evaluates: the pretrained row, the cross-task matrix).
+pub(crate) fn client_probes(
+    cfg: &ExperimentConfig,
+    prep: &Prepared,
+    host_norm: &covla_data::normalize::Normalizer,
+    device: Device,
+) -> Result<Vec<EvalProbe>> {
+    (0..prep.data.clients.len())
+        .map(|c| {
+            let src = data_source(cfg, prep, host_norm, Some(c), device)?;
+            probe(&src, cfg.train.batch_size.max(8), cfg.seed ^ c as u64)
+        })
+        .collect()
 }
 
 pub(crate) fn global_losses(policy: &VlaPolicy, probes: &[EvalProbe]) -> Result<Vec<f64>> {
@@ -400,16 +412,8 @@ pub fn run_experiment(
     let out = cfg.out_dir();
     std::fs::create_dir_all(&out).map_err(|e| RuntimeError::io(&out, e))?;
     write_atomic(&out.join("config.toml"), cfg.to_toml()?.as_bytes())?;
-    let staged;
-    let cfg = match &cfg.pretrain {
-        Some(p) => {
-            let mut c = cfg.clone();
-            c.model.init = Some(pretrain_stage(cfg, p, opts, progress)?);
-            staged = c;
-            &staged
-        }
-        None => cfg,
-    };
+    let staged = with_pretrained_init(cfg, opts, progress)?;
+    let cfg = staged.as_ref();
     let prep = prepare(cfg, progress)?;
     let mut runs = Vec::new();
     for run in &cfg.runs {
@@ -608,11 +612,7 @@ fn evaluate_init(
     let device = prep.devices.first().copied().unwrap_or_default();
     let policy = prep.model.initial_policy(cfg, &run, device)?;
     let host_norm = prep.data.host_normalizer(&prep.model.host_modes()?)?;
-    let mut probes = Vec::new();
-    for c in 0..prep.data.clients.len() {
-        let src = data_source(cfg, prep, &host_norm, Some(c), device)?;
-        probes.push(probe(&src, cfg.train.batch_size.max(8), cfg.seed ^ c as u64)?);
-    }
+    let probes = client_probes(cfg, prep, &host_norm, device)?;
     let losses = global_losses(&policy, &probes)?;
     let final_loss = losses.iter().sum::<f64>() / losses.len().max(1) as f64;
     let ok = evaluate_closed_loop(cfg, prep, policy, &run_dir, &label, progress)?;
@@ -633,9 +633,26 @@ fn evaluate_init(
     })
 }
 
+/// `cfg` with `model.init` set to its pretraining stage's policy when it has a `[pretrain]`
+/// stage (trained now or reused), `cfg` itself otherwise.
+pub(crate) fn with_pretrained_init<'a>(
+    cfg: &'a ExperimentConfig,
+    opts: &RunOptions,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<std::borrow::Cow<'a, ExperimentConfig>> {
+    Ok(match &cfg.pretrain {
+        Some(p) => {
+            let mut c = cfg.clone();
+            c.model.init = Some(pretrain_stage(cfg, p, opts, progress)?);
+            std::borrow::Cow::Owned(c)
+        }
+        None => std::borrow::Cow::Borrowed(cfg),
+    })
+}
+
 /// Runs the pretraining stage (centralized on `p.suite`) in `<out_dir>/pretrain`, or reuses
 /// the policy a finished stage of the same settings left there; returns its policy folder.
-pub(crate) fn pretrain_stage(
+fn pretrain_stage(
     cfg: &ExperimentConfig,
     p: &crate::config::PretrainConfig,
     opts: &RunOptions,
