@@ -23,6 +23,15 @@ fn smoke(out: &Path, data: &Path) -> ExperimentConfig {
     c
 }
 
+/// The smoke preset writing to `out`, its Co-VLA run alone, without closed-loop evaluation.
+fn co_vla_only(out: &Path) -> ExperimentConfig {
+    let mut c = ExperimentConfig::preset("tabletop-smoke").unwrap();
+    c.out_dir = Some(out.to_path_buf());
+    c.eval.episodes_per_task = 0;
+    c.runs.retain(|r| r.label() == "co_vla");
+    c
+}
+
 fn model_bytes(out: &Path, run: &str) -> Vec<u8> {
     std::fs::read(out.join("runs").join(run).join("policy").join("model.safetensors")).unwrap()
 }
@@ -432,11 +441,8 @@ fn a_split_by_robot_records_one_dataset_per_robot_and_evaluates_every_robot() {
 #[test]
 fn a_private_run_logs_epsilon_and_stops_at_its_budget() {
     let out = tmp("dp");
-    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
-    cfg.out_dir = Some(out.clone());
-    cfg.eval.episodes_per_task = 0;
+    let mut cfg = co_vla_only(&out);
     cfg.federation.rounds = 3;
-    cfg.runs.retain(|r| r.label() == "co_vla");
     let dp = covla_fed::privacy::DpConfig {
         clip_norm: 1.0,
         noise_multiplier: 1.0,
@@ -473,10 +479,7 @@ fn a_private_run_logs_epsilon_and_stops_at_its_budget() {
 #[test]
 fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
     let out = tmp("secagg");
-    let mut cfg = ExperimentConfig::preset("tabletop-smoke").unwrap();
-    cfg.out_dir = Some(out.clone());
-    cfg.eval.episodes_per_task = 0;
-    cfg.runs.retain(|r| r.label() == "co_vla");
+    let mut cfg = co_vla_only(&out);
     let mut sec = cfg.runs[0].clone();
     sec.secagg = Some(covla_secagg::rule::SecAggConfig {
         range: 4.0,
