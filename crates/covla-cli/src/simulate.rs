@@ -110,18 +110,7 @@ fn run_cfg(cfg: &ExperimentConfig, a: &Args) -> anyhow::Result<()> {
     if let Some(steps) = a.cross_task {
         let m = covla_runtime::cross_task::run(cfg, steps, &mut progress)
             .with_context(|| format!("cross-task matrix of `{}`", cfg.name))?;
-        let mut headers = vec!["fine-tuned on".to_owned()];
-        headers.extend((0..m.tasks.len()).map(|j| format!("t{j}")));
-        let rows: Vec<Vec<String>> = m
-            .loss
-            .iter()
-            .enumerate()
-            .map(|(i, row)| {
-                let mut r = vec![format!("t{i}")];
-                r.extend(row.iter().map(|v| format!("{v:.3}")));
-                r
-            })
-            .collect();
+        let (headers, rows) = m.table("fine-tuned on");
         let header_refs: Vec<&str> = headers.iter().map(String::as_str).collect();
         println!("{}", covla_report::text_table(&header_refs, &rows));
         println!(

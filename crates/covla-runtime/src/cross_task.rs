@@ -82,6 +82,22 @@ fn short(i: usize) -> String {
     format!("t{i}")
 }
 
+impl CrossTask {
+    /// The matrix as a table: the header (`first` then `t0`, `t1`, ...) and one row per
+    /// fine-tuned copy, losses to three decimals.
+    pub fn table(&self, first: &str) -> (Vec<String>, Vec<Vec<String>>) {
+        let mut headers = vec![first.to_owned()];
+        headers.extend((0..self.tasks.len()).map(short));
+        let row = |name: String, values: &[f64]| {
+            let mut r = vec![name];
+            r.extend(values.iter().map(|v| format!("{v:.3}")));
+            r
+        };
+        let rows = self.loss.iter().enumerate().map(|(i, l)| row(short(i), l)).collect();
+        (headers, rows)
+    }
+}
+
 fn write(m: &CrossTask) -> Result<()> {
     let report = |e: covla_report::ReportError| RuntimeError::Report(e.to_string());
     let cols: Vec<String> = (0..m.tasks.len()).map(short).collect();
@@ -90,25 +106,17 @@ fn write(m: &CrossTask) -> Result<()> {
         row_label: "fine-tuned on".into(),
         col_label: "evaluated on".into(),
         rows: cols.clone(),
-        cols: cols.clone(),
+        cols,
         values: m.loss.clone(),
     }
     .save(&m.dir.join("cross_task.png"), &m.dir.join("cross_task.svg"))
     .map_err(report)?;
     let json = serde_json::to_string_pretty(m).map_err(|e| RuntimeError::Report(e.to_string()))?;
     write_atomic(&m.dir.join("matrix.json"), json.as_bytes())?;
-    let mut headers = vec!["fine-tuned on \\ evaluated on".to_owned()];
-    headers.extend(cols.iter().cloned());
-    let mut rows: Vec<Vec<String>> = vec![{
-        let mut r = vec!["(initial policy)".to_owned()];
-        r.extend(m.initial.iter().map(|v| format!("{v:.3}")));
-        r
-    }];
-    for (i, row) in m.loss.iter().enumerate() {
-        let mut r = vec![short(i)];
-        r.extend(row.iter().map(|v| format!("{v:.3}")));
-        rows.push(r);
-    }
+    let (headers, mut rows) = m.table("fine-tuned on \\ evaluated on");
+    let mut initial = vec!["(initial policy)".to_owned()];
+    initial.extend(m.initial.iter().map(|v| format!("{v:.3}")));
+    rows.insert(0, initial);
     let mut md = format!(
         "# Cross-task loss\n\nEach row: the initial policy fine-tuned for {} steps on one \
          task's data alone; each column: its loss on a task's evaluation batch.\n\n",
