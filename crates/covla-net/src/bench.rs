@@ -194,6 +194,7 @@ async fn measure(cfg: NetBenchConfig, dir: &std::path::Path) -> Result<NetReport
             payload: payload.clone(),
             slot: 0,
             base_round: round - 1,
+            secagg: bytes::Bytes::new(),
         };
         let t0 = Instant::now();
         hub.dispatch(round, vec![("bench".to_owned(), task)])?;

@@ -9,6 +9,7 @@ use tonic::transport::Channel;
 
 use crate::auth::{BearerToken, ClientCredential};
 use crate::compress::{Compression, compress, decompress};
+use crate::hub::MAX_SECAGG_BYTES;
 use crate::hub::{Task, TaskKind};
 use crate::proto::federation as pb;
 use crate::proto::federation::federation_client::FederationClient;
@@ -172,10 +173,16 @@ impl FedClient {
         };
         let kind = match pb::TaskKind::try_from(header.kind) {
             Ok(pb::TaskKind::Stop) => return Ok(Some(Assignment::Stop)),
-            Ok(pb::TaskKind::Train) => TaskKind::Train,
-            Ok(pb::TaskKind::Eval) => TaskKind::Eval,
-            _ => return Err(NetError::Protocol(format!("unknown task kind {}", header.kind))),
-        };
+            Ok(k) => TaskKind::from_wire(k),
+            Err(_) => None,
+        }
+        .ok_or_else(|| NetError::Protocol(format!("unknown task kind {}", header.kind)))?;
+        if header.secagg.len() > MAX_SECAGG_BYTES {
+            return Err(NetError::TooLarge {
+                bytes: header.secagg.len() as u64,
+                limit: MAX_SECAGG_BYTES as u64,
+            });
+        }
         let limit = self.options.max_payload_bytes;
         let declared = header.payload_bytes;
         if declared > limit {
@@ -213,6 +220,7 @@ impl FedClient {
             payload: payload.into(),
             slot: header.slot,
             base_round: header.base_round,
+            secagg: header.secagg,
         };
         Ok(Some(Assignment::Task { round: header.round, task }))
     }

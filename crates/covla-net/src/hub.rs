@@ -84,7 +84,40 @@ pub enum TaskKind {
     Train,
     /// Evaluate, upload metrics.
     Eval,
+    /// Secure aggregation's keys phase (see [`Task::secagg`]).
+    SecAggKeys,
+    /// Secure aggregation's shares phase.
+    SecAggShares,
+    /// Secure aggregation's unmasking phase.
+    SecAggUnmask,
 }
+
+impl TaskKind {
+    pub(crate) fn wire(self) -> pb::TaskKind {
+        match self {
+            TaskKind::Train => pb::TaskKind::Train,
+            TaskKind::Eval => pb::TaskKind::Eval,
+            TaskKind::SecAggKeys => pb::TaskKind::SecaggKeys,
+            TaskKind::SecAggShares => pb::TaskKind::SecaggShares,
+            TaskKind::SecAggUnmask => pb::TaskKind::SecaggUnmask,
+        }
+    }
+
+    pub(crate) fn from_wire(k: pb::TaskKind) -> Option<Self> {
+        match k {
+            pb::TaskKind::Train => Some(TaskKind::Train),
+            pb::TaskKind::Eval => Some(TaskKind::Eval),
+            pb::TaskKind::SecaggKeys => Some(TaskKind::SecAggKeys),
+            pb::TaskKind::SecaggShares => Some(TaskKind::SecAggShares),
+            pb::TaskKind::SecaggUnmask => Some(TaskKind::SecAggUnmask),
+            pb::TaskKind::Unspecified | pb::TaskKind::Stop => None,
+        }
+    }
+}
+
+/// Largest secure-aggregation message of a task (a roster or the shares relayed to one
+/// client of 255 take under 20 KiB).
+pub const MAX_SECAGG_BYTES: usize = 256 * 1024;
 
 /// One client's work for a round.
 #[derive(Clone, Debug, PartialEq)]
@@ -102,6 +135,9 @@ pub struct Task {
     pub slot: u64,
     /// The round whose state the server holds from this client (0: none).
     pub base_round: u64,
+    /// This client's secure-aggregation message of the phase (empty: none); at most
+    /// [`MAX_SECAGG_BYTES`].
+    pub secagg: Bytes,
 }
 
 /// An accepted upload.
@@ -162,6 +198,7 @@ struct Pending {
     wire: Bytes,
     slot: u64,
     base_round: u64,
+    secagg: Bytes,
     uploading: bool,
     uploaded: bool,
 }
@@ -318,6 +355,7 @@ impl Hub {
                 wire,
                 slot: task.slot,
                 base_round: task.base_round,
+                secagg: task.secagg,
                 uploading: false,
                 uploaded: false,
             };
@@ -509,13 +547,10 @@ impl Hub {
                         deadline_unix_ms: unix_ms(task.deadline),
                         payload_bytes: task.wire.len() as u64,
                         compression: self.inner.config.compression.wire().into(),
-                        kind: match task.kind {
-                            TaskKind::Train => pb::TaskKind::Train,
-                            TaskKind::Eval => pb::TaskKind::Eval,
-                        }
-                        .into(),
+                        kind: task.kind.wire().into(),
                         slot: task.slot,
                         base_round: task.base_round,
+                        secagg: task.secagg.clone(),
                     };
                     return Ok(Some(Offer::Task { header, wire: task.wire.clone() }));
                 }
@@ -647,6 +682,12 @@ fn validate_dispatch(
         let bytes = task.payload.len() as u64;
         if bytes > max {
             return Err(NetError::TooLarge { bytes, limit: max });
+        }
+        if task.secagg.len() > MAX_SECAGG_BYTES {
+            return Err(NetError::TooLarge {
+                bytes: task.secagg.len() as u64,
+                limit: MAX_SECAGG_BYTES as u64,
+            });
         }
     }
     Ok(())

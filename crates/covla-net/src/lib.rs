@@ -157,7 +157,7 @@ pub use fed_client::{
     Assignment, BlockingFedClient, ClientOptions, FedClient, JoinInfo, upload_chunks,
 };
 pub use fed_server::serve_federation;
-pub use hub::{ClientStatus, Hub, HubConfig, Received, Task, TaskKind};
+pub use hub::{ClientStatus, Hub, HubConfig, MAX_SECAGG_BYTES, Received, Task, TaskKind};
 pub use policy::{
     ActionProvider, Actions, CameraImage, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec, Observation,
     PolicyClient, PolicyDescription, ProviderError, serve_policy, validate,
@@ -167,7 +167,7 @@ pub use transport::{
 };
 
 /// Version of the federation protocol; Join refuses clients speaking another.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;
 
 /// Default payload chunk size on both streams.
 pub const DEFAULT_CHUNK_BYTES: usize = 1 << 20;

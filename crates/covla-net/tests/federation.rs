@@ -76,6 +76,7 @@ fn task(payload: Vec<u8>, deadline: SystemTime) -> Task {
         payload: payload.into(),
         slot: 0,
         base_round: 0,
+        secagg: bytes::Bytes::new(),
     }
 }
 

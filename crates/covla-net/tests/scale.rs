@@ -80,6 +80,7 @@ async fn two_hundred_clients_share_one_broadcast() {
                     payload: model.clone(),
                     slot: i as u64,
                     base_round: round - 1,
+                    secagg: bytes::Bytes::new(),
                 };
                 (format!("site-{i}"), task)
             })

@@ -125,14 +125,50 @@ pub struct GrpcTransport<'a> {
     /// names it, so a client starts from the state the server holds from it, whatever it
     /// saved later (see [`run_client`]).
     pub client_rounds: BTreeMap<usize, u64>,
+    /// Secure aggregation of the uploads (see [`crate::secure`]); `None`: plain uploads.
+    pub secagg: Option<covla_secagg::rule::SecAggConfig>,
+    /// The hub round of each client's training task in the last exchange.
+    pub train_rounds: BTreeMap<usize, u64>,
+    /// Scalars of the last exchange for the round's record (secure aggregation's phases).
+    pub phase_metrics: BTreeMap<String, f64>,
 }
 
 impl GrpcTransport<'_> {
+    /// A transport for `ids` (by federation index) with no round done yet.
+    pub fn new(
+        server: &BlockingFederationServer,
+        ids: Vec<String>,
+        deadline: Duration,
+        min_uploads: usize,
+    ) -> GrpcTransport<'_> {
+        GrpcTransport {
+            server,
+            ids,
+            deadline,
+            min_uploads,
+            client_rounds: BTreeMap::new(),
+            secagg: None,
+            train_rounds: BTreeMap::new(),
+            phase_metrics: BTreeMap::new(),
+        }
+    }
+
     /// Records the clients whose uploads `report` aggregated.
     pub fn record(&mut self, report: &covla_fed::AggregateReport) {
         for &i in &report.participants {
-            self.client_rounds.insert(i, hub_round(report.round));
+            if let Some(&r) = self.train_rounds.get(&i) {
+                self.client_rounds.insert(i, r);
+            }
         }
+    }
+
+    /// Which of `indices` name clients that joined and are connected.
+    pub(crate) fn connected(&self, indices: impl Iterator<Item = usize>) -> Vec<usize> {
+        let status: BTreeMap<String, bool> =
+            self.server.hub().clients().into_iter().map(|c| (c.id, c.connected)).collect();
+        indices
+            .filter(|&i| self.ids.get(i).is_some_and(|id| status.get(id) == Some(&true)))
+            .collect()
     }
 }
 
@@ -142,6 +178,11 @@ impl Transport for GrpcTransport<'_> {
         round: u64,
         tasks: Vec<(usize, TaskMsg)>,
     ) -> crate::Result<Vec<(usize, std::result::Result<ResultMsg, String>)>> {
+        self.train_rounds.clear();
+        self.phase_metrics.clear();
+        if let Some(c) = self.secagg {
+            return self.exchange_secure(round, tasks, &c);
+        }
         let status: BTreeMap<String, bool> =
             self.server.hub().clients().into_iter().map(|c| (c.id, c.connected)).collect();
         let deadline = SystemTime::now() + self.deadline;
@@ -170,6 +211,7 @@ impl Transport for GrpcTransport<'_> {
                             payload: t.payload,
                             slot: i as u64,
                             base_round: self.client_rounds.get(&i).copied().unwrap_or(0),
+                            secagg: bytes::Bytes::new(),
                         },
                     ));
                 }
@@ -183,6 +225,7 @@ impl Transport for GrpcTransport<'_> {
                 self.server.collect(hr, deadline, self.min_uploads.min(sent.len())).map_err(net)?;
             for (id, r) in got {
                 if let Some(i) = sent.remove(&id) {
+                    self.train_rounds.insert(i, hr);
                     out.push((i, Ok(ResultMsg { round, payload: r.payload, metrics: r.metrics })));
                 }
             }
@@ -212,6 +255,21 @@ pub fn model_setup(cfg: &ExperimentConfig) -> crate::Result<ModelSetup> {
 /// header the names, shapes and covla's metadata take.
 pub fn payload_limit(set: &covla_params::ParamSet) -> u64 {
     set.nbytes() as u64 + 64 * 1024 + 512 * set.len() as u64
+}
+
+/// Refuses what a deployment cannot carry yet: central differential privacy under secure
+/// aggregation, whose clipping the server would have to apply to uploads it never sees.
+fn refuse_unsupported(run: &RunConfig) -> crate::Result<()> {
+    if run.secagg.is_some() && run.privacy.is_some() {
+        return Err(RuntimeError::Config(format!(
+            "run `{}`: differential privacy under secure aggregation clips each upload, which \
+             a deployed server never sees; the clients would have to clip and add noise shares \
+             (distributed DP), which covla does not do yet. Deploy one of the two, or simulate \
+             both",
+            run.label()
+        )));
+    }
+    Ok(())
 }
 
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
@@ -301,13 +359,7 @@ pub fn serve_experiment(
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
     let label = run.label();
-    if run.secagg.is_some() {
-        return Err(RuntimeError::Config(format!(
-            "run `{label}`: secure aggregation runs in `covla simulate` only; the deployment \
-             protocol has no key-exchange and unmasking phases yet"
-        ))
-        .into());
-    }
+    refuse_unsupported(run)?;
     let registry_file = RegistryFile::load(&opts.registry)?;
     // Index = the entry's slot; a revoked client's slot stays empty (it never joins).
     let ids: Vec<String> = registry_file
@@ -332,12 +384,14 @@ pub fn serve_experiment(
     let run_dir = out.join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
 
+    // A masked input is four bytes a value whatever the exchanged dtype.
+    let max_payload = payload_limit(&server_init).max(4 * server_init.numel() as u64 + 1024);
     let hub = HubConfig {
         run_id: format!("{}/{label}", cfg.name),
         // No payload in either direction is larger than the server's exchanged state (every
         // upload and broadcast is a subset of it) plus its safetensors header; a hostile
         // client cannot make the server buffer or decompress more than that.
-        max_payload_bytes: payload_limit(&server_init),
+        max_payload_bytes: max_payload,
         ..HubConfig::default()
     };
     let server = BlockingFederationServer::start(
@@ -375,8 +429,11 @@ pub fn serve_experiment(
     )));
     let rounds = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation);
     let local_steps = cfg.federation.local_steps;
+    // Under secure aggregation the transport hands the strategy what the server learns (the
+    // mean of the masked uploads), so the strategy runs without the simulation's rule.
+    let plain = RunConfig { secagg: None, ..run.clone() };
     let mut coord = Coordinator {
-        server: run.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?,
+        server: plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?,
         local_steps,
         min_clients,
     };
@@ -403,13 +460,14 @@ pub fn serve_experiment(
         MetricsLog::create(&metrics_path)
     }
     .map_err(report)?;
-    let mut transport = GrpcTransport {
-        server: &server,
-        ids: ids.clone(),
-        deadline: Duration::from_secs_f64(cfg.federation.round_deadline_s.max(1.0)),
-        min_uploads: min_clients,
-        client_rounds,
-    };
+    let mut transport = GrpcTransport::new(
+        &server,
+        ids.clone(),
+        Duration::from_secs_f64(cfg.federation.round_deadline_s.max(1.0)),
+        min_clients,
+    );
+    transport.client_rounds = client_rounds;
+    transport.secagg = run.secagg.map(|sa| covla_secagg::rule::SecAggConfig { seed: 0, ..sa });
     let t_run = Instant::now();
     let mut round = start_round;
     while round < rounds {
@@ -430,7 +488,11 @@ pub fn serve_experiment(
             round: round as u64,
             step: (round * local_steps) as u64,
             wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
-            values: round_values(&outcome),
+            values: {
+                let mut v = round_values(&outcome);
+                v.extend(std::mem::take(&mut transport.phase_metrics));
+                v
+            },
         };
         log.log(&rec).map_err(report)?;
         // Every round, whatever `runtime.checkpoint_every` says: a client can redo only the
@@ -537,11 +599,12 @@ pub struct ClientRunOptions {
     /// How long one outage may last (server down, restarting, or restarted and no longer
     /// knowing this client) before the client gives up; zero: fail at the first error.
     pub reconnect: Duration,
-    /// Fault injection for tests: on receiving its Nth task the client neither trains nor
+    /// Fault injection for tests: on receiving its Nth training task the client neither trains nor
     /// uploads, and blocks (still heartbeating) until it is killed.
     pub hang_after_task: Option<usize>,
     /// Fault injection for tests: the process exits with [`CRASH_EXIT_CODE`] at this point
-    /// of its Nth task, as a kill would stop it.
+    /// of its Nth training task (secure aggregation's other phases are not counted), as a
+    /// kill would stop it.
     pub crash_at: Option<(ClientCrash, usize)>,
     /// The federation's `meta/stats.json` (the file the server saves its processors from), so
     /// every site normalises alike; `None`: this site's own dataset's stats.
@@ -759,6 +822,7 @@ pub fn run_client(
 ) -> DeployResult<ClientSummary> {
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
+    refuse_unsupported(run)?;
     let model = model_setup(cfg)?;
     let data = ClientData::open(
         &opts.data_dir,
@@ -831,6 +895,7 @@ pub fn run_client(
     let mut answered = 0usize;
     let mut received = 0usize;
     let mut frames = Some(frames);
+    let mut phases = crate::secure::ClientPhases::default();
     loop {
         if opts.stop_after.is_some_and(|s| answered >= s) {
             return Ok(ClientSummary {
@@ -853,6 +918,45 @@ pub fn run_client(
         };
         if round == 0 {
             return Err(RuntimeError::Protocol("a task for hub round 0".into()).into());
+        }
+        let phase = matches!(
+            task.kind,
+            TaskKind::SecAggKeys | TaskKind::SecAggShares | TaskKind::SecAggUnmask
+        );
+        // A training task of a secure-aggregation session this client does not hold (it
+        // restarted mid-round) is answered empty at once, without training: the server
+        // counts it as dropped instead of waiting for the deadline.
+        let refused = if phase {
+            None
+        } else if task.secagg.is_empty() {
+            Some(Ok(()))
+        } else {
+            Some(phases.receive(&task.secagg))
+        };
+        if phase || matches!(refused, Some(Err(_))) {
+            let payload = match (phase, refused) {
+                (true, _) => phases.answer(task.kind, &task.secagg),
+                (false, Some(Err(e))) => Err(e),
+                (false, _) => Ok(Vec::new()),
+            }
+            .unwrap_or_else(|e| {
+                progress(DeployProgress::Phase(format!("round {round}: {e}; answering empty")));
+                Vec::new()
+            });
+            after_round = round;
+            match client.upload(round, &payload, &BTreeMap::new()) {
+                Ok(()) | Err(NetError::Rejected { .. }) => {}
+                Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
+                    progress(DeployProgress::Phase(format!(
+                        "round {round}: answer failed ({e}); reconnecting"
+                    )));
+                    drop(client);
+                    client = rejoin(progress)?.0;
+                    after_round = history.oldest();
+                }
+                Err(e) => return Err(e.into()),
+            }
+            continue;
         }
         received += 1;
         if opts.hang_after_task == Some(received) {
@@ -945,12 +1049,20 @@ pub fn run_client(
             n.restore(base)?;
         }
         let msg = TaskMsg {
-            round: round - 1,
+            round: if task.secagg.is_empty() {
+                round - 1
+            } else {
+                crate::secure::strategy_round(round)
+            },
             steps: task.steps as usize,
             client: n.id,
             payload: task.payload,
         };
-        let result = n.handle(&msg, &mut worker)?;
+        let result = if task.secagg.is_empty() {
+            n.handle(&msg, &mut worker)?
+        } else {
+            n.handle_with(&msg, &mut worker, |up, bc| phases.mask(up, bc))?
+        };
         crash(ClientCrash::Trained, progress);
         history.push(round, n.state()?);
         node_round = Some(round);

@@ -15,6 +15,7 @@ pub mod node;
 pub mod openloop;
 pub mod protocol;
 pub mod report;
+pub mod secure;
 pub mod seeds;
 pub mod source;
 

@@ -75,6 +75,21 @@ impl ClientNode {
     /// Runs one task on `worker`: the broadcast is decoded from bytes and the upload encoded
     /// to bytes, as over the network. On error the node's state is left as before the turn.
     pub fn handle(&mut self, task: &TaskMsg, worker: &mut DeviceWorker) -> Result<ResultMsg> {
+        self.handle_with(task, worker, |up, _| Ok((encode_upload(up), BTreeMap::new())))
+    }
+
+    /// [`ClientNode::handle`] with the upload encoded by `encode` (given the upload and the
+    /// broadcast it answers; it returns the payload and metrics to report beside it), as a
+    /// secure-aggregation round masks it. An encoding error leaves the trained state.
+    pub fn handle_with(
+        &mut self,
+        task: &TaskMsg,
+        worker: &mut DeviceWorker,
+        encode: impl FnOnce(
+            &covla_fed::Upload,
+            &covla_fed::Broadcast,
+        ) -> Result<(Vec<u8>, BTreeMap<String, f64>)>,
+    ) -> Result<ResultMsg> {
         let t0 = Instant::now();
         if task.client != self.id {
             return Err(RuntimeError::Protocol(format!(
@@ -101,8 +116,9 @@ impl ClientNode {
         self.params = worker.trainer.params().map_err(|e| RuntimeError::Train(e.to_string()))?;
         self.trainer_state = worker.trainer.trainer_state()?;
         let t2 = Instant::now();
-        let payload = encode_upload(&up);
+        let (payload, extra) = encode(&up, &bc)?;
         let mut metrics: BTreeMap<String, f64> = up.metrics.clone();
+        metrics.extend(extra);
         metrics.insert("time_train_s".into(), train_s);
         metrics.insert("time_codec_s".into(), (t1 - t0).as_secs_f64() + t2.elapsed().as_secs_f64());
         Ok(ResultMsg { round: task.round, payload, metrics })

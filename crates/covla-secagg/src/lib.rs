@@ -33,6 +33,7 @@
 //! detected (Bonawitz et al. add signatures and authenticated encryption for the active case).
 
 pub mod rule;
+pub mod session;
 
 use std::collections::BTreeMap;
 

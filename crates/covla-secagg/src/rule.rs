@@ -6,8 +6,8 @@
 //! does between machines, and every upload is replaced by z + the decoded mean, which is all
 //! the server of a deployment would learn. Uploads are weighed equally (the sum hides the
 //! sample counts' product with each update), as Co-VLA's plain mean does. In one process the
-//! simulation of course holds the plaintexts; a deployment needs the key-exchange and
-//! unmasking phases carried by the transport, which covla's gRPC protocol does not have yet.
+//! simulation of course holds the plaintexts; a deployment runs the same phases between
+//! machines ([`crate::session`], carried by covla's gRPC protocol) and gets the same sum.
 
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -46,6 +46,56 @@ impl SecAggConfig {
         }
         Ok(())
     }
+
+    /// The graph degree, threshold and encoding of a round of `n` clients: every pair unless
+    /// `degree` is set, the threshold as set (or a majority of a neighbourhood) within
+    /// `2..=m`, and the finest encoding whose sum of `n` values cannot wrap.
+    pub fn plan(&self, n: usize) -> Result<Plan, crate::SecAggError> {
+        if n < 2 {
+            return Err(crate::SecAggError::Invalid(format!(
+                "secure aggregation needs two clients, got {n}"
+            )));
+        }
+        let degree = self.degree.unwrap_or(n - 1).min(n - 1);
+        let m = crate::neighbours(0, n, degree).len();
+        let threshold = self.threshold.unwrap_or(m / 2 + 1).min(m).max(2);
+        Ok(Plan { degree, threshold, fp: FixedPoint::for_clients(n, self.range)? })
+    }
+}
+
+/// What [`SecAggConfig::plan`] decides for a round.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plan {
+    /// Neighbourhood degree.
+    pub degree: usize,
+    /// Shamir threshold.
+    pub threshold: usize,
+    /// Encoding.
+    pub fp: FixedPoint,
+}
+
+/// An upload's differences from the global model `z` as the protocol encodes them, and how
+/// many of them lie beyond `range` (the encoding clips those).
+pub fn differences(x: &[f64], z: &[f64], range: f32) -> (Vec<f32>, usize) {
+    let mut clipped = 0usize;
+    let d = x
+        .iter()
+        .zip(z)
+        .map(|(x, zi)| {
+            let d = (x - zi) as f32;
+            if d.abs() > range {
+                clipped += 1;
+            }
+            d
+        })
+        .collect();
+    (d, clipped)
+}
+
+/// The global model moved by the mean of `n` decoded differences (`sum`), which every
+/// upload of the round becomes.
+pub fn mean_around(z: &[f64], sum: &[f64], n: usize) -> Vec<f64> {
+    z.iter().zip(sum).map(|(zi, s)| zi + s / n as f64).collect()
 }
 
 /// The rule of [`SecAggServer`].
@@ -84,31 +134,15 @@ impl UploadRule for SecAggRule {
             "secure aggregation sums uploads of the global model's layout",
         )?;
         let n = uploads.len();
-        if n < 2 {
-            return Err(FedError::Config(format!("secure aggregation needs two uploads, got {n}")));
-        }
-        let degree = self.config.degree.unwrap_or(n - 1).min(n - 1);
-        let m = crate::neighbours(0, n, degree).len();
-        let t = self.config.threshold.unwrap_or(m / 2 + 1).min(m).max(2);
-        let range = self.config.range;
-        let fp = FixedPoint::for_clients(n, range)?;
+        let Plan { degree, threshold: t, fp } = self.config.plan(n)?;
         let round = inner.round();
         let mut clipped = 0usize;
         let xs: Vec<Vec<f32>> = uploads
             .iter()
             .map(|(_, u)| {
-                u.params
-                    .to_flat_f64()
-                    .iter()
-                    .zip(&z)
-                    .map(|(x, zi)| {
-                        let d = (x - zi) as f32;
-                        if d.abs() > range {
-                            clipped += 1;
-                        }
-                        d
-                    })
-                    .collect()
+                let (d, c) = differences(&u.params.to_flat_f64(), &z, self.config.range);
+                clipped += c;
+                d
             })
             .collect();
         let entropy: Vec<[u8; 96]> = uploads
@@ -124,7 +158,7 @@ impl UploadRule for SecAggRule {
             })
             .collect();
         let sum = local_round(&xs, &entropy, t, degree, round, &fp, &[])?.sum;
-        let mean: Vec<f64> = z.iter().zip(&sum).map(|(zi, s)| zi + s / n as f64).collect();
+        let mean = mean_around(&z, &sum, n);
         for (_, u) in uploads.iter_mut() {
             u.params = u.params.with_flat_f64(&mean)?;
             u.num_samples = 1;

@@ -46,7 +46,7 @@ pub struct TaskRequest {
     pub after_round: u64,
 }
 /// Describes the task whose payload follows.
-#[derive(Clone, Copy, PartialEq, Eq, Hash, ::prost::Message)]
+#[derive(Clone, PartialEq, Eq, Hash, ::prost::Message)]
 pub struct TaskHeader {
     /// The round this task belongs to.
     #[prost(uint64, tag = "1")]
@@ -74,6 +74,11 @@ pub struct TaskHeader {
     /// start this task from its state after that round, whatever it saved later.
     #[prost(uint64, tag = "8")]
     pub base_round: u64,
+    /// This client's message of the round's secure-aggregation phase (empty in a run without):
+    /// the session to open, the roster, the shares relayed to it (on the TRAIN task, whose
+    /// upload is then the masked input), or the survivors. Opaque to this protocol.
+    #[prost(bytes = "bytes", tag = "9")]
+    pub secagg: ::prost::bytes::Bytes,
 }
 /// One message of the NextTask stream: the header first, then data chunks.
 #[derive(Clone, PartialEq, Eq, Hash, ::prost::Message)]
@@ -182,6 +187,13 @@ pub enum TaskKind {
     Eval = 2,
     /// The run is over: the client should leave.
     Stop = 3,
+    /// Secure aggregation, keys phase: open the session `secagg` names and upload the public keys.
+    SecaggKeys = 4,
+    /// Secure aggregation, shares phase: from the roster in `secagg`, upload the encrypted shares.
+    SecaggShares = 5,
+    /// Secure aggregation, unmasking phase: for the survivors in `secagg`, upload the shares that
+    /// remove their self-masks and the dropped clients' pair masks.
+    SecaggUnmask = 6,
 }
 impl TaskKind {
     /// String value of the enum field names used in the ProtoBuf definition.
@@ -194,6 +206,9 @@ impl TaskKind {
             Self::Train => "TASK_KIND_TRAIN",
             Self::Eval => "TASK_KIND_EVAL",
             Self::Stop => "TASK_KIND_STOP",
+            Self::SecaggKeys => "TASK_KIND_SECAGG_KEYS",
+            Self::SecaggShares => "TASK_KIND_SECAGG_SHARES",
+            Self::SecaggUnmask => "TASK_KIND_SECAGG_UNMASK",
         }
     }
     /// Creates an enum from field names used in the ProtoBuf definition.
@@ -203,6 +218,9 @@ impl TaskKind {
             "TASK_KIND_TRAIN" => Some(Self::Train),
             "TASK_KIND_EVAL" => Some(Self::Eval),
             "TASK_KIND_STOP" => Some(Self::Stop),
+            "TASK_KIND_SECAGG_KEYS" => Some(Self::SecaggKeys),
+            "TASK_KIND_SECAGG_SHARES" => Some(Self::SecaggShares),
+            "TASK_KIND_SECAGG_UNMASK" => Some(Self::SecaggUnmask),
             _ => None,
         }
     }

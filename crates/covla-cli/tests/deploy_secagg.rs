@@ -1,0 +1,254 @@
+//! Secure aggregation deployed: `covla server` and three `covla client` processes on loopback
+//! over TLS run the keys, shares, masked-input and unmasking phases as hub tasks. The server
+//! learns only the sum, which is exact in the fixed-point ring, so the deployed model is the
+//! simulation's bit for bit, even when a round is lost and retried; a client lost after the
+//! shares is recovered from the others' shares.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use common::{
+    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, pki, s, start_server,
+    tempdir, tensors,
+};
+
+const RUN: &str = "co_vla_secagg";
+
+fn write_experiment(path: &Path, out_dir: &Path) {
+    std::fs::write(
+        path,
+        format!(
+            "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+             [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
+             [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n\
+             [[runs]]\nlabel = \"{RUN}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
+             secagg = {{ range = 1.0 }}\n",
+            s(out_dir)
+        ),
+    )
+    .unwrap();
+}
+
+struct Setup {
+    dir: PathBuf,
+    exp: PathBuf,
+    reg: PathBuf,
+    cert: PathBuf,
+    key: PathBuf,
+    data: PathBuf,
+}
+
+/// The rounds' logged values (one JSON object a line).
+fn rounds(metrics: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(metrics)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+/// A server and three clients; the clients in `crash` exit after training their first
+/// round (before its masked input) and are started again on their state folders. Returns
+/// the server's run folder.
+fn deploy(ctx: &Setup, tag: &str, crash: &[usize]) -> PathBuf {
+    deploy_run(ctx, tag, RUN, 3, crash)
+}
+
+/// [`deploy`] of run `run` with `n` clients.
+fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> PathBuf {
+    let out = ctx.dir.join(tag);
+    let (mut server, port) = start_server(&[
+        "--config",
+        s(&ctx.exp),
+        "--run",
+        run,
+        "--bind",
+        "127.0.0.1:0",
+        "--tls-cert",
+        s(&ctx.cert),
+        "--tls-key",
+        s(&ctx.key),
+        "--registry",
+        s(&ctx.reg),
+        "--out",
+        s(&out),
+        "--join-timeout-s",
+        "300",
+    ]);
+    let args = |i: usize| -> Vec<String> {
+        let cred = credential_for_port(&ctx.dir, tag, i, port);
+        let state = ctx.dir.join(format!("{tag}-state-{i}"));
+        [
+            "client",
+            "--credentials",
+            s(&cred),
+            "--config",
+            s(&ctx.exp),
+            "--run",
+            run,
+            "--data",
+            s(&ctx.data),
+            "--task",
+            &i.to_string(),
+            "--state",
+            s(&state),
+            "--reconnect-s",
+            "60",
+        ]
+        .iter()
+        .map(|a| (*a).to_owned())
+        .collect()
+    };
+    let spawn = |name: &str, a: &[String]| {
+        Proc::spawn(name, &a.iter().map(String::as_str).collect::<Vec<_>>())
+    };
+    let mut clients: Vec<Proc> = (0..n)
+        .map(|i| {
+            let mut a = args(i);
+            if crash.contains(&i) {
+                a.extend(["--crash-at".to_owned(), "trained:1".to_owned()]);
+            }
+            spawn(&format!("client {i}"), &a)
+        })
+        .collect();
+    let limit = Duration::from_secs(600);
+    for &i in crash {
+        assert!(!clients[i].wait_for(limit), "client {i} did not crash:\n{}", clients[i].output());
+        clients[i] = spawn(&format!("client {i} again"), &args(i));
+    }
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(c.wait_for(limit), "client {i} failed:\n{}", c.output());
+    }
+    assert!(server.wait_for(Duration::from_secs(120)), "the server failed:\n{}", server.output());
+    for &i in crash {
+        assert!(
+            clients[i].printed("no session open"),
+            "restarted client {i} did not refuse the session it lost:\n{}",
+            clients[i].output()
+        );
+    }
+    out.join("runs").join(run)
+}
+
+#[test]
+fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
+    let dir = tempdir("deploy-secagg");
+    let sim_out = dir.join("sim");
+    let exp = dir.join("exp.toml");
+    write_experiment(&exp, &sim_out);
+    let out = covla(&["simulate", "--config", s(&exp)]);
+    assert!(out.status.success(), "simulate: {}", String::from_utf8_lossy(&out.stderr));
+    let want = tensors(&sim_out.join("runs").join(RUN).join("policy/model.safetensors"));
+    let (ca, cert, key) = pki(&dir);
+    let reg = issue_credentials(&dir, &ca, 3);
+    let data = sim_out.join("data").join("spatial");
+    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data };
+
+    // Two of three clients lost before their masked inputs: one survivor is below the
+    // threshold of two, so round 1 fails and is tried again with fresh keys once they are
+    // back; each starts the retry from the state the server holds, so the model is the
+    // simulation's.
+    let run = deploy(&ctx, "retry", &[1, 2]);
+    assert_same_tensors(&run.join("policy/model.safetensors"), &want);
+    let log = rounds(&run.join("metrics.jsonl"));
+    assert_eq!(log.len(), 2);
+    assert_eq!(log[0]["secagg_attempts"], 2.0, "{:?}", log[0]);
+    assert_eq!(log[0]["participants"], 3.0);
+    assert_eq!(log[1]["secagg_attempts"], 1.0);
+    for phase in ["keys", "shares", "train", "unmask", "server"] {
+        let t = log[1][format!("time_secagg_{phase}_s")].as_f64().unwrap();
+        assert!(t.is_finite() && t >= 0.0, "{phase}: {t}");
+    }
+
+    // One client lost after the shares: its pair masks are rebuilt from the two survivors'
+    // shares and round 1 aggregates their mean; it is back for round 2.
+    let run = deploy(&ctx, "dropout", &[2]);
+    let log = rounds(&run.join("metrics.jsonl"));
+    assert_eq!(log[0]["secagg_attempts"], 1.0, "{:?}", log[0]);
+    assert_eq!(log[0]["secagg_dropped"], 1.0);
+    assert_eq!(log[0]["participants"], 2.0);
+    assert_eq!(log[1]["participants"], 3.0);
+    assert_eq!(log[1]["secagg_dropped"], 0.0);
+    for (name, _, shape, bytes) in tensors(&run.join("policy/model.safetensors")) {
+        let n: usize = shape.iter().product();
+        let finite = match bytes.len() / n.max(1) {
+            4 => {
+                bytes.chunks_exact(4).all(|b| f32::from_le_bytes(b.try_into().unwrap()).is_finite())
+            }
+            2 => bytes.chunks_exact(2).all(|b| {
+                f32::from_bits(u32::from(u16::from_le_bytes([b[0], b[1]])) << 16).is_finite()
+            }),
+            w => panic!("{name}: {w}-byte elements"),
+        };
+        assert!(finite, "{name} is not finite");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Median of `v`.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// The README's measurement of what secure aggregation adds to a deployed round: the main
+/// job's model and data (tiny SmolVLA, ten spatial clients of 20 demonstrations, batch 16, 10
+/// local steps) without its pretraining stage, four rounds plain and four under SecAgg, one
+/// process per client on this machine.
+#[test]
+#[ignore = "a measurement (eleven processes, minutes): cargo test -p covla-cli --test deploy_secagg -- --ignored --nocapture"]
+fn secure_aggregation_overhead_per_deployed_round() {
+    let dir = tempdir("secagg-overhead");
+    let sim_out = dir.join("sim");
+    let exp = dir.join("exp.toml");
+    std::fs::write(
+        &exp,
+        format!(
+            "name = \"secagg-overhead\"\nout_dir = {:?}\n\n\
+             [data]\nsource = \"tabletop\"\nsuite = \"spatial\"\nepisodes_per_task = 20\n\
+             resolution = 64\nheldout_fraction = 0.1\nloader_workers = 0\n\n[model]\npreset = \"tiny\"\n\n\
+             [train]\nbatch_size = 16\nlr = 1e-3\n\n[eval]\nepisodes_per_task = 0\n\n\
+             [runtime]\ndevices = [\"cpu\"]\nthreads = 1\n\n\
+             [federation]\nrounds = 4\nlocal_steps = 10\nmin_clients = 10\nround_deadline_s = 600\n\n\
+             [[runs]]\nlabel = \"plain\"\nstrategy = {{ name = \"co_vla\", rho = 0.1, alpha = 1.8 }}\n\n\
+             [[runs]]\nlabel = \"secagg\"\nstrategy = {{ name = \"co_vla\", rho = 0.1, alpha = 1.8 }}\n\
+             secagg = {{ range = 1.0 }}\n",
+            s(&sim_out)
+        ),
+    )
+    .unwrap();
+    let out = covla(&["simulate", "--config", s(&exp)]);
+    assert!(out.status.success(), "simulate: {}", String::from_utf8_lossy(&out.stderr));
+    let (ca, cert, key) = pki(&dir);
+    let reg = issue_credentials(&dir, &ca, 10);
+    let data = sim_out.join("data").join("spatial");
+    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data };
+    let mut seconds = Vec::new();
+    for run in ["plain", "secagg"] {
+        let folder = deploy_run(&ctx, run, run, 10, &[]);
+        let log = rounds(&folder.join("metrics.jsonl"));
+        let wall: Vec<f64> = log.iter().map(|r| r["wall_s"].as_f64().unwrap()).collect();
+        // Round 1 includes the clients' first model load: the later rounds are the steady state.
+        let per_round: Vec<f64> = wall.windows(2).map(|w| w[1] - w[0]).collect();
+        let m = median(per_round.clone());
+        println!("{run}: seconds per round after the first {per_round:.3?}, median {m:.3}");
+        if run == "secagg" {
+            for phase in ["keys", "shares", "train", "unmask", "server"] {
+                let key = format!("time_secagg_{phase}_s");
+                let t = median(log[1..].iter().map(|r| r[&key].as_f64().unwrap()).collect());
+                println!("  {key}: median {t:.4}");
+            }
+        }
+        seconds.push(m);
+    }
+    println!(
+        "secure aggregation / plain, seconds per round: {:.3} / {:.3} = {:.3}",
+        seconds[1],
+        seconds[0],
+        seconds[1] / seconds[0]
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
