@@ -16,6 +16,11 @@ use common::{
 };
 
 const RUN: &str = "co_vla_secagg";
+/// Distributed DP without noise (clipping only): deterministic, so the deployment must give
+/// the simulation's model.
+const DP: &str = "co_vla_secagg_clip";
+/// Distributed DP with noise: each deployed client draws its share from the OS.
+const DP_NOISE: &str = "co_vla_secagg_dp";
 
 fn write_experiment(path: &Path, out_dir: &Path) {
     std::fs::write(
@@ -25,7 +30,11 @@ fn write_experiment(path: &Path, out_dir: &Path) {
              [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
              [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n\
              [[runs]]\nlabel = \"{RUN}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
-             secagg = {{ range = 1.0 }}\n",
+             secagg = {{ range = 1.0 }}\n\n\
+             [[runs]]\nlabel = \"{DP}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
+             secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.0 }}\n\n\
+             [[runs]]\nlabel = \"{DP_NOISE}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
+             secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.5 }}\n",
             s(out_dir)
         ),
     )
@@ -185,6 +194,28 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         };
         assert!(finite, "{name} is not finite");
     }
+
+    // Distributed DP: the clients clip (and noise) their own differences before masking.
+    let run = deploy_run(&ctx, "clip", DP, 3, &[]);
+    assert_same_tensors(
+        &run.join("policy/model.safetensors"),
+        &tensors(&sim_out.join("runs").join(DP).join("policy/model.safetensors")),
+    );
+    let log = rounds(&run.join("metrics.jsonl"));
+    assert!(log.iter().all(|r| r["dp_clipped_fraction"] == 1.0), "{log:?}");
+    let run = deploy_run(&ctx, "dp", DP_NOISE, 3, &[]);
+    let log = rounds(&run.join("metrics.jsonl"));
+    let eps: Vec<f64> = log.iter().map(|r| r["dp_epsilon"].as_f64().unwrap()).collect();
+    assert!(eps[0] > 0.0 && eps[1] > eps[0] && eps[1].is_finite(), "{eps:?}");
+    let sim_eps: Vec<f64> = rounds(&sim_out.join("runs").join(DP_NOISE).join("metrics.jsonl"))
+        .iter()
+        .map(|r| r["dp_epsilon"].as_f64().unwrap())
+        .collect();
+    assert_eq!(eps, sim_eps, "the deployment accounts as the simulation does");
+    // Each client's noise is its own secret: not the simulation's seeded draw.
+    let noisy = tensors(&run.join("policy/model.safetensors"));
+    let seeded = tensors(&sim_out.join("runs").join(DP_NOISE).join("policy/model.safetensors"));
+    assert!(noisy.iter().zip(&seeded).any(|(a, b)| a.3 != b.3), "deployed noise is the seeded one");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

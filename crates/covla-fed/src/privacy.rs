@@ -200,6 +200,57 @@ impl DpRule {
     }
 }
 
+impl Accountant {
+    /// ε after round `round + 1`, or an error when `config.max_epsilon` forbids that round.
+    pub fn check_budget(&self, config: &DpConfig, round: u64) -> Result<f64, FedError> {
+        let after = self.epsilon(round + 1, config.delta);
+        if let Some(max) = config.max_epsilon
+            && after > max
+        {
+            return Err(FedError::Config(format!(
+                "privacy budget: round {} would spend epsilon {after:.3} > max_epsilon {max} \
+                 (delta {})",
+                round + 1,
+                config.delta
+            )));
+        }
+        Ok(after)
+    }
+}
+
+/// The noise stream of `client` in `round` under `seed` (a simulation's; a deployed client
+/// draws its own from the OS, so that no one else can subtract it).
+pub fn noise_rng(seed: u64, round: u64, client: usize) -> StdRng {
+    StdRng::seed_from_u64(
+        seed ^ round.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ (client as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F),
+    )
+}
+
+/// One upload made private around the global model `z`: z + clip(x − z) + `std`·N(0, 1) per
+/// coordinate, with clip(d) = d·min(1, C/‖d‖); returns the values, ‖x − z‖ and whether it
+/// was clipped.
+pub fn privatize(
+    x: &[f64],
+    z: &[f64],
+    clip_norm: f64,
+    std: f64,
+    rng: &mut impl rand::Rng,
+) -> (Vec<f64>, f64, bool) {
+    let norm = sq_dist(x, z).sqrt();
+    let clipped = norm > clip_norm;
+    let s = if clipped { clip_norm / norm } else { 1.0 };
+    let out = x
+        .iter()
+        .zip(z)
+        .map(|(xi, zi)| {
+            let e: f64 = if std > 0.0 { StandardNormal.sample(rng) } else { 0.0 };
+            zi + (xi - zi) * s + std * e
+        })
+        .collect();
+    (out, norm, clipped)
+}
+
 impl UploadRule for DpRule {
     /// Refuses a round past the ε budget, then clips and noises every upload.
     fn apply(
@@ -208,45 +259,18 @@ impl UploadRule for DpRule {
         uploads: &mut [(usize, Upload)],
     ) -> Result<std::collections::BTreeMap<String, f64>, FedError> {
         let round = inner.round();
-        let after = self.epsilon(round + 1);
-        if let Some(max) = self.config.max_epsilon
-            && after > max
-        {
-            return Err(FedError::Config(format!(
-                "privacy budget: round {} would spend epsilon {after:.3} > max_epsilon {max} \
-                 (delta {})",
-                round + 1,
-                self.config.delta
-            )));
-        }
+        let after = self.accountant.check_budget(&self.config, round)?;
         let n = uploads.len();
         let z = align_to_global(inner, uploads, "privacy clips uploads around the global model")?;
         let c = self.config.clip_norm;
         let std = self.config.noise_multiplier * c / (n.max(1) as f64).sqrt();
         let (mut clipped, mut norms) = (0usize, 0.0);
         for (i, up) in uploads.iter_mut() {
-            let x = up.params.to_flat_f64();
-            let norm = sq_dist(&x, &z).sqrt();
+            let mut rng = noise_rng(self.config.seed, round, *i);
+            let (out, norm, was_clipped) =
+                privatize(&up.params.to_flat_f64(), &z, c, std, &mut rng);
             norms += norm;
-            let s = if norm > c {
-                clipped += 1;
-                c / norm
-            } else {
-                1.0
-            };
-            let mut rng = StdRng::seed_from_u64(
-                self.config.seed
-                    ^ round.wrapping_mul(0x9E37_79B9_7F4A_7C15)
-                    ^ (*i as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F),
-            );
-            let out: Vec<f64> = x
-                .iter()
-                .zip(&z)
-                .map(|(xi, zi)| {
-                    let e: f64 = if std > 0.0 { StandardNormal.sample(&mut rng) } else { 0.0 };
-                    zi + (xi - zi) * s + std * e
-                })
-                .collect();
+            clipped += usize::from(was_clipped);
             up.params = up.params.with_flat_f64(&out)?;
             up.num_samples = 1;
         }

@@ -397,8 +397,9 @@ impl RunConfig {
         })
     }
 
-    /// The server half of the run's strategy, behind its robust rule, its secure aggregation
-    /// and its privacy (applied first)
+    /// The server half of the run's strategy, behind its robust rule and its privacy:
+    /// central DP, or with secure aggregation the protocol with each client's noise share
+    /// inside it (distributed DP)
     /// (`participation`: the fraction of clients per round, the accountant's sampling rate;
     /// `seed`: the noise's).
     pub fn server(
@@ -408,23 +409,21 @@ impl RunConfig {
         participation: f64,
         seed: u64,
     ) -> std::result::Result<Box<dyn covla_fed::ServerStrategy>, covla_fed::FedError> {
-        let mut s = covla_fed::robust::RobustServer::wrap(
+        let s = covla_fed::robust::RobustServer::wrap(
             self.strategy.server(init, clients)?,
             self.robust,
         )?;
-        if let Some(sa) = self.secagg {
-            s = Box::new(covla_secagg::rule::wrap(
+        let dp = self.privacy.map(|dp| covla_fed::privacy::DpConfig { seed: dp.seed ^ seed, ..dp });
+        Ok(match (self.secagg, dp) {
+            // Under secure aggregation each client clips and adds its noise share before
+            // masking (distributed DP), inside the protocol.
+            (Some(sa), dp) => Box::new(covla_secagg::rule::wrap_private(
                 s,
                 covla_secagg::rule::SecAggConfig { seed: sa.seed ^ seed, ..sa },
-            )?);
-        }
-        Ok(match self.privacy {
-            None => s,
-            Some(dp) => Box::new(covla_fed::privacy::DpServer::new(
-                s,
-                covla_fed::privacy::DpConfig { seed: dp.seed ^ seed, ..dp },
-                participation,
+                dp.map(|d| (d, participation)),
             )?),
+            (None, Some(dp)) => Box::new(covla_fed::privacy::DpServer::new(s, dp, participation)?),
+            (None, None) => s,
         })
     }
 

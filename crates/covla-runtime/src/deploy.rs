@@ -131,6 +131,9 @@ pub struct GrpcTransport<'a> {
     pub train_rounds: BTreeMap<usize, u64>,
     /// Scalars of the last exchange for the round's record (secure aggregation's phases).
     pub phase_metrics: BTreeMap<String, f64>,
+    /// Distributed DP under secure aggregation: the run's settings and accountant (the
+    /// clients clip and add the noise; the server accounts for it).
+    pub dp: Option<(covla_fed::privacy::DpConfig, covla_fed::privacy::Accountant)>,
 }
 
 impl GrpcTransport<'_> {
@@ -150,6 +153,7 @@ impl GrpcTransport<'_> {
             secagg: None,
             train_rounds: BTreeMap::new(),
             phase_metrics: BTreeMap::new(),
+            dp: None,
         }
     }
 
@@ -257,21 +261,6 @@ pub fn payload_limit(set: &covla_params::ParamSet) -> u64 {
     set.nbytes() as u64 + 64 * 1024 + 512 * set.len() as u64
 }
 
-/// Refuses what a deployment cannot carry yet: central differential privacy under secure
-/// aggregation, whose clipping the server would have to apply to uploads it never sees.
-fn refuse_unsupported(run: &RunConfig) -> crate::Result<()> {
-    if run.secagg.is_some() && run.privacy.is_some() {
-        return Err(RuntimeError::Config(format!(
-            "run `{}`: differential privacy under secure aggregation clips each upload, which \
-             a deployed server never sees; the clients would have to clip and add noise shares \
-             (distributed DP), which covla does not do yet. Deploy one of the two, or simulate \
-             both",
-            run.label()
-        )));
-    }
-    Ok(())
-}
-
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
 pub fn find_run<'a>(cfg: &'a ExperimentConfig, label: &str) -> crate::Result<&'a RunConfig> {
     let run = cfg.runs.iter().find(|r| r.label() == label).ok_or_else(|| {
@@ -359,7 +348,6 @@ pub fn serve_experiment(
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
     let label = run.label();
-    refuse_unsupported(run)?;
     let registry_file = RegistryFile::load(&opts.registry)?;
     // Index = the entry's slot; a revoked client's slot stays empty (it never joins).
     let ids: Vec<String> = registry_file
@@ -430,8 +418,14 @@ pub fn serve_experiment(
     let rounds = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation);
     let local_steps = cfg.federation.local_steps;
     // Under secure aggregation the transport hands the strategy what the server learns (the
-    // mean of the masked uploads), so the strategy runs without the simulation's rule.
-    let plain = RunConfig { secagg: None, ..run.clone() };
+    // mean of the masked uploads), so the strategy runs without the simulation's rule; with
+    // privacy too, the clients clip and add the noise (distributed DP) and the transport
+    // accounts for it.
+    let plain = RunConfig {
+        secagg: None,
+        privacy: if run.secagg.is_some() { None } else { run.privacy },
+        ..run.clone()
+    };
     let mut coord = Coordinator {
         server: plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?,
         local_steps,
@@ -468,6 +462,12 @@ pub fn serve_experiment(
     );
     transport.client_rounds = client_rounds;
     transport.secagg = run.secagg.map(|sa| covla_secagg::rule::SecAggConfig { seed: 0, ..sa });
+    if run.secagg.is_some() {
+        transport.dp = run.privacy.map(|dp| {
+            let q = cfg.federation.participation.clamp(f64::MIN_POSITIVE, 1.0);
+            (dp, covla_fed::privacy::Accountant::new(q, dp.noise_multiplier))
+        });
+    }
     let t_run = Instant::now();
     let mut round = start_round;
     while round < rounds {
@@ -822,7 +822,6 @@ pub fn run_client(
 ) -> DeployResult<ClientSummary> {
     nn::set_num_threads(cfg.runtime.threads.max(1));
     let run = find_run(cfg, run_label)?;
-    refuse_unsupported(run)?;
     let model = model_setup(cfg)?;
     let data = ClientData::open(
         &opts.data_dir,
@@ -895,7 +894,7 @@ pub fn run_client(
     let mut answered = 0usize;
     let mut received = 0usize;
     let mut frames = Some(frames);
-    let mut phases = crate::secure::ClientPhases::default();
+    let mut phases = crate::secure::ClientPhases::new(run.privacy);
     loop {
         if opts.stop_after.is_some_and(|s| answered >= s) {
             return Ok(ClientSummary {

@@ -25,10 +25,11 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant, SystemTime};
 
 use bytes::Bytes;
+use covla_fed::privacy::DpConfig;
 use covla_fed::{Broadcast, Upload};
 use covla_net::{NetError, Received, Task, TaskKind};
 use covla_params::st::Limits;
-use covla_secagg::rule::{SecAggConfig, differences, mean_around};
+use covla_secagg::rule::{NoiseShare, SecAggConfig, mean_around, prepare};
 use covla_secagg::session::{self, ClientSession, ServerSession};
 
 use crate::deploy::GrpcTransport;
@@ -169,6 +170,9 @@ impl GrpcTransport<'_> {
         config: &SecAggConfig,
     ) -> std::result::Result<Outcome, Attempt> {
         let retry = |m: String| Err(Attempt::Retry(m));
+        if let Some((dp, acc)) = &self.dp {
+            acc.check_budget(dp, round).map_err(|e| Attempt::Fatal(e.into()))?;
+        }
         let short = SystemTime::now() + PHASE_DEADLINE.min(self.deadline);
         let live = self.connected(tasks.keys().copied());
         if live.len() < 2 {
@@ -298,6 +302,7 @@ impl GrpcTransport<'_> {
         let mean = mean_around(&z.params.to_flat_f64(), &sum, survivors.len());
         let params = z.params.with_flat_f64(&mean).map_err(RuntimeError::from)?;
         let server_s = t.elapsed().as_secs_f64();
+        let out_metrics: Vec<BTreeMap<String, f64>> = metrics.values().cloned().collect();
         let mut out: Outcome = Vec::new();
         for (pos, &i) in members.iter().enumerate() {
             let Some(m) = metrics.remove(&i).filter(|_| masked.contains_key(&pos)) else {
@@ -314,6 +319,13 @@ impl GrpcTransport<'_> {
         for &i in tasks.keys().filter(|i| !members.contains(i)) {
             out.push((i, Err("not in the secure aggregation (no keys)".into())));
         }
+        if let Some((dp, acc)) = &self.dp {
+            let k = survivors.len() as f64;
+            let sum = |key: &str| metrics_sum(&out_metrics, key);
+            self.phase_metrics.insert("dp_epsilon".into(), acc.epsilon(round + 1, dp.delta));
+            self.phase_metrics.insert("dp_clipped_fraction".into(), sum("dp_clipped") / k);
+            self.phase_metrics.insert("dp_mean_update_norm".into(), sum("dp_update_norm") / k);
+        }
         let pm = &mut self.phase_metrics;
         pm.insert("secagg_clients".into(), members.len() as f64);
         pm.insert("secagg_dropped".into(), (members.len() - survivors.len()) as f64);
@@ -326,6 +338,10 @@ impl GrpcTransport<'_> {
         out.sort_by_key(|(i, _)| *i);
         Ok(out)
     }
+}
+
+fn metrics_sum(all: &[BTreeMap<String, f64>], key: &str) -> f64 {
+    all.iter().filter_map(|m| m.get(key)).sum()
 }
 
 /// The global model every task's broadcast carries, which the clients' differences are
@@ -356,6 +372,9 @@ fn global_of(tasks: &[(usize, TaskMsg)]) -> Result<Broadcast> {
 #[derive(Debug, Default)]
 pub struct ClientPhases {
     session: Option<ClientSession>,
+    /// The client's own privacy settings (distributed DP when set): it trusts its own
+    /// configuration, not the server, for the noise it adds.
+    dp: Option<DpConfig>,
 }
 
 impl ClientPhases {
@@ -397,19 +416,40 @@ impl ClientPhases {
         self.current()?.receive(msg).map_err(secagg_err("secure aggregation"))
     }
 
-    /// The masked input of `up`'s differences from the broadcast's global model, with the
-    /// count of values the encoding clipped.
+    /// The masked input of `up`'s differences from the broadcast's global model (clipped and
+    /// with this client's noise share under distributed DP, drawn from the OS), with the count
+    /// of values the encoding clipped and, under DP, the update's norm.
     pub fn mask(
         &mut self,
         up: &Upload,
         bc: &Broadcast,
     ) -> Result<(Vec<u8>, BTreeMap<String, f64>)> {
+        let ctx = "secure aggregation";
         let spec = bc.params.spec();
         let x = up.params.clone().into_order(&spec, "the upload under secure aggregation")?;
+        let dp = self.dp;
         let s = self.current()?;
-        let range = s.encoding().map_err(secagg_err("secure aggregation"))?.range;
-        let (d, clipped) = differences(&x.to_flat_f64(), &bc.params.to_flat_f64(), range);
-        let y = s.mask(&d).map_err(secagg_err("secure aggregation"))?;
-        Ok((y, BTreeMap::from([("secagg_clipped_values".to_owned(), clipped as f64)])))
+        let range = s.encoding().map_err(secagg_err(ctx))?.range;
+        let threshold = s.threshold().map_err(secagg_err(ctx))?;
+        let mut rng = match dp {
+            Some(_) => Some(session::os_rng().map_err(secagg_err(ctx))?),
+            None => None,
+        };
+        let share = dp.as_ref().map(|config| NoiseShare { config, threshold });
+        let p = prepare(&x.to_flat_f64(), &bc.params.to_flat_f64(), range, share.zip(rng.as_mut()));
+        let y = s.mask(&p.values).map_err(secagg_err(ctx))?;
+        let mut m = BTreeMap::from([("secagg_clipped_values".to_owned(), p.clipped_values as f64)]);
+        if dp.is_some() {
+            m.insert("dp_update_norm".to_owned(), p.norm);
+            m.insert("dp_clipped".to_owned(), f64::from(u8::from(p.norm_clipped)));
+        }
+        Ok((y, m))
+    }
+}
+
+impl ClientPhases {
+    /// A client with no session yet, under distributed DP when `dp` is set.
+    pub fn new(dp: Option<DpConfig>) -> Self {
+        Self { session: None, dp }
     }
 }

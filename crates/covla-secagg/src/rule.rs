@@ -12,7 +12,9 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
+use covla_fed::privacy::{Accountant, DpConfig, noise_rng, privatize};
 use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule, align_to_global};
+use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
 use crate::{FixedPoint, kdf, local_round};
@@ -74,22 +76,70 @@ pub struct Plan {
     pub fp: FixedPoint,
 }
 
-/// An upload's differences from the global model `z` as the protocol encodes them, and how
-/// many of them lie beyond `range` (the encoding clips those).
-pub fn differences(x: &[f64], z: &[f64], range: f32) -> (Vec<f32>, usize) {
-    let mut clipped = 0usize;
-    let d = x
+/// One upload prepared for masking: its differences from the global model as the protocol
+/// encodes them, and what distributed DP did to it.
+#[derive(Debug, Clone)]
+pub struct Prepared {
+    /// x − z (after DP's clipping and noise share), as f32.
+    pub values: Vec<f32>,
+    /// Values beyond the encoding's range (the encoding clips them).
+    pub clipped_values: usize,
+    /// ‖x − z‖ before DP's clipping (0 without DP).
+    pub norm: f64,
+    /// Whether DP's clipping scaled the upload.
+    pub norm_clipped: bool,
+}
+
+/// Client-level DP inside the protocol (distributed DP): each client clips its difference
+/// from the global model to `config.clip_norm` and adds its own share of the noise,
+/// N(0, σ²C²/t) per coordinate for the session's threshold t. Any t or more survivors' shares
+/// sum to at least the Gaussian mechanism's noise σC, so the accountant's ε holds whoever
+/// drops; with all n present the noise is √(n/t) times that. The server never sees an
+/// unnoised upload, nor the noise of any one client.
+#[derive(Debug, Clone, Copy)]
+pub struct NoiseShare<'a> {
+    /// The run's privacy settings.
+    pub config: &'a DpConfig,
+    /// The session's threshold.
+    pub threshold: usize,
+}
+
+impl NoiseShare<'_> {
+    /// Standard deviation of one client's share: σC/√t.
+    pub fn std(&self) -> f64 {
+        self.config.noise_multiplier * self.config.clip_norm / (self.threshold.max(1) as f64).sqrt()
+    }
+}
+
+/// Prepares upload `x` around the global model `z` for an encoding of `range`, through
+/// distributed DP when `dp` is set (its noise drawn from `rng`).
+pub fn prepare(
+    x: &[f64],
+    z: &[f64],
+    range: f32,
+    dp: Option<(NoiseShare<'_>, &mut StdRng)>,
+) -> Prepared {
+    let (private, norm, norm_clipped) = match dp {
+        Some((share, rng)) => {
+            let (v, norm, c) = privatize(x, z, share.config.clip_norm, share.std(), rng);
+            (Some(v), norm, c)
+        }
+        None => (None, 0.0, false),
+    };
+    let x = private.as_deref().unwrap_or(x);
+    let mut clipped_values = 0usize;
+    let values = x
         .iter()
         .zip(z)
         .map(|(x, zi)| {
             let d = (x - zi) as f32;
             if d.abs() > range {
-                clipped += 1;
+                clipped_values += 1;
             }
             d
         })
         .collect();
-    (d, clipped)
+    Prepared { values, clipped_values, norm, norm_clipped }
 }
 
 /// The global model moved by the mean of `n` decoded differences (`sum`), which every
@@ -101,6 +151,7 @@ pub fn mean_around(z: &[f64], sum: &[f64], n: usize) -> Vec<f64> {
 /// The rule of [`SecAggServer`].
 pub struct SecAggRule {
     config: SecAggConfig,
+    dp: Option<(DpConfig, Accountant)>,
 }
 
 /// A server strategy whose round mean goes through secure aggregation.
@@ -111,8 +162,30 @@ pub fn wrap(
     inner: Box<dyn ServerStrategy>,
     config: SecAggConfig,
 ) -> Result<SecAggServer, FedError> {
+    wrap_private(inner, config, None)
+}
+
+/// `inner` behind secure aggregation with distributed DP ([`NoiseShare`]) when `dp` is set
+/// (its settings, and the fraction of clients per round for the accountant).
+pub fn wrap_private(
+    inner: Box<dyn ServerStrategy>,
+    config: SecAggConfig,
+    dp: Option<(DpConfig, f64)>,
+) -> Result<SecAggServer, FedError> {
     config.validate()?;
-    Ok(RuledServer::with_rule(inner, SecAggRule { config }))
+    let dp = match dp {
+        Some((d, q)) => {
+            d.validate()?;
+            if !(q > 0.0 && q <= 1.0) {
+                return Err(FedError::Config(format!(
+                    "privacy: sampling rate {q} must be in (0, 1]"
+                )));
+            }
+            Some((d, Accountant::new(q, d.noise_multiplier)))
+        }
+        None => None,
+    };
+    Ok(RuledServer::with_rule(inner, SecAggRule { config, dp }))
 }
 
 impl From<crate::SecAggError> for FedError {
@@ -136,15 +209,32 @@ impl UploadRule for SecAggRule {
         let n = uploads.len();
         let Plan { degree, threshold: t, fp } = self.config.plan(n)?;
         let round = inner.round();
-        let mut clipped = 0usize;
+        let mut metrics = BTreeMap::new();
+        if let Some((dp, acc)) = &self.dp {
+            metrics.insert("dp_epsilon".to_owned(), acc.check_budget(dp, round)?);
+        }
+        let (mut clipped, mut norms, mut norm_clipped) = (0usize, 0.0, 0usize);
         let xs: Vec<Vec<f32>> = uploads
             .iter()
-            .map(|(_, u)| {
-                let (d, c) = differences(&u.params.to_flat_f64(), &z, self.config.range);
-                clipped += c;
-                d
+            .map(|(i, u)| {
+                let mut rng = self.dp.as_ref().map(|(dp, _)| noise_rng(dp.seed, round, *i));
+                let share = self.dp.as_ref().map(|(config, _)| NoiseShare { config, threshold: t });
+                let p = prepare(
+                    &u.params.to_flat_f64(),
+                    &z,
+                    self.config.range,
+                    share.zip(rng.as_mut()),
+                );
+                clipped += p.clipped_values;
+                norms += p.norm;
+                norm_clipped += usize::from(p.norm_clipped);
+                p.values
             })
             .collect();
+        if self.dp.is_some() {
+            metrics.insert("dp_clipped_fraction".to_owned(), norm_clipped as f64 / n as f64);
+            metrics.insert("dp_mean_update_norm".to_owned(), norms / n as f64);
+        }
         let entropy: Vec<[u8; 96]> = uploads
             .iter()
             .map(|(id, _)| {
@@ -163,10 +253,9 @@ impl UploadRule for SecAggRule {
             u.params = u.params.with_flat_f64(&mean)?;
             u.num_samples = 1;
         }
-        Ok(BTreeMap::from([
-            ("secagg_bits".to_owned(), f64::from(fp.bits)),
-            ("secagg_clipped_values".to_owned(), clipped as f64),
-            ("time_secagg_s".to_owned(), start.elapsed().as_secs_f64()),
-        ]))
+        metrics.insert("secagg_bits".to_owned(), f64::from(fp.bits));
+        metrics.insert("secagg_clipped_values".to_owned(), clipped as f64);
+        metrics.insert("time_secagg_s".to_owned(), start.elapsed().as_secs_f64());
+        Ok(metrics)
     }
 }

@@ -158,6 +158,15 @@ pub fn os_entropy() -> Result<[u8; 96]> {
     Ok(e)
 }
 
+/// A noise stream seeded from the operating system's CSPRNG (a deployed client's DP noise,
+/// which no one else can regenerate).
+pub fn os_rng() -> Result<rand::rngs::StdRng> {
+    let mut seed = [0u8; 32];
+    getrandom::fill(&mut seed)
+        .map_err(|err| SecAggError::Invalid(format!("the OS random source failed: {err}")))?;
+    Ok(<rand::rngs::StdRng as rand::SeedableRng>::from_seed(seed))
+}
+
 /// The keys phase's message to every client: the session id.
 pub fn begin(session: u64) -> Vec<u8> {
     header(Kind::Begin, session)
@@ -222,6 +231,16 @@ impl ClientSession {
     /// The session id.
     pub fn session(&self) -> u64 {
         self.session
+    }
+
+    /// The session's Shamir threshold (known from the roster).
+    pub fn threshold(&self) -> Result<usize> {
+        self.client.as_ref().map(|c| c.threshold).ok_or_else(|| {
+            SecAggError::Invalid(format!(
+                "session {}: no threshold before the roster",
+                self.session
+            ))
+        })
     }
 
     /// The encoding the server announced with the shares (phase 3a).

@@ -242,3 +242,56 @@ fn a_sparse_graph_sums_exactly_and_recovers_dropouts_from_neighbours() {
     let far = covla_secagg::EncryptedShare { from: 9, to: 0, ciphertext: vec![0; 66] };
     assert!(c.receive(&[far]).unwrap_err().to_string().contains("not a neighbour"));
 }
+
+/// Distributed DP inside the protocol (`rule::wrap_private`): each client clips its difference
+/// from z to C and adds N(0, σ²C²/t); the round's mean then carries noise of standard deviation
+/// σC·√(n/t)/n per coordinate (any t survivors' shares already reach σC), and an upload far
+/// from z moves the mean by at most C/n.
+#[test]
+fn distributed_dp_noise_shares_sum_to_the_mechanisms_noise() {
+    use covla_fed::{ClientInfo, DType, Data, ParamSet, Role, Upload};
+    let (n, d, t) = (5usize, 20_000usize, 3usize);
+    let (clip, sigma) = (2.0, 1.5);
+    let mut z = ParamSet::new();
+    z.insert("w", vec![d], Role::Full, Data::from_f64(DType::F32, &vec![0.25; d])).unwrap();
+    let infos = vec![ClientInfo { num_samples: 10 }; n];
+    let inner =
+        covla_fed::StrategyConfig::FedAvg { persist_optimizer: false }.server(&z, &infos).unwrap();
+    let dp = covla_fed::privacy::DpConfig {
+        clip_norm: clip,
+        noise_multiplier: sigma,
+        delta: 1e-5,
+        max_epsilon: None,
+        seed: 3,
+    };
+    let config =
+        covla_secagg::rule::SecAggConfig { range: 16.0, threshold: Some(t), degree: None, seed: 1 };
+    let mut server = covla_secagg::rule::wrap_private(inner, config, Some((dp, 1.0))).unwrap();
+    // Client 0 uploads z + 100 on every coordinate (norm 100·√d, clipped to C); the others z.
+    let uploads: Vec<(usize, Upload)> = (0..n)
+        .map(|i| {
+            let v = if i == 0 { 100.25 } else { 0.25 };
+            let mut p = ParamSet::new();
+            p.insert("w", vec![d], Role::Full, Data::from_f64(DType::F32, &vec![v; d])).unwrap();
+            (i, Upload { round: 0, params: p, num_samples: 10, metrics: Default::default() })
+        })
+        .collect();
+    let report = covla_fed::ServerStrategy::aggregate(&mut server, uploads).unwrap();
+    assert_eq!(report.metrics["dp_clipped_fraction"], 1.0 / n as f64);
+    let eps = report.metrics["dp_epsilon"];
+    let want_eps = covla_fed::privacy::Accountant::new(1.0, sigma).epsilon(1, 1e-5);
+    assert_eq!(eps, want_eps);
+    let g = covla_fed::ServerStrategy::global(&server).to_flat_f64();
+    let shift: Vec<f64> = g.iter().map(|v| v - 0.25).collect();
+    let mean = shift.iter().sum::<f64>() / d as f64;
+    let var = shift.iter().map(|s| (s - mean).powi(2)).sum::<f64>() / (d - 1) as f64;
+    let want_std = sigma * clip * (n as f64 / t as f64).sqrt() / n as f64;
+    // The clipped upload moves every coordinate by C/√d/n.
+    let want_mean = clip / (d as f64).sqrt() / n as f64;
+    println!(
+        "mean shift {mean:.5} (want {want_mean:.5}), std {:.5} (want {want_std:.5})",
+        var.sqrt()
+    );
+    assert!((var.sqrt() / want_std - 1.0).abs() < 0.03, "std {} vs {want_std}", var.sqrt());
+    assert!((mean - want_mean).abs() < 4.0 * want_std / (d as f64).sqrt(), "{mean} vs {want_mean}");
+}
