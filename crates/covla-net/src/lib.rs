@@ -27,8 +27,8 @@
 //!    buffer (the same broadcast for everyone) are compressed and held once
 //!    ([`Hub::held_task_bytes`]), and only the clients given a task are woken.
 //! 2. Each client's pending `NextTask(after_round = r - 1)` returns: a `TaskHeader` chunk
-//!    (`round, steps, deadline_unix_ms, payload_bytes, compression, kind, slot, base_round`),
-//!    then the payload in
+//!    (`round, steps, deadline_unix_ms, payload_bytes, compression, kind, slot, base_round,
+//!    secagg`), then the payload in
 //!    chunks of [`HubConfig::chunk_bytes`] (1 MiB by default, [`MAX_CHUNK_BYTES`] at most). A
 //!    long poll that finds nothing within [`HubConfig::long_poll`] ends with an empty stream
 //!    and the client asks again, so idle middleboxes never see a call open for long.
@@ -37,6 +37,12 @@
 //! 4. [`Hub::collect`] returns as soon as every dispatched client has uploaded, or at the
 //!    deadline with what arrived (an error below `min_uploads`); the round is then closed.
 //! 5. [`Hub::stop`] ends the run: every client's `NextTask` returns STOP.
+//!
+//! Secure aggregation adds three task kinds (`SECAGG_KEYS`, `SECAGG_SHARES`,
+//! `SECAGG_UNMASK`), each a hub round of its own, and `TaskHeader.secagg`: the client's own
+//! message of the phase (at most [`MAX_SECAGG_BYTES`]), also on the TRAIN task between them,
+//! whose upload is then the masked input. This crate moves those bytes like the payload and
+//! never reads them (covla-secagg does).
 //!
 //! ## Limits the server enforces on an upload
 //!

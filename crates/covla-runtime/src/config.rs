@@ -357,9 +357,11 @@ pub struct RunConfig {
     pub privacy: Option<covla_fed::privacy::DpConfig>,
     /// Secure aggregation of each round's mean (`{ range = 1.0, threshold = 6 }`): the
     /// uploads' differences from the global model, clipped per value to `range`, are
-    /// encoded, masked and unmasked as the protocol does (`covla_secagg`), in one process;
-    /// `secagg_bits`, `secagg_clipped_values` and `time_secagg_s` are logged per round. With
-    /// `privacy` the DP noise is added first. Simulation only: `covla server` refuses it.
+    /// encoded, masked and unmasked as the protocol does (`covla_secagg`), in one process
+    /// under `covla simulate`, between the machines of a deployment (`crate::secure`);
+    /// `secagg_bits`, `secagg_clipped_values` and the phases' times are logged per round.
+    /// With `privacy` too, each client clips and adds its own noise share before masking
+    /// (distributed DP, `covla_secagg::rule::NoiseShare`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub secagg: Option<covla_secagg::rule::SecAggConfig>,
 }

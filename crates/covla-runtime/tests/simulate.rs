@@ -486,6 +486,7 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
         threshold: None,
         degree: None,
         seed: 0,
+        graph: Default::default(),
     });
     cfg.runs.push(sec);
     cfg.validate("test").unwrap();
@@ -509,6 +510,7 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
         threshold: Some(2),
         degree: Some(2),
         seed: 0,
+        graph: Default::default(),
     });
     both.runs[0].privacy = Some(covla_fed::privacy::DpConfig {
         clip_norm: 1.0,

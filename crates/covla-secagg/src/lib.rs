@@ -2,8 +2,9 @@
 //! server learns the sum of the surviving clients' vectors and nothing else about any one of
 //! them, and up to `n − t` clients may drop out after uploading their keys. Every pair is
 //! masked by default; [`Client::sparse`] restricts masks and shares to a neighbourhood of a
-//! given degree, as SecAgg+ (Bell et al. 2020) does, on a fixed ring ([`neighbours`]) where
-//! SecAgg+ draws a random graph, so a round costs O(degree) per client.
+//! given degree, as SecAgg+ (Bell et al. 2020) does: a Harary graph (a ring, [`neighbours`])
+//! whose labels are randomly permuted each round ([`Graph::random`]), so a round costs
+//! O(degree) per client.
 //!
 //! One round, with `n` clients and threshold `t`:
 //!
@@ -182,6 +183,68 @@ pub fn neighbours(id: usize, n: usize, degree: usize) -> Vec<usize> {
     v
 }
 
+/// Who masks with and shares to whom in a round: SecAgg+'s Harary graph of a degree on `n`
+/// clients, with its labels permuted ([`Graph::random`]: SecAgg+'s random graph, from a
+/// public seed both sides know) or not ([`Graph::ring`]). Every neighbourhood has the same
+/// size, and j is i's neighbour exactly when i is j's.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Graph {
+    n: usize,
+    degree: usize,
+    /// Ring position of each client, and the client at each ring position.
+    position: Vec<usize>,
+    client_at: Vec<usize>,
+}
+
+impl Graph {
+    /// The ring: client i sits at position i.
+    pub fn ring(n: usize, degree: usize) -> Self {
+        Self { n, degree, position: (0..n).collect(), client_at: (0..n).collect() }
+    }
+
+    /// The ring with clients placed by a Fisher-Yates shuffle drawn from `seed` (ChaCha20
+    /// under a hash of it), as SecAgg+ samples its graph afresh each round.
+    pub fn random(n: usize, degree: usize, seed: u64) -> Self {
+        let key = kdf("covla-secagg graph", &(n as u64).to_le_bytes(), seed);
+        let words = prg(&key, 2 * n.max(1));
+        let mut client_at: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            let r = (u64::from(words[2 * i]) << 32) | u64::from(words[2 * i + 1]);
+            // The modulo bias of a 64-bit draw over at most 255 clients is below 2^-56.
+            client_at.swap(i, (r % (i as u64 + 1)) as usize);
+        }
+        let mut position = vec![0; n];
+        for (p, &c) in client_at.iter().enumerate() {
+            position[c] = p;
+        }
+        Self { n, degree, position, client_at }
+    }
+
+    /// Clients in the graph.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether the graph has no clients.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// Client `id`'s neighbourhood, itself included, sorted.
+    pub fn neighbours(&self, id: usize) -> Vec<usize> {
+        let Some(&p) = self.position.get(id) else { return Vec::new() };
+        let mut v: Vec<usize> =
+            neighbours(p, self.n, self.degree).into_iter().map(|q| self.client_at[q]).collect();
+        v.sort_unstable();
+        v
+    }
+
+    /// The size of every neighbourhood (itself included).
+    pub fn neighbourhood(&self) -> usize {
+        neighbours(0, self.n, self.degree).len()
+    }
+}
+
 /// Splits 64 bytes of entropy into the client's secrets.
 fn secrets(entropy: &[u8; 96]) -> ([u8; 32], [u8; 32], [u8; 32]) {
     let mut c = [0u8; 32];
@@ -219,16 +282,31 @@ impl Client {
         entropy: &[u8; 96],
         degree: usize,
     ) -> Result<Self> {
+        Self::in_graph(id, &Graph::ring(n, degree), threshold, round, entropy)
+    }
+
+    /// As [`Client::new`] in `graph` (see [`Graph`]): masks and shares only with its
+    /// neighbours, so a round costs O(degree) per client instead of O(n); the threshold
+    /// counts shares among the neighbourhood.
+    pub fn in_graph(
+        id: usize,
+        graph: &Graph,
+        threshold: usize,
+        round: u64,
+        entropy: &[u8; 96],
+    ) -> Result<Self> {
+        let n = graph.len();
         if id >= n || threshold < 2 || threshold > n || n > 255 {
             return bad(format!(
                 "client {id} of {n} with threshold {threshold} (need 2 <= t <= n <= 255)"
             ));
         }
-        let near = neighbours(id, n, degree);
+        let near = graph.neighbours(id);
         if threshold > near.len() {
             return bad(format!(
-                "threshold {threshold} exceeds the {} clients of a degree-{degree} neighbourhood",
-                near.len()
+                "threshold {threshold} exceeds the {} clients of a degree-{} neighbourhood",
+                near.len(),
+                graph.degree
             ));
         }
         let (c, s, b) = secrets(entropy);
@@ -367,7 +445,7 @@ pub struct Server {
     threshold: usize,
     round: u64,
     keys: BTreeMap<usize, Keys>,
-    degree: usize,
+    graph: Graph,
 }
 
 /// Rebuilds a 32-byte secret from the answers' shares of it, or fails below the threshold.
@@ -403,6 +481,17 @@ impl Server {
         keys: BTreeMap<usize, Keys>,
         degree: usize,
     ) -> Result<Self> {
+        let graph = Graph::ring(keys.len(), degree);
+        Self::in_graph(threshold, round, keys, graph)
+    }
+
+    /// As [`Server::new`] for clients in `graph` ([`Client::in_graph`]).
+    pub fn in_graph(
+        threshold: usize,
+        round: u64,
+        keys: BTreeMap<usize, Keys>,
+        graph: Graph,
+    ) -> Result<Self> {
         let n = keys.len();
         if threshold < 2 || threshold > n {
             return bad(format!("threshold {threshold} for {n} clients"));
@@ -410,7 +499,10 @@ impl Server {
         if keys.keys().copied().ne(0..n) {
             return bad("clients must be numbered 0..n".into());
         }
-        Ok(Self { n, threshold, round, keys, degree })
+        if graph.len() != n {
+            return bad(format!("a graph of {} clients for {n} clients' keys", graph.len()));
+        }
+        Ok(Self { n, threshold, round, keys, graph })
     }
 
     /// The sum of the survivors' vectors (`masked`: survivor -> y_i), from the survivors'
@@ -450,7 +542,7 @@ impl Server {
         for &d in self.keys.keys().filter(|d| !masked.contains_key(d)) {
             let shares = answers.values().filter_map(|a| a.s_shares.get(&d));
             let s_d = StaticSecret::from(recover(self.threshold, shares)?);
-            for j in neighbours(d, self.n, self.degree) {
+            for j in self.graph.neighbours(d) {
                 let Some(k) = self.keys.get(&j).filter(|_| j != d && masked.contains_key(&j))
                 else {
                     continue;
@@ -479,26 +571,29 @@ pub struct LocalRound {
 }
 
 /// Runs round `round` for `inputs.len()` clients (client i seeded with `entropy[i]`, which a
-/// deployment draws from the OS) with threshold `threshold` in the graph of `degree`
-/// (`n - 1`: every pair); the clients in `dropped` vanish
-/// after the shares and before their masked input.
+/// deployment draws from the OS) with threshold `threshold` in `graph`; the clients in
+/// `dropped` vanish after the shares and before their masked input.
 pub fn local_round(
     inputs: &[Vec<f32>],
     entropy: &[[u8; 96]],
     threshold: usize,
-    degree: usize,
+    graph: &Graph,
     round: u64,
     fp: &FixedPoint,
     dropped: &[usize],
 ) -> Result<LocalRound> {
     let n = inputs.len();
-    if entropy.len() != n {
-        return bad(format!("{} entropy blocks for {n} clients", entropy.len()));
+    if entropy.len() != n || graph.len() != n {
+        return bad(format!(
+            "{} entropy blocks and a graph of {} for {n} clients",
+            entropy.len(),
+            graph.len()
+        ));
     }
     let t = std::time::Instant::now();
     let mut cs = Vec::with_capacity(n);
     for (i, e) in entropy.iter().enumerate() {
-        cs.push(Client::sparse(i, n, threshold, round, e, degree)?);
+        cs.push(Client::in_graph(i, graph, threshold, round, e)?);
     }
     let keys: BTreeMap<_, _> = cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
     let mut relay = Vec::new();
@@ -520,7 +615,8 @@ pub fn local_round(
     let answers: BTreeMap<usize, Unmasking> =
         survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
     let t = std::time::Instant::now();
-    let sum = Server::sparse(threshold, round, keys, degree)?.aggregate(&masked, &answers, fp)?;
+    let sum = Server::in_graph(threshold, round, keys, graph.clone())?
+        .aggregate(&masked, &answers, fp)?;
     Ok(LocalRound { sum, setup_s, mask_s, server_s: t.elapsed().as_secs_f64() })
 }
 
@@ -555,7 +651,8 @@ pub mod bench {
     }
 
     /// Times `repeats` rounds of `clients` clients with `params` values each, threshold
-    /// `threshold` in the graph of `degree`, `dropped` clients vanishing after the shares.
+    /// `threshold` in SecAgg+'s random graph of `degree` (every pair at `clients - 1`),
+    /// `dropped` clients vanishing after the shares.
     pub fn round(
         params: usize,
         clients: usize,
@@ -585,7 +682,8 @@ pub mod bench {
                 })
                 .collect();
             let dropped_ids: Vec<usize> = (0..dropped).collect();
-            let out = local_round(&xs, &entropy, threshold, degree, r, &fp, &dropped_ids)?;
+            let graph = super::Graph::random(clients, degree, r);
+            let out = local_round(&xs, &entropy, threshold, &graph, r, &fp, &dropped_ids)?;
             setup.push(out.setup_s);
             mask.push(median(out.mask_s));
             server.push(out.server_s);

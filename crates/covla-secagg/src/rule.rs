@@ -17,7 +17,7 @@ use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule, align
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
-use crate::{FixedPoint, kdf, local_round};
+use crate::{FixedPoint, Graph, kdf, local_round};
 
 /// Secure-aggregation settings of a run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -35,6 +35,20 @@ pub struct SecAggConfig {
     /// Seed of the clients' key material (a deployment draws it from the OS).
     #[serde(default)]
     pub seed: u64,
+    /// How the neighbourhoods of `degree` are drawn.
+    #[serde(default)]
+    pub graph: GraphKind,
+}
+
+/// How a sparse round's neighbourhoods are drawn ([`crate::Graph`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GraphKind {
+    /// SecAgg+'s: the Harary graph with its labels permuted afresh each round.
+    #[default]
+    Random,
+    /// The Harary graph on the clients' own order, the same every round.
+    Ring,
 }
 
 impl SecAggConfig {
@@ -59,9 +73,14 @@ impl SecAggConfig {
             )));
         }
         let degree = self.degree.unwrap_or(n - 1).min(n - 1);
-        let m = crate::neighbours(0, n, degree).len();
+        let m = Graph::ring(n, degree).neighbourhood();
         let threshold = self.threshold.unwrap_or(m / 2 + 1).min(m).max(2);
-        Ok(Plan { degree, threshold, fp: FixedPoint::for_clients(n, self.range)? })
+        Ok(Plan {
+            degree,
+            threshold,
+            fp: FixedPoint::for_clients(n, self.range)?,
+            graph: self.graph,
+        })
     }
 }
 
@@ -74,6 +93,19 @@ pub struct Plan {
     pub threshold: usize,
     /// Encoding.
     pub fp: FixedPoint,
+    /// How the neighbourhoods are drawn.
+    pub graph: GraphKind,
+}
+
+impl Plan {
+    /// The round's graph on `n` clients; a random one is drawn from `seed` (the round, or a
+    /// deployment's session), which both sides know.
+    pub fn graph(&self, n: usize, seed: u64) -> Graph {
+        match self.graph {
+            GraphKind::Random => Graph::random(n, self.degree, seed),
+            GraphKind::Ring => Graph::ring(n, self.degree),
+        }
+    }
 }
 
 /// One upload prepared for masking: its differences from the global model as the protocol
@@ -207,7 +239,8 @@ impl UploadRule for SecAggRule {
             "secure aggregation sums uploads of the global model's layout",
         )?;
         let n = uploads.len();
-        let Plan { degree, threshold: t, fp } = self.config.plan(n)?;
+        let plan = self.config.plan(n)?;
+        let (t, fp) = (plan.threshold, plan.fp);
         let round = inner.round();
         let mut metrics = BTreeMap::new();
         if let Some((dp, acc)) = &self.dp {
@@ -247,7 +280,7 @@ impl UploadRule for SecAggRule {
                 e
             })
             .collect();
-        let sum = local_round(&xs, &entropy, t, degree, round, &fp, &[])?.sum;
+        let sum = local_round(&xs, &entropy, t, &plan.graph(n, round), round, &fp, &[])?.sum;
         let mean = mean_around(&z, &sum, n);
         for (_, u) in uploads.iter_mut() {
             u.params = u.params.with_flat_f64(&mean)?;

@@ -5,7 +5,7 @@
 //! | phase | server → client i | client i → server |
 //! |---|---|---|
 //! | keys | [`begin`]: the session id | [`ClientSession::begin`]: i's two public keys |
-//! | shares | [`ServerSession::roster`]: i's position, n, t, degree, every client's keys | [`ClientSession::share`]: i's encrypted shares, one per neighbour |
+//! | shares | [`ServerSession::roster`]: i's position, n, t, degree, the graph's kind, every client's keys | [`ClientSession::share`]: i's encrypted shares, one per neighbour |
 //! | masked input | [`ServerSession::masking`]: the encoding and the shares addressed to i | [`ClientSession::mask`]: y_i |
 //! | unmasking | [`ServerSession::survivors`]: who uploaded y | [`ClientSession::unmask`]: the shares that rebuild the survivors' self-masks and the dropped clients' pair keys |
 //!
@@ -20,10 +20,10 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use crate::rule::SecAggConfig;
+use crate::rule::{GraphKind, SecAggConfig};
 use crate::{
-    Client, EncryptedShare, FixedPoint, Keys, Result, SHARE_LEN, SecAggError, Server, Unmasking,
-    bad, neighbours,
+    Client, EncryptedShare, FixedPoint, Graph, Keys, Result, SHARE_LEN, SecAggError, Server,
+    Unmasking, bad,
 };
 
 const MAGIC: &[u8; 4] = b"CSA1";
@@ -257,6 +257,11 @@ impl ClientSession {
         }
         let mut r = Reader::open(msg, Kind::Roster, self.session)?;
         let (index, threshold, degree) = (r.u16()?, r.u16()?, r.u16()?);
+        let random = match r.u8()? {
+            0 => false,
+            1 => true,
+            k => return bad(format!("session {}: graph kind {k}", self.session)),
+        };
         let n = r.count(64)?;
         let mut keys = BTreeMap::new();
         for i in 0..n {
@@ -271,7 +276,10 @@ impl ClientSession {
                 self.session
             ));
         }
-        let mut client = Client::sparse(index, n, threshold, self.session, &self.entropy, degree)?;
+        // A random graph is drawn from the session id, which both sides know.
+        let graph =
+            if random { Graph::random(n, degree, self.session) } else { Graph::ring(n, degree) };
+        let mut client = Client::in_graph(index, &graph, threshold, self.session, &self.entropy)?;
         let shares = client.share(&keys)?;
         let mut out = header(Kind::Shares, self.session);
         out.extend(u16_of(shares.len(), "share count")?);
@@ -400,6 +408,8 @@ pub struct ServerSession {
     session: u64,
     threshold: usize,
     degree: usize,
+    graph: Graph,
+    random: bool,
     fp: FixedPoint,
     keys: BTreeMap<usize, Keys>,
     /// Recipient -> (sender, ciphertext).
@@ -429,6 +439,8 @@ impl ServerSession {
             session,
             threshold: plan.threshold,
             degree: plan.degree,
+            graph: plan.graph(keys.len(), session),
+            random: plan.graph == GraphKind::Random,
             fp: plan.fp,
             keys: keys.into_iter().enumerate().collect(),
             relay: BTreeMap::new(),
@@ -462,6 +474,7 @@ impl ServerSession {
         out.extend(u16_of(position, "position")?);
         out.extend(u16_of(self.threshold, "threshold")?);
         out.extend(u16_of(self.degree, "degree")?);
+        out.push(u8::from(self.random));
         out.extend(u16_of(self.keys.len(), "client count")?);
         for k in self.keys.values() {
             out.extend(k.c_pk);
@@ -484,10 +497,8 @@ impl ServerSession {
             got.push((to, r.take(CIPHER_LEN)?.to_vec()));
         }
         r.end()?;
-        let expected: BTreeSet<usize> = neighbours(position, self.keys.len(), self.degree)
-            .into_iter()
-            .filter(|&j| j != position)
-            .collect();
+        let expected: BTreeSet<usize> =
+            self.graph.neighbours(position).into_iter().filter(|&j| j != position).collect();
         let to: BTreeSet<usize> = got.iter().map(|(j, _)| *j).collect();
         if to != expected || to.len() != got.len() {
             return bad(format!(
@@ -581,7 +592,7 @@ impl ServerSession {
         masked: &BTreeMap<usize, Vec<u32>>,
         answers: &BTreeMap<usize, Unmasking>,
     ) -> Result<Vec<f64>> {
-        Server::sparse(self.threshold, self.session, self.keys.clone(), self.degree)?
+        Server::in_graph(self.threshold, self.session, self.keys.clone(), self.graph.clone())?
             .aggregate(masked, answers, &self.fp)
     }
 }
@@ -600,7 +611,13 @@ mod tests {
     }
 
     fn config() -> SecAggConfig {
-        SecAggConfig { range: 1.0, threshold: None, degree: None, seed: 0 }
+        SecAggConfig {
+            range: 1.0,
+            threshold: None,
+            degree: Some(2),
+            seed: 0,
+            graph: GraphKind::Random,
+        }
     }
 
     /// Runs the phases over bytes for `n` clients, `dropped` vanishing after the shares.
@@ -664,7 +681,7 @@ mod tests {
         assert!(c.share(&server.roster(1).unwrap()).unwrap_err().to_string().contains("position"));
         // A roster declaring more clients than it carries.
         let mut r = server.roster(0).unwrap();
-        r[19] = 200;
+        r[20] = 200;
         assert!(c.share(&r).unwrap_err().to_string().contains("does not hold"));
         // Masking before the shares, and a replayed key.
         assert!(c.mask(&[0.0]).is_err());

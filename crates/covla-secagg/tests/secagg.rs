@@ -190,8 +190,13 @@ fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_flo
     let infos: Vec<covla_fed::ClientInfo> =
         p.samples.iter().map(|&s| covla_fed::ClientInfo { num_samples: s }).collect();
     let inner = cfg.server(&p.init(covla_fed::DType::F64), &infos).unwrap();
-    let config =
-        covla_secagg::rule::SecAggConfig { range: 64.0, threshold: None, degree: None, seed: 1 };
+    let config = covla_secagg::rule::SecAggConfig {
+        range: 64.0,
+        threshold: None,
+        degree: None,
+        seed: 1,
+        graph: Default::default(),
+    };
     let server = Box::new(covla_secagg::rule::wrap(inner, config).unwrap());
     let clients = (0..n).map(|i| cfg.client(i).unwrap()).collect();
     let trainers = p.trainers(LocalSolver::Exact, covla_fed::DType::F64);
@@ -223,8 +228,9 @@ fn a_sparse_graph_sums_exactly_and_recovers_dropouts_from_neighbours() {
     let xs = inputs(n, 300);
     let fp = FixedPoint::for_clients(n, 1.0).unwrap();
     let entropy: Vec<[u8; 96]> = (0..n).map(|i| entropy(i, 5)).collect();
+    let ring = covla_secagg::Graph::ring(n, degree);
     for dropped in [vec![], vec![4], vec![0, 10, 11]] {
-        let out = covla_secagg::local_round(&xs, &entropy, t, degree, 5, &fp, &dropped).unwrap();
+        let out = covla_secagg::local_round(&xs, &entropy, t, &ring, 5, &fp, &dropped).unwrap();
         let survivors: Vec<usize> = (0..n).filter(|i| !dropped.contains(i)).collect();
         let want = plain_sum(&xs, &survivors);
         let worst = out.sum.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
@@ -232,7 +238,7 @@ fn a_sparse_graph_sums_exactly_and_recovers_dropouts_from_neighbours() {
     }
     // Four neighbours of client 0 gone (its neighbourhood keeps 3 < t shares of b_0): fails.
     let gone = vec![1, 2, 18, 19];
-    let out = covla_secagg::local_round(&xs, &entropy, t, degree, 5, &fp, &gone);
+    let out = covla_secagg::local_round(&xs, &entropy, t, &ring, 5, &fp, &gone);
     assert!(matches!(out, Err(SecAggError::BelowThreshold { .. })), "{out:?}");
     let mut c = Client::sparse(0, n, t, 5, &entropy[0], degree).unwrap();
     let keys: BTreeMap<_, _> = (0..n)
@@ -241,6 +247,37 @@ fn a_sparse_graph_sums_exactly_and_recovers_dropouts_from_neighbours() {
     c.share(&keys).unwrap();
     let far = covla_secagg::EncryptedShare { from: 9, to: 0, ciphertext: vec![0; 66] };
     assert!(c.receive(&[far]).unwrap_err().to_string().contains("not a neighbour"));
+}
+
+/// SecAgg+'s random graph: each round's permutation keeps every neighbourhood at degree + 1
+/// and symmetric, differs between seeds, and the sum stays exact with dropouts.
+#[test]
+fn a_random_graph_is_regular_symmetric_fresh_per_round_and_sums_exactly() {
+    use covla_secagg::Graph;
+    let (n, degree, t) = (20usize, 6usize, 4usize);
+    let a = Graph::random(n, degree, 5);
+    for i in 0..n {
+        let ni = a.neighbours(i);
+        assert_eq!(ni.len(), degree + 1, "client {i}: {ni:?}");
+        assert!(ni.contains(&i));
+        for &j in &ni {
+            assert!(a.neighbours(j).contains(&i), "{j} is {i}'s neighbour, not the reverse");
+        }
+    }
+    assert_ne!(a, Graph::random(n, degree, 6), "two rounds drew the same graph");
+    assert_eq!(a, Graph::random(n, degree, 5), "one seed gave two graphs");
+    assert_ne!(a.neighbours(0), Graph::ring(n, degree).neighbours(0));
+    assert_eq!(Graph::random(5, 6, 1).neighbours(3), vec![0, 1, 2, 3, 4]);
+    let xs = inputs(n, 300);
+    let fp = FixedPoint::for_clients(n, 1.0).unwrap();
+    let entropy: Vec<[u8; 96]> = (0..n).map(|i| entropy(i, 5)).collect();
+    for dropped in [vec![], vec![4], vec![0, 10, 11]] {
+        let out = covla_secagg::local_round(&xs, &entropy, t, &a, 5, &fp, &dropped).unwrap();
+        let survivors: Vec<usize> = (0..n).filter(|i| !dropped.contains(i)).collect();
+        let want = plain_sum(&xs, &survivors);
+        let worst = out.sum.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst <= n as f64 * fp.step_error(), "dropped {dropped:?}: {worst}");
+    }
 }
 
 /// Distributed DP inside the protocol (`rule::wrap_private`): each client clips its difference
@@ -264,8 +301,13 @@ fn distributed_dp_noise_shares_sum_to_the_mechanisms_noise() {
         max_epsilon: None,
         seed: 3,
     };
-    let config =
-        covla_secagg::rule::SecAggConfig { range: 16.0, threshold: Some(t), degree: None, seed: 1 };
+    let config = covla_secagg::rule::SecAggConfig {
+        range: 16.0,
+        threshold: Some(t),
+        degree: None,
+        seed: 1,
+        graph: Default::default(),
+    };
     let mut server = covla_secagg::rule::wrap_private(inner, config, Some((dp, 1.0))).unwrap();
     // Client 0 uploads z + 100 on every coordinate (norm 100·√d, clipped to C); the others z.
     let uploads: Vec<(usize, Upload)> = (0..n)
