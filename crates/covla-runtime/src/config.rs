@@ -599,6 +599,13 @@ impl ExperimentConfig {
                 |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
             if let Some(sa) = &r.secagg {
                 sa.validate().map_err(|e| at(e.to_string()))?;
+                if r.robust != covla_fed::robust::RobustRule::None {
+                    return Err(at(format!(
+                        "robust = {} needs each client's upload, and secure aggregation shows \
+                         the server only their sum: use one of the two",
+                        r.robust.name()
+                    )));
+                }
             }
             if let Some(dp) = &r.privacy {
                 dp.validate().map_err(|e| at(e.to_string()))?;
@@ -835,6 +842,10 @@ mod tests {
         central.runs[1].strategy = StrategyConfig::Centralized;
         let e = central.validate("t").unwrap_err().to_string();
         assert!(e.contains("secure aggregation"), "{e}");
+        let mut robust = c.clone();
+        robust.runs[1].robust = covla_fed::robust::RobustRule::TrimmedMean { beta: 0.1 };
+        let e = robust.validate("t").unwrap_err().to_string();
+        assert!(e.contains("only their sum"), "{e}");
     }
 
     #[test]

@@ -9,11 +9,12 @@
 //! One round, with `n` clients and threshold `t`:
 //!
 //! 1. **keys**: client i draws two X25519 key pairs, `c` (to encrypt the shares it sends) and
-//!    `s` (to agree pairwise masks), and publishes both public keys ([`Client::advertise`]).
-//! 2. **shares**: client i draws a 32-byte self-mask seed `b_i`, Shamir-shares `b_i` and its
+//!    `s` (to agree pairwise masks), and a 32-byte self-mask seed `b_i`, and publishes both
+//!    public keys and a hash of `b_i` ([`Client::advertise`]).
+//! 2. **shares**: client i Shamir-shares `b_i` and its
 //!    mask secret key `s_i` among all n clients with threshold t (GF(256), `sharks`), and sends
-//!    share j to client j encrypted with ChaCha20 under `KDF(DH(c_i, c_j))`, relayed by the
-//!    server, which cannot read it ([`Client::share`]).
+//!    share j to client j encrypted with ChaCha20-Poly1305 under `KDF(DH(c_i, c_j), i, j)`,
+//!    relayed by the server, which cannot read it ([`Client::share`]).
 //! 3. **masked input**: y_i = enc(x_i) + PRG(b_i) + Σ_{j>i} PRG(s_ij) − Σ_{j<i} PRG(s_ij)
 //!    mod 2^32, with `s_ij = KDF(DH(s_i, s_j), round)` and PRG the ChaCha20 keystream
 //!    ([`Client::masked_input`]). Only the survivors' y_i reach the server.
@@ -29,9 +30,14 @@
 //! while `n·range·2^bits < 2^31`. The decoded sum is within `n·2^-(bits+1)` of the true sum of
 //! the clipped values, the mean within `2^-(bits+1)`.
 //!
-//! Threat model: an honest-but-curious server and clients that follow the protocol. The
-//! share ciphertexts carry no authentication tag, so a server that tampers with them is not
-//! detected (Bonawitz et al. add signatures and authenticated encryption for the active case).
+//! Threat model: an honest-but-curious server. The share ciphertexts are authenticated
+//! (ChaCha20-Poly1305 under a key of their direction, pair and round), and every secret the
+//! server rebuilds is checked against what its owner committed to in the keys phase (the
+//! public key for s, a hash for b), so a relay that alters a share, or a client whose
+//! unmasking answer is wrong, fails the round instead of silently corrupting the sum. Still
+//! out of reach: a server that lies about who dropped (Bonawitz et al. add signatures and a
+//! consistency check for the active case), and a client that masks any bounded value of its
+//! choice (the sum hides it from every robust rule).
 
 pub mod rule;
 pub mod session;
@@ -40,6 +46,8 @@ use std::collections::BTreeMap;
 
 use chacha20::ChaCha20;
 use chacha20::cipher::{KeyIvInit, StreamCipher};
+use chacha20poly1305::ChaCha20Poly1305;
+use chacha20poly1305::aead::{Aead, KeyInit};
 use sha2::{Digest, Sha256};
 use x25519_dalek::{PublicKey, StaticSecret};
 
@@ -130,7 +138,17 @@ pub struct Keys {
     pub c_pk: [u8; 32],
     /// Agrees pairwise masks.
     pub s_pk: [u8; 32],
+    /// Commits to the self-mask seed b (a hash of it and the round), so that the b the
+    /// server rebuilds from the unmasking shares can be checked.
+    pub b_commit: [u8; 32],
 }
+
+fn b_commitment(b: &[u8; 32], round: u64) -> [u8; 32] {
+    kdf("covla-secagg b commitment", b, round)
+}
+
+/// Length of one encrypted share: the b and s shares and the authentication tag.
+pub const CIPHERTEXT_LEN: usize = 2 * SHARE_LEN + 16;
 
 /// One encrypted share, from client `from` to client `to`.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -139,7 +157,7 @@ pub struct EncryptedShare {
     pub from: usize,
     /// Recipient.
     pub to: usize,
-    /// ChaCha20 ciphertext of the share of b and the share of s.
+    /// ChaCha20-Poly1305 ciphertext of the share of b and the share of s, with its tag.
     pub ciphertext: Vec<u8>,
 }
 
@@ -329,20 +347,24 @@ impl Client {
         Keys {
             c_pk: PublicKey::from(&self.c_sk).to_bytes(),
             s_pk: PublicKey::from(&self.s_sk).to_bytes(),
+            b_commit: b_commitment(&self.b, self.round),
         }
     }
 
-    fn share_key(&self, other: usize) -> Result<[u8; 32]> {
+    /// The key of the share `from` sends `to` (one of them this client): each direction of
+    /// each pair has its own, used once, so a nonce is never repeated under a key.
+    fn share_cipher(&self, from: usize, to: usize) -> Result<ChaCha20Poly1305> {
+        let other = if from == self.id { to } else { from };
         let k = self
             .keys
             .get(&other)
             .ok_or_else(|| SecAggError::Invalid(format!("no keys of client {other}")))?;
         let dh = self.c_sk.diffie_hellman(&PublicKey::from(k.c_pk));
-        let (lo, hi) = (self.id.min(other), self.id.max(other));
         let mut label = dh.as_bytes().to_vec();
-        label.extend((lo as u64).to_le_bytes());
-        label.extend((hi as u64).to_le_bytes());
-        Ok(kdf("covla-secagg share", &label, self.round))
+        label.extend((from as u64).to_le_bytes());
+        label.extend((to as u64).to_le_bytes());
+        let key = kdf("covla-secagg share", &label, self.round);
+        Ok(ChaCha20Poly1305::new(&chacha20poly1305::Key::from(key)))
     }
 
     /// Phase 2: with every client's keys, the encrypted shares of b and s for each client.
@@ -368,10 +390,11 @@ impl Client {
                 self.held.insert(j, (Vec::from(bs), Vec::from(ss)));
                 continue;
             }
-            let key = self.share_key(j)?;
-            let mut c = ChaCha20::new((&key).into(), &[0u8; 12].into());
-            c.apply_keystream(&mut plain);
-            out.push(EncryptedShare { from: self.id, to: j, ciphertext: plain });
+            let ciphertext = self
+                .share_cipher(self.id, j)?
+                .encrypt(&chacha20poly1305::Nonce::from([0u8; 12]), plain.as_slice())
+                .map_err(|_| SecAggError::Invalid(format!("encrypting the share for {j}")))?;
+            out.push(EncryptedShare { from: self.id, to: j, ciphertext });
         }
         Ok(out)
     }
@@ -382,13 +405,18 @@ impl Client {
             if !self.neighbours.contains(&s.from) {
                 return bad(format!("a share from client {}, not a neighbour", s.from));
             }
-            if s.ciphertext.len() != 2 * SHARE_LEN {
+            if s.ciphertext.len() != CIPHERTEXT_LEN {
                 return bad(format!("share from {} has {} bytes", s.from, s.ciphertext.len()));
             }
-            let key = self.share_key(s.from)?;
-            let mut plain = s.ciphertext.clone();
-            let mut c = ChaCha20::new((&key).into(), &[0u8; 12].into());
-            c.apply_keystream(&mut plain);
+            let plain = self
+                .share_cipher(s.from, self.id)?
+                .decrypt(&chacha20poly1305::Nonce::from([0u8; 12]), s.ciphertext.as_slice())
+                .map_err(|_| {
+                    SecAggError::Invalid(format!(
+                        "the share from client {} fails authentication (altered in the relay?)",
+                        s.from
+                    ))
+                })?;
             let (b, sk) = plain.split_at(SHARE_LEN);
             self.held.insert(s.from, (b.to_vec(), sk.to_vec()));
         }
@@ -537,11 +565,23 @@ impl Server {
         }
         for &i in masked.keys() {
             let b = recover(self.threshold, answers.values().filter_map(|a| a.b_shares.get(&i)))?;
+            if self.keys.get(&i).map(|k| k.b_commit) != Some(b_commitment(&b, self.round)) {
+                return bad(format!(
+                    "the unmasking shares do not rebuild client {i}'s committed self-mask seed: \
+                     an answer was altered"
+                ));
+            }
             add(&mut sum, &prg(&kdf("covla-secagg self", &b, self.round), len), true);
         }
         for &d in self.keys.keys().filter(|d| !masked.contains_key(d)) {
             let shares = answers.values().filter_map(|a| a.s_shares.get(&d));
             let s_d = StaticSecret::from(recover(self.threshold, shares)?);
+            if self.keys.get(&d).map(|k| k.s_pk) != Some(PublicKey::from(&s_d).to_bytes()) {
+                return bad(format!(
+                    "the unmasking shares do not rebuild dropped client {d}'s mask key: an \
+                     answer was altered"
+                ));
+            }
             for j in self.graph.neighbours(d) {
                 let Some(k) = self.keys.get(&j).filter(|_| j != d && masked.contains_key(&j))
                 else {

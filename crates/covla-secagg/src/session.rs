@@ -57,7 +57,7 @@ impl Kind {
     }
 }
 
-const CIPHER_LEN: usize = 2 * SHARE_LEN;
+const CIPHER_LEN: usize = crate::CIPHERTEXT_LEN;
 
 fn header(kind: Kind, session: u64) -> Vec<u8> {
     let mut v = MAGIC.to_vec();
@@ -182,9 +182,10 @@ pub fn session_of_begin(msg: &[u8]) -> Result<u64> {
     Ok(u64::from_le_bytes(a))
 }
 
-/// The public keys derived from `entropy` (as [`Client::advertise`] gives them).
-fn keys_of(entropy: &[u8; 96]) -> Result<Keys> {
-    Ok(Client::sparse(0, 2, 2, 0, entropy, 1)?.advertise())
+/// The public keys (and seed commitment) of `session` derived from `entropy`, as
+/// [`Client::advertise`] gives them.
+fn keys_of(entropy: &[u8; 96], session: u64) -> Result<Keys> {
+    Ok(Client::sparse(0, 2, 2, session, entropy, 1)?.advertise())
 }
 
 /// A client's side of one session, across its phases.
@@ -211,10 +212,11 @@ impl ClientSession {
     /// returns the session and the answer (the public keys).
     pub fn begin(msg: &[u8], entropy: [u8; 96]) -> Result<(Self, Vec<u8>)> {
         let session = session_of_begin(msg)?;
-        let keys = keys_of(&entropy)?;
+        let keys = keys_of(&entropy, session)?;
         let mut out = header(Kind::Keys, session);
         out.extend(keys.c_pk);
         out.extend(keys.s_pk);
+        out.extend(keys.b_commit);
         let s = Self {
             session,
             entropy,
@@ -262,10 +264,10 @@ impl ClientSession {
             1 => true,
             k => return bad(format!("session {}: graph kind {k}", self.session)),
         };
-        let n = r.count(64)?;
+        let n = r.count(96)?;
         let mut keys = BTreeMap::new();
         for i in 0..n {
-            keys.insert(i, Keys { c_pk: r.key()?, s_pk: r.key()? });
+            keys.insert(i, Keys { c_pk: r.key()?, s_pk: r.key()?, b_commit: r.key()? });
         }
         r.end()?;
         // A roster that puts other keys at this client's position would have it share with,
@@ -420,7 +422,7 @@ pub struct ServerSession {
 /// Parses a client's keys answer.
 pub fn parse_keys(session: u64, msg: &[u8]) -> Result<Keys> {
     let mut r = Reader::open(msg, Kind::Keys, session)?;
-    let k = Keys { c_pk: r.key()?, s_pk: r.key()? };
+    let k = Keys { c_pk: r.key()?, s_pk: r.key()?, b_commit: r.key()? };
     r.end()?;
     Ok(k)
 }
@@ -479,6 +481,7 @@ impl ServerSession {
         for k in self.keys.values() {
             out.extend(k.c_pk);
             out.extend(k.s_pk);
+            out.extend(k.b_commit);
         }
         Ok(out)
     }

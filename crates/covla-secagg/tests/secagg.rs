@@ -337,3 +337,48 @@ fn distributed_dp_noise_shares_sum_to_the_mechanisms_noise() {
     assert!((var.sqrt() / want_std - 1.0).abs() < 0.03, "std {} vs {want_std}", var.sqrt());
     assert!((mean - want_mean).abs() < 4.0 * want_std / (d as f64).sqrt(), "{mean} vs {want_mean}");
 }
+
+/// The share ciphertexts are authenticated, and what the server rebuilds is checked against
+/// the keys phase's commitments: a share altered in the relay is refused by its recipient, and
+/// an altered unmasking answer fails the round instead of corrupting the sum.
+#[test]
+fn altered_shares_and_unmasking_answers_are_detected() {
+    let (n, t) = (4usize, 2usize);
+    let xs = inputs(n, 50);
+    let fp = FixedPoint::for_clients(n, 1.0).unwrap();
+    let mut cs: Vec<Client> =
+        (0..n).map(|i| Client::new(i, n, t, 3, &entropy(i, 3)).unwrap()).collect();
+    let keys: BTreeMap<_, _> = cs.iter().enumerate().map(|(i, c)| (i, c.advertise())).collect();
+    let mut relay = Vec::new();
+    for c in &mut cs {
+        relay.extend(c.share(&keys).unwrap());
+    }
+    let mut altered = relay.clone();
+    let k = altered.iter().position(|s| s.to == 0).unwrap();
+    altered[k].ciphertext[5] ^= 1;
+    let e = cs[0].receive(&altered).unwrap_err().to_string();
+    assert!(e.contains("fails authentication"), "{e}");
+    for c in &mut cs {
+        c.receive(&relay).unwrap();
+    }
+    // Client 3 drops; survivors answer, one of them with a flipped bit in a share.
+    let survivors = [0usize, 1, 2];
+    let masked: BTreeMap<usize, Vec<u32>> =
+        survivors.iter().map(|&i| (i, cs[i].masked_input(&xs[i], &fp).unwrap())).collect();
+    let server = Server::new(t, 3, keys).unwrap();
+    let honest: BTreeMap<usize, Unmasking> =
+        survivors.iter().map(|&j| (j, cs[j].unmask(&survivors))).collect();
+    assert!(server.aggregate(&masked, &honest, &fp).is_ok());
+    for which in ["b", "s"] {
+        let mut answers = honest.clone();
+        let a = answers.get_mut(&1).unwrap();
+        let share = if which == "b" {
+            a.b_shares.get_mut(&0).unwrap()
+        } else {
+            a.s_shares.get_mut(&3).unwrap()
+        };
+        share[7] ^= 1;
+        let e = server.aggregate(&masked, &answers, &fp).unwrap_err().to_string();
+        assert!(e.contains("do not rebuild"), "{which}: {e}");
+    }
+}
