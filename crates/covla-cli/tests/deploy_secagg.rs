@@ -21,6 +21,9 @@ const RUN: &str = "co_vla_secagg";
 const DP: &str = "co_vla_secagg_clip";
 /// Distributed DP with noise: each deployed client draws its share from the OS.
 const DP_NOISE: &str = "co_vla_secagg_dp";
+/// FedAvg's sample-weighted mean through the protocol (the three sites hold 34, 28 and 29
+/// frames).
+const FEDAVG: &str = "fedavg_secagg";
 
 fn write_experiment(path: &Path, out_dir: &Path) {
     std::fs::write(
@@ -34,7 +37,9 @@ fn write_experiment(path: &Path, out_dir: &Path) {
              [[runs]]\nlabel = \"{DP}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
              secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.0 }}\n\n\
              [[runs]]\nlabel = \"{DP_NOISE}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
-             secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.5 }}\n",
+             secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.5 }}\n\n\
+             [[runs]]\nlabel = \"{FEDAVG}\"\nstrategy = {{ name = \"fedavg\" }}\n\
+             secagg = {{ range = 1.0 }}\n",
             s(out_dir)
         ),
     )
@@ -194,6 +199,13 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         };
         assert!(finite, "{name} is not finite");
     }
+
+    // FedAvg's weighted mean: each client weighs its own difference by its sample count.
+    let run = deploy_run(&ctx, "fedavg", FEDAVG, 3, &[]);
+    assert_same_tensors(
+        &run.join("policy/model.safetensors"),
+        &tensors(&sim_out.join("runs").join(FEDAVG).join("policy/model.safetensors")),
+    );
 
     // Distributed DP: the clients clip (and noise) their own differences before masking.
     let run = deploy_run(&ctx, "clip", DP, 3, &[]);

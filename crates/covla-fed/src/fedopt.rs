@@ -192,6 +192,10 @@ impl ServerStrategy for FedOptServer {
         true
     }
 
+    fn weights_by_samples(&self) -> bool {
+        matches!(self.spec.weighting, Weighting::Samples)
+    }
+
     fn upload_spec(&self, _client: usize) -> Result<ParamSpec, FedError> {
         Ok(self.z.spec())
     }

@@ -323,6 +323,9 @@ impl ServerStrategy for FloraServer {
     fn broadcast_is_shared(&self) -> bool {
         true
     }
+    fn weights_by_samples(&self) -> bool {
+        true
+    }
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
         let rank = self.cfg.rank_of(client, self.mods[0].rank);
         let mut tensors = lora_spec(&self.mods, rank, self.dtype);
@@ -610,6 +613,9 @@ impl ServerStrategy for FlexLoraServer {
     fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
         known_client(client, self.clients.len())?;
         Ok(Broadcast { round: self.round, params: self.factors_for(client)?, loss_scale: 1.0 })
+    }
+    fn weights_by_samples(&self) -> bool {
+        true
     }
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
         let rank = self.cfg.rank_of(client, self.mods[0].rank);

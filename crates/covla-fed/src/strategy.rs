@@ -22,6 +22,12 @@ pub trait ServerStrategy: Send {
     fn broadcast_is_shared(&self) -> bool {
         false
     }
+    /// Whether the round's mean weighs each upload by its sample count (FedAvg's), rather
+    /// than equally (Co-VLA's z-update); a rule that replaces the uploads by their mean
+    /// (secure aggregation) must weigh as the strategy would.
+    fn weights_by_samples(&self) -> bool {
+        false
+    }
     /// The layout `client`'s upload must have this round.
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError>;
     /// Aggregates the uploads of the clients that took part. All uploads are validated first;
@@ -205,6 +211,10 @@ impl<R: UploadRule> ServerStrategy for RuledServer<R> {
 
     fn broadcast_is_shared(&self) -> bool {
         self.inner.broadcast_is_shared()
+    }
+
+    fn weights_by_samples(&self) -> bool {
+        self.inner.weights_by_samples()
     }
 
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {

@@ -134,6 +134,9 @@ pub struct GrpcTransport<'a> {
     /// Distributed DP under secure aggregation: the run's settings and accountant (the
     /// clients clip and add the noise; the server accounts for it).
     pub dp: Option<(covla_fed::privacy::DpConfig, covla_fed::privacy::Accountant)>,
+    /// Whether secure aggregation weighs the mean by the clients' sample counts (the
+    /// strategy's own weighting; never under DP).
+    pub weighted: bool,
 }
 
 impl GrpcTransport<'_> {
@@ -154,6 +157,7 @@ impl GrpcTransport<'_> {
             train_rounds: BTreeMap::new(),
             phase_metrics: BTreeMap::new(),
             dp: None,
+            weighted: false,
         }
     }
 
@@ -463,6 +467,7 @@ pub fn serve_experiment(
     transport.client_rounds = client_rounds;
     transport.secagg = run.secagg.map(|sa| covla_secagg::rule::SecAggConfig { seed: 0, ..sa });
     if run.secagg.is_some() {
+        transport.weighted = run.privacy.is_none() && coord.server.weights_by_samples();
         transport.dp = run.privacy.map(|dp| {
             let q = cfg.federation.participation.clamp(f64::MIN_POSITIVE, 1.0);
             (dp, covla_fed::privacy::Accountant::new(q, dp.noise_multiplier))

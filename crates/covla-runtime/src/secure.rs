@@ -201,6 +201,14 @@ impl GrpcTransport<'_> {
         }
         let ctx = format!("round {round}, session {session_id}");
         let mut sess = ServerSession::new(session_id, config, keys).map_err(secagg_err(&ctx))?;
+        if self.weighted {
+            // The counts the clients reported at Join, which their uploads weigh themselves by.
+            let joined: BTreeMap<String, u64> =
+                self.server.hub().clients().into_iter().map(|c| (c.id, c.num_samples)).collect();
+            let samples =
+                members.iter().map(|&i| joined.get(&self.ids[i]).copied().unwrap_or(0)).collect();
+            sess.weigh_by_samples(samples).map_err(secagg_err(&ctx))?;
+        }
         let keys_s = t.elapsed().as_secs_f64();
         // Shares.
         let t = Instant::now();
@@ -299,7 +307,7 @@ impl GrpcTransport<'_> {
             }
             Err(e) => return Err(Attempt::Fatal(secagg_err(&ctx)(e))),
         };
-        let mean = mean_around(&z.params.to_flat_f64(), &sum, survivors.len());
+        let mean = mean_around(&z.params.to_flat_f64(), &sum, sess.total_weight(&survivors));
         let params = z.params.with_flat_f64(&mean).map_err(RuntimeError::from)?;
         let server_s = t.elapsed().as_secs_f64();
         let out_metrics: Vec<BTreeMap<String, f64>> = metrics.values().cloned().collect();
@@ -436,7 +444,14 @@ impl ClientPhases {
             None => None,
         };
         let share = dp.as_ref().map(|config| NoiseShare { config, threshold });
-        let p = prepare(&x.to_flat_f64(), &bc.params.to_flat_f64(), range, share.zip(rng.as_mut()));
+        let weight = s.weight(up.num_samples).map_err(secagg_err(ctx))?;
+        let p = prepare(
+            &x.to_flat_f64(),
+            &bc.params.to_flat_f64(),
+            range,
+            weight,
+            share.zip(rng.as_mut()),
+        );
         let y = s.mask(&p.values).map_err(secagg_err(ctx))?;
         let mut m = BTreeMap::from([("secagg_clipped_values".to_owned(), p.clipped_values as f64)]);
         if dp.is_some() {

@@ -4,8 +4,10 @@
 //! Each round the uploads' differences from the global model z are clipped to
 //! `[-range, range]` per value, encoded, masked, summed and unmasked exactly as the protocol
 //! does between machines, and every upload is replaced by z + the decoded mean, which is all
-//! the server of a deployment would learn. Uploads are weighed equally (the sum hides the
-//! sample counts' product with each update), as Co-VLA's plain mean does. In one process the
+//! the server of a deployment would learn. Uploads are weighed as the strategy weighs them:
+//! equally for Co-VLA's z-update, by sample count for FedAvg's mean (each client encodes
+//! w_i·d_i with w_i = n_i·m/Σn and the server divides the sum by Σ w_i), equally under DP. In
+//! one process the
 //! simulation of course holds the plaintexts; a deployment runs the same phases between
 //! machines ([`crate::session`], carried by covla's gRPC protocol) and gets the same sum.
 
@@ -143,12 +145,21 @@ impl NoiseShare<'_> {
     }
 }
 
-/// Prepares upload `x` around the global model `z` for an encoding of `range`, through
-/// distributed DP when `dp` is set (its noise drawn from `rng`).
+/// An upload's weight in the round's mean when the strategy weighs by samples: its count
+/// `num_samples` times the `members` of the round over their `total` count, so that equal
+/// counts weigh exactly 1 (the unweighted mean, bit for bit).
+pub fn sample_weight(num_samples: u64, members: usize, total: u64) -> f64 {
+    (num_samples as f64 * members as f64) / total as f64
+}
+
+/// Prepares upload `x` around the global model `z` for an encoding of `range`, scaled by its
+/// `weight` in the mean ([`sample_weight`], or 1), through distributed DP when `dp` is set
+/// (its noise drawn from `rng`; DP weighs every upload equally).
 pub fn prepare(
     x: &[f64],
     z: &[f64],
     range: f32,
+    weight: f64,
     dp: Option<(NoiseShare<'_>, &mut StdRng)>,
 ) -> Prepared {
     let (private, norm, norm_clipped) = match dp {
@@ -164,7 +175,7 @@ pub fn prepare(
         .iter()
         .zip(z)
         .map(|(x, zi)| {
-            let d = (x - zi) as f32;
+            let d = ((x - zi) * weight) as f32;
             if d.abs() > range {
                 clipped_values += 1;
             }
@@ -174,10 +185,10 @@ pub fn prepare(
     Prepared { values, clipped_values, norm, norm_clipped }
 }
 
-/// The global model moved by the mean of `n` decoded differences (`sum`), which every
-/// upload of the round becomes.
-pub fn mean_around(z: &[f64], sum: &[f64], n: usize) -> Vec<f64> {
-    z.iter().zip(sum).map(|(zi, s)| zi + s / n as f64).collect()
+/// The global model moved by the weighted mean of the decoded differences (`sum`, their
+/// weights adding up to `total_weight`), which every upload of the round becomes.
+pub fn mean_around(z: &[f64], sum: &[f64], total_weight: f64) -> Vec<f64> {
+    z.iter().zip(sum).map(|(zi, s)| zi + s / total_weight).collect()
 }
 
 /// The rule of [`SecAggServer`].
@@ -246,6 +257,26 @@ impl UploadRule for SecAggRule {
         if let Some((dp, acc)) = &self.dp {
             metrics.insert("dp_epsilon".to_owned(), acc.check_budget(dp, round)?);
         }
+        // FedAvg's weighted mean goes through the protocol as Σ w_i d_i over Σ w_i; DP weighs
+        // uploads equally (a weight above 1 would exceed the clipped sensitivity).
+        let total: u64 = if self.dp.is_none() && inner.weights_by_samples() {
+            let t = uploads.iter().map(|(_, u)| u.num_samples).try_fold(0u64, u64::checked_add);
+            match t {
+                Some(t) if t > 0 => t,
+                _ => {
+                    return Err(FedError::Protocol(
+                        "secure aggregation of a sample-weighted mean: the uploads' sample \
+                         counts are 0 or overflow"
+                            .into(),
+                    ));
+                }
+            }
+        } else {
+            0
+        };
+        let weight_of =
+            |u: &Upload| if total == 0 { 1.0 } else { sample_weight(u.num_samples, n, total) };
+        let total_weight: f64 = uploads.iter().map(|(_, u)| weight_of(u)).sum();
         let (mut clipped, mut norms, mut norm_clipped) = (0usize, 0.0, 0usize);
         let xs: Vec<Vec<f32>> = uploads
             .iter()
@@ -256,6 +287,7 @@ impl UploadRule for SecAggRule {
                     &u.params.to_flat_f64(),
                     &z,
                     self.config.range,
+                    weight_of(u),
                     share.zip(rng.as_mut()),
                 );
                 clipped += p.clipped_values;
@@ -281,7 +313,7 @@ impl UploadRule for SecAggRule {
             })
             .collect();
         let sum = local_round(&xs, &entropy, t, &plan.graph(n, round), round, &fp, &[])?.sum;
-        let mean = mean_around(&z, &sum, n);
+        let mean = mean_around(&z, &sum, total_weight);
         for (_, u) in uploads.iter_mut() {
             u.params = u.params.with_flat_f64(&mean)?;
             u.num_samples = 1;

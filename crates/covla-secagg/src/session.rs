@@ -196,6 +196,8 @@ pub struct ClientSession {
     client: Option<Client>,
     index: usize,
     fp: Option<FixedPoint>,
+    /// The members' total sample count for a weighted mean (0: unweighted).
+    total_samples: u64,
     masked: bool,
     answered: bool,
 }
@@ -224,6 +226,7 @@ impl ClientSession {
             client: None,
             index: 0,
             fp: None,
+            total_samples: 0,
             masked: false,
             answered: false,
         };
@@ -306,6 +309,7 @@ impl ClientSession {
         let mut r = Reader::open(msg, Kind::Masking, session)?;
         let bits = u32::from(r.u8()?);
         let range = r.f32()?;
+        let total_samples = r.u64()?;
         let fp = FixedPoint { bits, range };
         let want = FixedPoint::for_clients(client.n, range)?;
         if fp != want {
@@ -336,7 +340,28 @@ impl ClientSession {
         }
         client.receive(&shares)?;
         self.fp = Some(fp);
+        self.total_samples = total_samples;
         Ok(())
+    }
+
+    /// This client's weight in the mean for its `num_samples` (1 when the mean is
+    /// unweighted), refused outside (0, n]: the honest server's total is at least this
+    /// client's own count.
+    pub fn weight(&self, num_samples: u64) -> Result<f64> {
+        let (Some(client), Some(_)) = (&self.client, self.fp) else {
+            return bad(format!("session {}: a weight before the shares", self.session));
+        };
+        if self.total_samples == 0 {
+            return Ok(1.0);
+        }
+        let w = crate::rule::sample_weight(num_samples, client.n, self.total_samples);
+        if !(w > 0.0 && w <= client.n as f64) {
+            return bad(format!(
+                "session {}: a weight of {w} ({num_samples} of {} samples) is outside (0, {}]",
+                self.session, self.total_samples, client.n
+            ));
+        }
+        Ok(w)
     }
 
     /// Phase 3b: the masked input of `x` (values beyond the encoding's range are clipped).
@@ -417,6 +442,8 @@ pub struct ServerSession {
     /// Recipient -> (sender, ciphertext).
     relay: BTreeMap<usize, Vec<(usize, Vec<u8>)>>,
     shared: BTreeSet<usize>,
+    /// Each position's sample count for a weighted mean (empty: unweighted).
+    samples: Vec<u64>,
 }
 
 /// Parses a client's keys answer.
@@ -447,6 +474,7 @@ impl ServerSession {
             keys: keys.into_iter().enumerate().collect(),
             relay: BTreeMap::new(),
             shared: BTreeSet::new(),
+            samples: Vec::new(),
         })
     }
 
@@ -468,6 +496,35 @@ impl ServerSession {
     /// The fixed-point encoding of the session's inputs.
     pub fn encoding(&self) -> FixedPoint {
         self.fp
+    }
+
+    /// Weighs the mean by these sample counts (one per position; FedAvg's mean), which every
+    /// client learns the total of with its shares.
+    pub fn weigh_by_samples(&mut self, samples: Vec<u64>) -> Result<()> {
+        let total = samples.iter().try_fold(0u64, |a, &b| a.checked_add(b));
+        if samples.len() != self.keys.len() || !total.is_some_and(|t| t > 0) {
+            return bad(format!(
+                "session {}: {} sample counts for {} clients, or none above 0",
+                self.session,
+                samples.len(),
+                self.keys.len()
+            ));
+        }
+        self.samples = samples;
+        Ok(())
+    }
+
+    /// The weight of each position in `positions`, added up: what the decoded sum is divided
+    /// by.
+    pub fn total_weight(&self, positions: &[usize]) -> f64 {
+        let total: u64 = self.samples.iter().sum();
+        positions
+            .iter()
+            .map(|&p| match self.samples.get(p) {
+                Some(&n) => crate::rule::sample_weight(n, self.keys.len(), total),
+                None => 1.0,
+            })
+            .sum()
     }
 
     /// The shares phase's message to the client at `position`.
@@ -530,6 +587,7 @@ impl ServerSession {
         let mut out = header(Kind::Masking, self.session);
         out.push(u8::try_from(self.fp.bits).map_err(|_| SecAggError::Invalid("bits".into()))?);
         out.extend(self.fp.range.to_le_bytes());
+        out.extend(self.samples.iter().sum::<u64>().to_le_bytes());
         let shares = self.relay.get(&position).map(Vec::as_slice).unwrap_or_default();
         out.extend(u16_of(shares.len(), "share count")?);
         for (from, c) in shares {

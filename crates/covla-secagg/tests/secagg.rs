@@ -382,3 +382,53 @@ fn altered_shares_and_unmasking_answers_are_detected() {
         assert!(e.contains("do not rebuild"), "{which}: {e}");
     }
 }
+
+/// FedAvg's sample-weighted mean through the protocol: each client encodes w_i·d_i with
+/// w_i = n_i·m/Σn, and the server divides the decoded sum by Σ w_i; the global model is the
+/// plain FedAvg's to the quantisation error.
+#[test]
+fn fedavg_weighted_mean_through_secure_aggregation_matches_plain_fedavg() {
+    use covla_fed::{ClientInfo, DType, Data, ParamSet, Role, ServerStrategy, Upload};
+    let (n, d) = (4usize, 64usize);
+    let samples = [10u64, 30, 5, 55];
+    let mut z = ParamSet::new();
+    z.insert("w", vec![d], Role::Full, Data::from_f64(DType::F32, &vec![0.5; d])).unwrap();
+    let infos: Vec<ClientInfo> = samples.iter().map(|&s| ClientInfo { num_samples: s }).collect();
+    let fedavg = covla_fed::StrategyConfig::FedAvg { persist_optimizer: false };
+    let uploads: Vec<(usize, Upload)> = (0..n)
+        .map(|i| {
+            let v: Vec<f64> = (0..d).map(|k| 0.5 + ((i * 13 + k * 7) % 17) as f64 / 40.0).collect();
+            let mut p = ParamSet::new();
+            p.insert("w", vec![d], Role::Full, Data::from_f64(DType::F32, &v)).unwrap();
+            (
+                i,
+                Upload {
+                    round: 0,
+                    params: p,
+                    num_samples: samples[i],
+                    metrics: Default::default(),
+                },
+            )
+        })
+        .collect();
+    let mut plain = fedavg.server(&z, &infos).unwrap();
+    plain.aggregate(uploads.clone()).unwrap();
+    let config = covla_secagg::rule::SecAggConfig {
+        range: 1.0,
+        threshold: None,
+        degree: None,
+        seed: 1,
+        graph: Default::default(),
+    };
+    let mut secure = covla_secagg::rule::wrap(fedavg.server(&z, &infos).unwrap(), config).unwrap();
+    assert!(secure.weights_by_samples());
+    secure.aggregate(uploads).unwrap();
+    let fp = FixedPoint::for_clients(n, 1.0).unwrap();
+    let (a, b) = (plain.global().to_flat_f64(), secure.global().to_flat_f64());
+    let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    // Half a step per client's weighted value, plus the f32 rounding of the result.
+    assert!(worst < n as f64 * fp.step_error() + 1e-7, "{worst}");
+    // The unweighted mean is far from the weighted one here.
+    let unweighted: f64 = (0..n).map(|i| ((i * 13) % 17) as f64 / 40.0).sum::<f64>() / n as f64;
+    assert!((b[0] - 0.5 - unweighted).abs() > 1e-3);
+}
