@@ -502,7 +502,7 @@ impl ServerSession {
     /// client learns the total of with its shares.
     pub fn weigh_by_samples(&mut self, samples: Vec<u64>) -> Result<()> {
         let total = samples.iter().try_fold(0u64, |a, &b| a.checked_add(b));
-        if samples.len() != self.keys.len() || !total.is_some_and(|t| t > 0) {
+        if samples.len() != self.keys.len() || total.is_none_or(|t| t == 0) {
             return bad(format!(
                 "session {}: {} sample counts for {} clients, or none above 0",
                 self.session,
