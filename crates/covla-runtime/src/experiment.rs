@@ -880,11 +880,17 @@ fn run_one(
     let mut metrics =
         finish_lora(&mut policy, &run_dir.join("adapter"), &init_name(cfg), saves_adapter(run))?;
     // The logged curve, resumed rounds included.
-    let curve: Vec<f64> = covla_report::read_jsonl(&metrics_path)
-        .map_err(|e| RuntimeError::Report(e.to_string()))?
-        .iter()
-        .filter_map(|r| r.values.get("global_loss").copied())
-        .collect();
+    let logged =
+        covla_report::read_jsonl(&metrics_path).map_err(|e| RuntimeError::Report(e.to_string()))?;
+    let curve: Vec<f64> =
+        logged.iter().filter_map(|r| r.values.get("global_loss").copied()).collect();
+    // The privacy spent over the whole run: the last round's ε, at the run's δ.
+    if let (Some(dp), Some(eps)) =
+        (run.privacy, logged.iter().rev().find_map(|r| r.values.get("dp_epsilon").copied()))
+    {
+        metrics.insert("dp_epsilon".into(), eps);
+        metrics.insert("dp_delta".into(), dp.delta);
+    }
     if let Some(k) = crate::report::plateau_round(&curve, crate::report::PLATEAU_TOLERANCE) {
         metrics.insert("plateau_round".into(), k as f64);
     }

@@ -16,7 +16,7 @@ pub fn table_rows(
     runs: &[RunSummary],
     random: Option<f64>,
 ) -> (Vec<&'static str>, Vec<Vec<String>>) {
-    let headers = vec![
+    let mut headers = vec![
         "run",
         "strategy",
         "rounds",
@@ -26,6 +26,11 @@ pub fn table_rows(
         "MB up",
         "train s",
     ];
+    // Privacy spent, when a run has it: ε over the whole run at its δ.
+    let private = runs.iter().any(|r| r.metrics.contains_key("dp_epsilon"));
+    if private {
+        headers.push("ε (δ)");
+    }
     let mut rows: Vec<Vec<String>> = runs
         .iter()
         .map(|r| {
@@ -39,6 +44,14 @@ pub fn table_rows(
                 format!("{:.1}", r.bytes_up as f64 / 1e6),
                 format!("{:.0}", r.train_seconds),
             ]
+            .into_iter()
+            .chain(private.then(|| {
+                match (r.metrics.get("dp_epsilon"), r.metrics.get("dp_delta")) {
+                    (Some(e), Some(d)) => format!("{e:.2} ({d:.0e})"),
+                    _ => "-".into(),
+                }
+            }))
+            .collect()
         })
         .collect();
     if let Some(s) = random {
@@ -52,6 +65,9 @@ pub fn table_rows(
             "-".into(),
             "-".into(),
         ]);
+        if private {
+            rows.iter_mut().last().into_iter().for_each(|row| row.push("-".into()));
+        }
     }
     (headers, rows)
 }

@@ -462,6 +462,10 @@ fn a_private_run_logs_epsilon_and_stops_at_its_budget() {
     let eps: Vec<f64> = rows.iter().filter_map(|r| r.values.get("dp_epsilon").copied()).collect();
     assert_eq!(eps.len() as u64, allowed);
     assert_eq!(eps.last().copied().unwrap(), acc.epsilon(allowed, 1e-5));
+    // The run's total ε, at its δ, in the summary and the report's table.
+    assert_eq!(s.runs[0].metrics["dp_epsilon"], acc.epsilon(allowed, 1e-5));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(report.contains("ε (δ)") && report.contains("(1e-5)"), "{report}");
     let first = model_bytes(&out, "co_vla+dp");
     run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
     assert_eq!(model_bytes(&out, "co_vla+dp"), first);
