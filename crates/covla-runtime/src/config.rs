@@ -593,10 +593,17 @@ impl ExperimentConfig {
             r.robust
                 .validate()
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
-            self.validate_lora(r)
-                .map_err(|m| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label())))?;
             let at =
                 |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
+            // What secure aggregation cannot carry is named before the LoRA settings are.
+            if r.secagg.is_some() && matches!(r.strategy, StrategyConfig::FlexLora(_)) {
+                return Err(at("FlexLoRA's server takes the SVD of the sum of the clients' \
+                     products B_i A_i; covla's secure aggregation sums the uploaded factors \
+                     themselves, whose mean is not that sum (masking the dense products is \
+                     not built)"
+                    .into()));
+            }
+            self.validate_lora(r).map_err(at)?;
             if let Some(sa) = &r.secagg {
                 sa.validate().map_err(|e| at(e.to_string()))?;
                 if r.robust != covla_fed::robust::RobustRule::None {
@@ -830,6 +837,17 @@ mod tests {
     }
 
     #[test]
+    fn the_distributed_dp_example_config_parses() {
+        let c = ExperimentConfig::from_toml(
+            include_str!("../../../examples/configs/tabletop_dp_secagg.toml"),
+            "tabletop_dp_secagg.toml",
+        )
+        .unwrap();
+        assert_eq!(c.runs.len(), 4);
+        assert!(c.runs.iter().all(|r| r.secagg.is_some() && r.privacy.is_some()));
+    }
+
+    #[test]
     fn the_secagg_example_config_parses() {
         let c = ExperimentConfig::from_toml(
             include_str!("../../../examples/configs/tabletop_secagg.toml"),
@@ -846,6 +864,10 @@ mod tests {
         robust.runs[1].robust = covla_fed::robust::RobustRule::TrimmedMean { beta: 0.1 };
         let e = robust.validate("t").unwrap_err().to_string();
         assert!(e.contains("only their sum"), "{e}");
+        let mut flex = c.clone();
+        flex.runs[1].strategy = StrategyConfig::FlexLora(Default::default());
+        let e = flex.validate("t").unwrap_err().to_string();
+        assert!(e.contains("products"), "{e}");
     }
 
     #[test]

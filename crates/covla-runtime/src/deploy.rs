@@ -1082,8 +1082,17 @@ pub fn run_client(
             Ok(()) => {
                 crash(ClientCrash::Uploaded, progress);
                 answered += 1;
+                // Under secure aggregation hub rounds count phases and attempts too.
+                let what = if task.secagg.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " (round {} of the run, masked)",
+                        crate::secure::strategy_round(round) + 1
+                    )
+                };
                 progress(DeployProgress::Phase(format!(
-                    "round {round}: uploaded ({:.1} s of local training)",
+                    "round {round}{what}: uploaded ({:.1} s of local training)",
                     result.metrics.get("time_train_s").copied().unwrap_or(0.0)
                 )));
             }

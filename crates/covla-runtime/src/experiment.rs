@@ -884,11 +884,11 @@ fn run_one(
         covla_report::read_jsonl(&metrics_path).map_err(|e| RuntimeError::Report(e.to_string()))?;
     let curve: Vec<f64> =
         logged.iter().filter_map(|r| r.values.get("global_loss").copied()).collect();
-    // The privacy spent over the whole run: the last round's ε, at the run's δ.
-    if let (Some(dp), Some(eps)) =
-        (run.privacy, logged.iter().rev().find_map(|r| r.values.get("dp_epsilon").copied()))
-    {
-        metrics.insert("dp_epsilon".into(), eps);
+    // The privacy spent over the whole run, at the run's δ (infinite without noise).
+    if let Some(dp) = run.privacy {
+        let q = cfg.federation.participation.clamp(f64::MIN_POSITIVE, 1.0);
+        let acc = covla_fed::privacy::Accountant::new(q, dp.noise_multiplier);
+        metrics.insert("dp_epsilon".into(), acc.epsilon(round as u64, dp.delta));
         metrics.insert("dp_delta".into(), dp.delta);
     }
     if let Some(k) = crate::report::plateau_round(&curve, crate::report::PLATEAU_TOLERANCE) {

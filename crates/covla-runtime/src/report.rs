@@ -47,7 +47,8 @@ pub fn table_rows(
             .into_iter()
             .chain(private.then(|| {
                 match (r.metrics.get("dp_epsilon"), r.metrics.get("dp_delta")) {
-                    (Some(e), Some(d)) => format!("{e:.2} ({d:.0e})"),
+                    (Some(e), Some(d)) if e.is_finite() => format!("{e:.2} ({d:.0e})"),
+                    (Some(_), Some(d)) => format!("∞ ({d:.0e})"),
                     _ => "-".into(),
                 }
             }))

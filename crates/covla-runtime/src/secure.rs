@@ -111,15 +111,7 @@ impl GrpcTransport<'_> {
     /// Waits (at most a phase's deadline) for the round's clients to be connected again.
     fn wait_for_return(&self, asked: &[usize]) {
         let until = Instant::now() + PHASE_DEADLINE.min(self.deadline);
-        while Instant::now() < until {
-            let status: BTreeMap<String, bool> =
-                self.server.hub().clients().into_iter().map(|c| (c.id, c.connected)).collect();
-            let back = asked
-                .iter()
-                .all(|&i| self.ids.get(i).is_some_and(|id| status.get(id) == Some(&true)));
-            if back {
-                return;
-            }
+        while Instant::now() < until && self.connected(asked.iter().copied()).len() < asked.len() {
             std::thread::sleep(Duration::from_millis(100));
         }
     }
