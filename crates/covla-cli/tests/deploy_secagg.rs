@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{
-    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, pki, s, start_server,
-    tempdir, tensors,
+    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, participants, pki, s,
+    start_server, tempdir, tensors,
 };
 
 const RUN: &str = "co_vla_secagg";
@@ -71,16 +71,16 @@ fn deploy(ctx: &Setup, tag: &str, crash: &[usize]) -> PathBuf {
     deploy_run(ctx, tag, RUN, 3, crash)
 }
 
-/// [`deploy`] of run `run` with `n` clients.
-fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> PathBuf {
+/// `covla server` of `run` for test `tag` (`bind`: where; `resume`: from its checkpoint).
+fn server_args(ctx: &Setup, tag: &str, run: &str, bind: &str, resume: bool) -> Vec<String> {
     let out = ctx.dir.join(tag);
-    let (mut server, port) = start_server(&[
+    let mut a: Vec<String> = [
         "--config",
         s(&ctx.exp),
         "--run",
         run,
         "--bind",
-        "127.0.0.1:0",
+        bind,
         "--tls-cert",
         s(&ctx.cert),
         "--tls-key",
@@ -91,34 +91,52 @@ fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> P
         s(&out),
         "--join-timeout-s",
         "300",
-    ]);
-    let args = |i: usize| -> Vec<String> {
-        let cred = credential_for_port(&ctx.dir, tag, i, port);
-        let state = ctx.dir.join(format!("{tag}-state-{i}"));
-        [
-            "client",
-            "--credentials",
-            s(&cred),
-            "--config",
-            s(&ctx.exp),
-            "--run",
-            run,
-            "--data",
-            s(&ctx.data),
-            "--task",
-            &i.to_string(),
-            "--state",
-            s(&state),
-            "--reconnect-s",
-            "60",
-        ]
-        .iter()
-        .map(|a| (*a).to_owned())
-        .collect()
-    };
-    let spawn = |name: &str, a: &[String]| {
-        Proc::spawn(name, &a.iter().map(String::as_str).collect::<Vec<_>>())
-    };
+    ]
+    .iter()
+    .map(|a| (*a).to_owned())
+    .collect();
+    if resume {
+        a.push("--resume".into());
+    }
+    a
+}
+
+/// `covla client` `i` of `run` for test `tag`, against the server on `port`.
+fn client_args(ctx: &Setup, tag: &str, run: &str, port: u16, i: usize) -> Vec<String> {
+    let cred = credential_for_port(&ctx.dir, tag, i, port);
+    let state = ctx.dir.join(format!("{tag}-state-{i}"));
+    [
+        "client",
+        "--credentials",
+        s(&cred),
+        "--config",
+        s(&ctx.exp),
+        "--run",
+        run,
+        "--data",
+        s(&ctx.data),
+        "--task",
+        &i.to_string(),
+        "--state",
+        s(&state),
+        "--reconnect-s",
+        "60",
+    ]
+    .iter()
+    .map(|a| (*a).to_owned())
+    .collect()
+}
+
+fn spawn(name: &str, a: &[String]) -> Proc {
+    Proc::spawn(name, &a.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// [`deploy`] of run `run` with `n` clients.
+fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> PathBuf {
+    let out = ctx.dir.join(tag);
+    let sargs = server_args(ctx, tag, run, "127.0.0.1:0", false);
+    let (mut server, port) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+    let args = |i: usize| client_args(ctx, tag, run, port, i);
     let mut clients: Vec<Proc> = (0..n)
         .map(|i| {
             let mut a = args(i);
@@ -199,6 +217,45 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         };
         assert!(finite, "{name} is not finite");
     }
+
+    // The server killed during round 2 and resumed from its checkpoint: the clients reconnect
+    // and the round's phases start again with fresh keys; still the simulation's model.
+    let tag = "resume";
+    let sargs = server_args(&ctx, tag, RUN, "127.0.0.1:0", false);
+    let (mut server, port) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+    let mut clients: Vec<Proc> = (0..3)
+        .map(|i| spawn(&format!("client {i}"), &client_args(&ctx, tag, RUN, port, i)))
+        .collect();
+    let run_dir = ctx.dir.join(tag).join("runs").join(RUN);
+    let metrics = run_dir.join("metrics.jsonl");
+    let until = std::time::Instant::now() + Duration::from_secs(300);
+    while !run_dir.join("checkpoint/CURRENT").is_file() {
+        assert!(
+            std::time::Instant::now() < until,
+            "round 1 never checkpointed:\n{}",
+            server.output()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    server.kill();
+    let bind = format!("127.0.0.1:{port}");
+    let sargs = server_args(&ctx, tag, RUN, &bind, true);
+    let (mut server, _) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(c.wait_for(Duration::from_secs(600)), "client {i} failed:\n{}", c.output());
+    }
+    assert!(
+        server.wait_for(Duration::from_secs(120)),
+        "the resumed server failed:\n{}",
+        server.output()
+    );
+    assert!(clients.iter().all(|c| c.printed("reconnecting")), "no client saw the outage");
+    assert!(server.printed("resumed after round 1"), "{}", server.output());
+    assert_eq!(participants(&metrics).len(), 2);
+    assert_same_tensors(
+        &ctx.dir.join(tag).join("runs").join(RUN).join("policy/model.safetensors"),
+        &want,
+    );
 
     // FedAvg's weighted mean: each client weighs its own difference by its sample count.
     let run = deploy_run(&ctx, "fedavg", FEDAVG, 3, &[]);

@@ -116,9 +116,13 @@ pub fn probe(dir: &Path) -> Result<Found> {
         return Ok(Found::Checkpoint(dir.to_path_buf()));
     }
     let entries = std::fs::read_dir(dir).map_err(|e| RuntimeError::io(dir, e))?;
+    // A save's temporary (`.{name}.partial-{pid}`) is never a checkpoint: a process killed
+    // while writing its first one leaves only that, and the run starts over. Anything else
+    // without a pointer (a renamed generation) may be complete, so it is refused.
     let leftovers: Vec<String> = entries
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !(n.starts_with('.') && n.contains(".partial-")))
         .collect();
     if leftovers.is_empty() {
         return Ok(Found::Nothing);
@@ -142,14 +146,21 @@ pub fn exists(dir: &Path) -> bool {
 }
 
 /// For `--resume`: true with a checkpoint to continue from, false for a fresh start, and an
-/// error for partial state (see [`probe`]), or for a run that logged rounds (`metrics`
-/// non-empty) but has no checkpoint, which starting over would truncate.
-pub fn resumable(dir: &Path, metrics: &Path) -> Result<bool> {
+/// error for partial state (see [`probe`]), or for a run that logged rounds past its first
+/// checkpoint (`every` rounds) but has no checkpoint, which starting over would truncate.
+pub fn resumable(dir: &Path, metrics: &Path, every: usize) -> Result<bool> {
     match probe(dir)? {
         Found::Checkpoint(_) => Ok(true),
         Found::Nothing => {
             let logged = std::fs::metadata(metrics).map(|m| m.len() > 0).unwrap_or(false);
-            if logged {
+            // A run checkpointed every `every` rounds that logged no later round was killed
+            // before its first checkpoint (the log is written first): nothing to lose, it starts
+            // over. A longer log without a checkpoint means the checkpoint went missing.
+            let before_first = || {
+                covla_report::read_jsonl(metrics)
+                    .is_ok_and(|rows| rows.iter().all(|r| r.round <= every.max(1) as u64))
+            };
+            if logged && !before_first() {
                 return Err(RuntimeError::Checkpoint(format!(
                     "{} has logged rounds but {} holds no checkpoint: not starting the run over; \
                      move both away to start afresh",
@@ -407,6 +418,24 @@ mod tests {
         let e = probe(&dir).unwrap_err().to_string();
         assert!(e.contains("partial checkpoint state") && e.contains("round-000001-"), "{e}");
         assert!(!exists(&dir));
+        // A log of the first round only, with no checkpoint (killed between the round's line
+        // and its checkpoint): a fresh start; a longer one is refused.
+        let fresh = tmp("log-first");
+        std::fs::create_dir_all(&fresh).unwrap();
+        let log = fresh.join("metrics.jsonl");
+        let line =
+            |r: u64| format!("{{\"run\":\"x\",\"round\":{r},\"step\":{r},\"wall_s\":0.5}}\n");
+        std::fs::write(&log, line(1)).unwrap();
+        assert!(!resumable(&fresh.join("checkpoint"), &log, 1).unwrap());
+        std::fs::write(&log, line(1) + &line(2)).unwrap();
+        assert!(resumable(&fresh.join("checkpoint"), &log, 1).is_err());
+        assert!(!resumable(&fresh.join("checkpoint"), &log, 4).unwrap());
+        let _ = std::fs::remove_dir_all(&fresh);
+        // Only a temporary of the first save (killed while writing it): nothing to resume.
+        let only_tmp = tmp("partial-tmp");
+        std::fs::create_dir_all(only_tmp.join(".round-000001-ab.partial-7")).unwrap();
+        assert_eq!(probe(&only_tmp).unwrap(), Found::Nothing);
+        let _ = std::fs::remove_dir_all(&only_tmp);
         // A pointer naming nothing complete.
         std::fs::write(dir.join(CURRENT), "round-000009").unwrap();
         let e = probe(&dir).unwrap_err().to_string();

@@ -442,7 +442,8 @@ pub fn serve_experiment(
     let mut bytes = (0u64, 0u64);
     let mut wall_offset = 0.0;
     let mut client_rounds = BTreeMap::new();
-    if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path)? {
+    // Checkpointed every round (see below).
+    if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path, 1)? {
         let ck = checkpoint::load(&ckpt_dir, &label, 0)?;
         coord.server.restore(&ck.server)?;
         start_round = ck.round;

@@ -775,7 +775,8 @@ fn run_one(
     let mut start_round = 0usize;
     let mut bytes = (0u64, 0u64);
     let mut wall_offset = 0.0;
-    if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path)? {
+    let every = cfg.runtime.checkpoint_every;
+    if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path, every)? {
         let ck = checkpoint::load(&ckpt_dir, &label, nodes.len())?;
         coord.server.restore(&ck.server)?;
         for (node, st) in nodes.iter_mut().zip(&ck.clients) {
