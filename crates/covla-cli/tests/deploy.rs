@@ -10,8 +10,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{
-    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, pki, s, start_server,
-    tempdir, tensors, write_experiment,
+    Proc, ServerFiles, assert_same_tensors, covla, credential_for_port, issue_credentials, pki, s,
+    server_flags, start_server, tempdir, tensors, write_experiment,
 };
 
 #[test]
@@ -124,26 +124,10 @@ struct Setup {
 /// server's run folder.
 fn deploy(ctx: &Setup, tag: &str, crash_first: bool) -> PathBuf {
     let out = ctx.dir.join(tag);
-    let (mut server, port) = start_server(&[
-        "--config",
-        s(&ctx.exp),
-        "--run",
-        &ctx.run,
-        "--bind",
-        "127.0.0.1:0",
-        "--tls-cert",
-        s(&ctx.cert),
-        "--tls-key",
-        s(&ctx.key),
-        "--registry",
-        s(&ctx.reg),
-        "--out",
-        s(&out),
-        "--stats",
-        s(&ctx.stats),
-        "--join-timeout-s",
-        "300",
-    ]);
+    let files = ServerFiles { exp: &ctx.exp, cert: &ctx.cert, key: &ctx.key, registry: &ctx.reg };
+    let mut flags = server_flags(&files, &ctx.run, "127.0.0.1:0", &out, "300");
+    flags.extend(["--stats", s(&ctx.stats)]);
+    let (mut server, port) = start_server(&flags);
     let paths: Vec<PathBuf> = (0..3).map(|i| credential_for_port(&ctx.dir, tag, i, port)).collect();
     let state = |i: usize| ctx.dir.join(format!("{tag}-state-{i}"));
     let task = ["0", "1", "2"];

@@ -13,8 +13,8 @@ use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 use common::{
-    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, participants, pki, s,
-    start_server, tempdir, tensors, write_experiment,
+    Proc, ServerFiles, assert_same_tensors, covla, credential_for_port, issue_credentials,
+    participants, pki, s, server_flags, start_server, tempdir, tensors, write_experiment,
 };
 
 /// The three tests share one recording of the demonstrations and one PKI, and run one at a
@@ -67,24 +67,8 @@ fn fixture() -> &'static Fixture {
 }
 
 fn server_args<'a>(f: &'a Fixture, exp: &'a Path, bind: &'a str, out: &'a Path) -> Vec<&'a str> {
-    vec![
-        "--config",
-        s(exp),
-        "--run",
-        "co_vla",
-        "--bind",
-        bind,
-        "--tls-cert",
-        s(&f.cert),
-        "--tls-key",
-        s(&f.key),
-        "--registry",
-        s(&f.reg),
-        "--out",
-        s(out),
-        "--join-timeout-s",
-        "120",
-    ]
+    let files = ServerFiles { exp, cert: &f.cert, key: &f.key, registry: &f.reg };
+    server_flags(&files, "co_vla", bind, out, "120")
 }
 
 /// `covla client` for site `i` (`--task i`, as simulated client i) with its state folder.

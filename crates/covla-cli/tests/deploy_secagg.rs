@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::{
-    Proc, assert_same_tensors, covla, credential_for_port, issue_credentials, participants, pki, s,
-    start_server, tempdir, tensors,
+    Proc, ServerFiles, assert_same_tensors, covla, credential_for_port, issue_credentials,
+    participants, pki, s, server_flags, start_server, tempdir, tensors,
 };
 
 const RUN: &str = "co_vla_secagg";
@@ -74,27 +74,9 @@ fn deploy(ctx: &Setup, tag: &str, crash: &[usize]) -> PathBuf {
 /// `covla server` of `run` for test `tag` (`bind`: where; `resume`: from its checkpoint).
 fn server_args(ctx: &Setup, tag: &str, run: &str, bind: &str, resume: bool) -> Vec<String> {
     let out = ctx.dir.join(tag);
-    let mut a: Vec<String> = [
-        "--config",
-        s(&ctx.exp),
-        "--run",
-        run,
-        "--bind",
-        bind,
-        "--tls-cert",
-        s(&ctx.cert),
-        "--tls-key",
-        s(&ctx.key),
-        "--registry",
-        s(&ctx.reg),
-        "--out",
-        s(&out),
-        "--join-timeout-s",
-        "300",
-    ]
-    .iter()
-    .map(|a| (*a).to_owned())
-    .collect();
+    let files = ServerFiles { exp: &ctx.exp, cert: &ctx.cert, key: &ctx.key, registry: &ctx.reg };
+    let mut a: Vec<String> =
+        server_flags(&files, run, bind, &out, "300").into_iter().map(str::to_owned).collect();
     if resume {
         a.push("--resume".into());
     }

@@ -126,6 +126,47 @@ pub fn start_server(args: &[&str]) -> (Proc, u16) {
     (p, port)
 }
 
+/// Where a loopback TLS deployment's server finds its files.
+pub struct ServerFiles<'a> {
+    /// The experiment file.
+    pub exp: &'a Path,
+    /// The server's certificate and key.
+    pub cert: &'a Path,
+    /// See `cert`.
+    pub key: &'a Path,
+    /// The credential registry.
+    pub registry: &'a Path,
+}
+
+/// `covla server` flags for run `run` of `files.exp`, bound to `bind`, writing into `out`,
+/// giving the clients `join_timeout_s` to join.
+pub fn server_flags<'a>(
+    files: &ServerFiles<'a>,
+    run: &'a str,
+    bind: &'a str,
+    out: &'a Path,
+    join_timeout_s: &'a str,
+) -> Vec<&'a str> {
+    vec![
+        "--config",
+        s(files.exp),
+        "--run",
+        run,
+        "--bind",
+        bind,
+        "--tls-cert",
+        s(files.cert),
+        "--tls-key",
+        s(files.key),
+        "--registry",
+        s(files.registry),
+        "--out",
+        s(out),
+        "--join-timeout-s",
+        join_timeout_s,
+    ]
+}
+
 /// A throwaway CA and a server certificate for 127.0.0.1 / localhost: (ca, cert, key) paths.
 pub fn pki(dir: &Path) -> (PathBuf, PathBuf, PathBuf) {
     use rcgen::{BasicConstraints, CertificateParams, DnType, IsCa, Issuer, KeyPair};
