@@ -334,3 +334,98 @@ fn secure_aggregation_overhead_per_deployed_round() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The server's own peak memory with 10 and 50 clients (issue 15's server row): plain Co-VLA
+/// on the tiny SmolVLA, every client training on the pooled demonstrations, two rounds. The
+/// growth from 10 to 50 clients over the 40 extra uploads says how many copies of an upload
+/// the server holds per client.
+#[test]
+#[ignore = "a measurement (up to 51 processes, minutes): cargo test -p covla-cli --test deploy_secagg -- --ignored --nocapture server_peak"]
+fn server_peak_memory_at_10_and_50_clients() {
+    let dir = tempdir("server-rss");
+    let data = dir.join("data");
+    let o = covla(&[
+        "sim",
+        "record",
+        "--suite",
+        "spatial",
+        "--episodes-per-task",
+        "2",
+        "--out",
+        s(&data),
+    ]);
+    assert!(o.status.success(), "record: {}", String::from_utf8_lossy(&o.stderr));
+    let (ca, cert, key) = pki(&dir);
+    let mut peaks = Vec::new();
+    for n in [10usize, 50] {
+        let tag = format!("n{n}");
+        let sub = dir.join(&tag);
+        std::fs::create_dir_all(&sub).unwrap();
+        let exp = sub.join("exp.toml");
+        std::fs::write(
+            &exp,
+            format!(
+                "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+                 [runtime]\ndevices = [\"cpu\"]\nthreads = 1\n\n[data]\nloader_workers = 0\n\n\
+                 [federation]\nrounds = 2\nlocal_steps = 1\nmin_clients = {n}\nround_deadline_s = 600\n\n\
+                 [[runs]]\nlabel = \"plain\"\nstrategy = {{ name = \"co_vla\", rho = 0.1, alpha = 1.8 }}\n",
+                s(&sub.join("out"))
+            ),
+        )
+        .unwrap();
+        let reg = issue_credentials(&sub, &ca, n);
+        let ctx = Setup {
+            dir: sub.clone(),
+            exp,
+            reg,
+            cert: cert.clone(),
+            key: key.clone(),
+            data: data.clone(),
+        };
+        let sargs = server_args(&ctx, &tag, "plain", "127.0.0.1:0", false);
+        let (mut server, port) =
+            start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+        let mut clients: Vec<Proc> = (0..n)
+            .map(|i| {
+                let mut a = client_args(&ctx, &tag, "plain", port, i);
+                // Every client on the pooled demonstrations (the suite has ten tasks).
+                let k = a.iter().position(|x| x == "--task").unwrap();
+                a.drain(k..k + 2);
+                spawn(&format!("client {i}"), &a)
+            })
+            .collect();
+        let mut peak = 0u64;
+        let until = std::time::Instant::now() + Duration::from_secs(1200);
+        while clients.iter_mut().any(Proc::running) {
+            assert!(std::time::Instant::now() < until, "{n} clients did not finish");
+            peak = peak.max(server.peak_rss_kib().unwrap_or(0));
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        peak = peak.max(server.peak_rss_kib().unwrap_or(0));
+        for (i, c) in clients.iter_mut().enumerate() {
+            assert!(c.wait_for(Duration::from_secs(10)), "client {i} failed:\n{}", c.output());
+        }
+        assert!(
+            server.wait_for(Duration::from_secs(120)),
+            "the server failed:\n{}",
+            server.output()
+        );
+        let log = rounds(&sub.join(&tag).join("runs/plain/metrics.jsonl"));
+        let up = log[0]["bytes_up"].as_f64().unwrap() / n as f64;
+        println!(
+            "{n} clients: server peak RSS {:.1} MiB; one upload {:.2} MiB",
+            peak as f64 / 1024.0,
+            up / 1048576.0
+        );
+        peaks.push((n, peak as f64 * 1024.0, up));
+    }
+    let (n0, p0, up) = peaks[0];
+    let (n1, p1, _) = peaks[1];
+    let per_client = (p1 - p0) / (n1 - n0) as f64;
+    println!(
+        "growth per client {:.2} MiB = {:.2} uploads",
+        per_client / 1048576.0,
+        per_client / up
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

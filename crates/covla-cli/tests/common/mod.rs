@@ -69,6 +69,18 @@ impl Proc {
         Self { child, name: name.to_owned(), lines }
     }
 
+    /// The process's peak resident memory so far (VmHWM, KiB; Linux), while it runs.
+    pub fn peak_rss_kib(&self) -> Option<u64> {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).ok()?;
+        let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+        line.split_whitespace().nth(1)?.parse().ok()
+    }
+
+    /// Whether the process has not exited yet.
+    pub fn running(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+
     /// Waits for the process to exit (at most `limit`); its success.
     pub fn wait_for(&mut self, limit: Duration) -> bool {
         let until = Instant::now() + limit;
