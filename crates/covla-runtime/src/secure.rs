@@ -8,7 +8,9 @@
 //! clients are back or after a pause) when
 //! - fewer than two clients answer the keys phase, or someone who sent keys sends no shares
 //!   (the others would mask against a key nobody can rebuild);
-//! - fewer masked inputs than the threshold arrive, or fewer unmasking answers.
+//! - fewer masked inputs than the threshold arrive, or fewer unmasking answers;
+//! - the keys repeat (a client replaying another's), or the unmasking answers do not rebuild
+//!   the committed secrets (an answer altered in transit or by a hostile client).
 //!
 //! Clients whose masked input is missing are dropped and their pair masks removed from the
 //! others' with the shares the survivors hold. Each client starts the training of a repeated
@@ -192,7 +194,12 @@ impl GrpcTransport<'_> {
             return retry(format!("{} client(s) sent keys, two needed", members.len()));
         }
         let ctx = format!("round {round}, session {session_id}");
-        let mut sess = ServerSession::new(session_id, config, keys).map_err(secagg_err(&ctx))?;
+        // A client replaying another's keys is refused here; the round is tried again rather
+        // than ended, so one hostile client cannot stop the run.
+        let mut sess = match ServerSession::new(session_id, config, keys) {
+            Ok(s) => s,
+            Err(e) => return retry(e.to_string()),
+        };
         if self.weighted {
             // The counts the clients reported at Join, which their uploads weigh themselves by.
             let joined: BTreeMap<String, u64> =
@@ -294,10 +301,9 @@ impl GrpcTransport<'_> {
         let t = Instant::now();
         let sum = match sess.aggregate(&masked, &answers) {
             Ok(s) => s,
-            Err(e @ covla_secagg::SecAggError::BelowThreshold { .. }) => {
-                return retry(e.to_string());
-            }
-            Err(e) => return Err(Attempt::Fatal(secagg_err(&ctx)(e))),
+            // Too few answers, or an answer that does not rebuild a committed secret (altered
+            // in transit, or a hostile client's): this attempt's sum is unknown; try again.
+            Err(e) => return retry(e.to_string()),
         };
         let mean = mean_around(&z.params.to_flat_f64(), &sum, sess.total_weight(&survivors));
         let params = z.params.with_flat_f64(&mean).map_err(RuntimeError::from)?;
