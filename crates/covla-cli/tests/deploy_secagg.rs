@@ -113,11 +113,24 @@ fn spawn(name: &str, a: &[String]) -> Proc {
     Proc::spawn(name, &a.iter().map(String::as_str).collect::<Vec<_>>())
 }
 
+/// `start_server` with owned flags.
+fn start(flags: &[String]) -> (Proc, u16) {
+    start_server(&flags.iter().map(String::as_str).collect::<Vec<_>>())
+}
+
+/// Waits for every client (each within `limit`), then for the server to finish the run.
+fn finish(clients: &mut [Proc], server: &mut Proc, limit: Duration) {
+    for (i, c) in clients.iter_mut().enumerate() {
+        assert!(c.wait_for(limit), "client {i} failed:\n{}", c.output());
+    }
+    assert!(server.wait_for(Duration::from_secs(120)), "the server failed:\n{}", server.output());
+}
+
 /// [`deploy`] of run `run` with `n` clients.
 fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> PathBuf {
     let out = ctx.dir.join(tag);
     let sargs = server_args(ctx, tag, run, "127.0.0.1:0", false);
-    let (mut server, port) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+    let (mut server, port) = start(&sargs);
     let args = |i: usize| client_args(ctx, tag, run, port, i);
     let mut clients: Vec<Proc> = (0..n)
         .map(|i| {
@@ -133,10 +146,7 @@ fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> P
         assert!(!clients[i].wait_for(limit), "client {i} did not crash:\n{}", clients[i].output());
         clients[i] = spawn(&format!("client {i} again"), &args(i));
     }
-    for (i, c) in clients.iter_mut().enumerate() {
-        assert!(c.wait_for(limit), "client {i} failed:\n{}", c.output());
-    }
-    assert!(server.wait_for(Duration::from_secs(120)), "the server failed:\n{}", server.output());
+    finish(&mut clients, &mut server, limit);
     for &i in crash {
         assert!(
             clients[i].printed("no session open"),
@@ -204,7 +214,7 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     // and the round's phases start again with fresh keys; still the simulation's model.
     let tag = "resume";
     let sargs = server_args(&ctx, tag, RUN, "127.0.0.1:0", false);
-    let (mut server, port) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+    let (mut server, port) = start(&sargs);
     let mut clients: Vec<Proc> = (0..3)
         .map(|i| spawn(&format!("client {i}"), &client_args(&ctx, tag, RUN, port, i)))
         .collect();
@@ -222,15 +232,8 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     server.kill();
     let bind = format!("127.0.0.1:{port}");
     let sargs = server_args(&ctx, tag, RUN, &bind, true);
-    let (mut server, _) = start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
-    for (i, c) in clients.iter_mut().enumerate() {
-        assert!(c.wait_for(Duration::from_secs(600)), "client {i} failed:\n{}", c.output());
-    }
-    assert!(
-        server.wait_for(Duration::from_secs(120)),
-        "the resumed server failed:\n{}",
-        server.output()
-    );
+    let (mut server, _) = start(&sargs);
+    finish(&mut clients, &mut server, Duration::from_secs(600));
     assert!(clients.iter().all(|c| c.printed("reconnecting")), "no client saw the outage");
     assert!(server.printed("resumed after round 1"), "{}", server.output());
     assert_eq!(participants(&metrics).len(), 2);
@@ -383,8 +386,7 @@ fn server_peak_memory_at_10_and_50_clients() {
             data: data.clone(),
         };
         let sargs = server_args(&ctx, &tag, "plain", "127.0.0.1:0", false);
-        let (mut server, port) =
-            start_server(&sargs.iter().map(String::as_str).collect::<Vec<_>>());
+        let (mut server, port) = start(&sargs);
         let mut clients: Vec<Proc> = (0..n)
             .map(|i| {
                 let mut a = client_args(&ctx, &tag, "plain", port, i);
@@ -402,14 +404,7 @@ fn server_peak_memory_at_10_and_50_clients() {
             std::thread::sleep(Duration::from_millis(100));
         }
         peak = peak.max(server.peak_rss_kib().unwrap_or(0));
-        for (i, c) in clients.iter_mut().enumerate() {
-            assert!(c.wait_for(Duration::from_secs(10)), "client {i} failed:\n{}", c.output());
-        }
-        assert!(
-            server.wait_for(Duration::from_secs(120)),
-            "the server failed:\n{}",
-            server.output()
-        );
+        finish(&mut clients, &mut server, Duration::from_secs(10));
         let log = rounds(&sub.join(&tag).join("runs/plain/metrics.jsonl"));
         let up = log[0]["bytes_up"].as_f64().unwrap() / n as f64;
         println!(
