@@ -148,6 +148,11 @@ pub enum Policy {
         /// Intra-op threads.
         #[arg(long, default_value_t = 1)]
         threads: i32,
+        /// Compare Co-VLA in SoRA mode against LoRA mode (rank-8 adapters on every linear
+        /// layer the loss reaches, the gates soft-thresholded on the server) instead of Co-VLA
+        /// against FedAvg.
+        #[arg(long)]
+        sora: bool,
         /// Where the config is written (default: a temporary folder).
         #[arg(long)]
         work_dir: Option<PathBuf>,
@@ -336,12 +341,12 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             let info = covla_policies::pretrained::init_random_folder(out, config, vlm, *seed)?;
             print_init(out, info, t0);
         }
-        Policy::BenchRounds { config, batch, steps, pairs, threads, work_dir } => {
+        Policy::BenchRounds { config, batch, steps, pairs, threads, sora, work_dir } => {
             let work = work_dir.clone().unwrap_or_else(|| {
                 std::env::temp_dir().join(format!("covla-bench-rounds-{}", std::process::id()))
             });
             tch::set_num_threads(*threads);
-            bench_rounds(config, &work.join(config), *batch, *steps, *pairs)?;
+            bench_rounds(config, &work.join(config), *batch, *steps, *pairs, *sora)?;
         }
         Policy::Bench {
             config,
@@ -927,48 +932,81 @@ struct RoundSide {
     times: Vec<[f64; 4]>,
 }
 
-fn bench_rounds(name: &str, dir: &Path, b: i64, steps: usize, pairs: usize) -> anyhow::Result<()> {
+fn bench_rounds(
+    name: &str,
+    dir: &Path,
+    b: i64,
+    steps: usize,
+    pairs: usize,
+    sora: bool,
+) -> anyhow::Result<()> {
+    use covla_fed::admm::{AdmmMode, CoVlaConfig};
     use covla_fed::{ClientInfo, LocalTrainer, StrategyConfig};
+    use covla_policies::lora::{LoraConfig, LoraModel, LoraTargets};
     use covla_policies::smolvla::TrainMode;
     use covla_policies::train::{AdamWConfig, InMemoryBatches, TrainSettings, Trainer};
     write_bench_config(name, dir)?;
     anyhow::ensure!(policy_type(dir)? != "xvla", "bench-rounds runs SmolVLA configs");
     let vlm = VlmConfig::from_file(&dir.join("vlm_config.json"))?;
     let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
-    let mut p = SmolVlaPolicy::new(cfg, vlm, Device::Cpu)?;
-    p.set_train_mode(TrainMode::ExpertOnly);
-    let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?.into_iter().collect();
-    let settings = TrainSettings {
-        adamw: AdamWConfig::from_smolvla(&p.config),
-        schedule: None,
-        grad_accumulation: 1,
-        noise_seed: Some(0),
+    // Each side has its own model: FedAvg and Co-VLA share one (the same trainable set),
+    // LoRA and SoRA each attach their own adapters (SoRA's with gates).
+    let build = |adapter: Option<bool>| -> anyhow::Result<SmolVlaPolicy> {
+        let mut p = SmolVlaPolicy::new(cfg.clone(), vlm.clone(), Device::Cpu)?;
+        p.set_train_mode(TrainMode::ExpertOnly);
+        if let Some(gates) = adapter {
+            tch::manual_seed(0);
+            p.add_lora(&LoraConfig { sora: gates, ..LoraConfig::new(8, LoraTargets::AllLinear) })?;
+            p.freeze_prefix_only_adapters();
+        }
+        Ok(p)
     };
-    let mut trainer = Trainer::new(p, InMemoryBatches::new(vec![batch], b as u64), settings);
-    let init = trainer.params().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let clients = [ClientInfo { num_samples: b as u64 }];
+    let co_vla = |mode: AdmmMode| {
+        StrategyConfig::CoVla(CoVlaConfig { mode, gate_lambda: 1e-3, ..Default::default() })
+    };
+    let plans: Vec<(&'static str, Option<bool>, StrategyConfig)> = if sora {
+        vec![
+            ("lora", Some(false), co_vla(AdmmMode::Lora)),
+            ("sora", Some(true), co_vla(AdmmMode::Sora)),
+        ]
+    } else {
+        vec![
+            ("fedavg", None, StrategyConfig::FedAvg { persist_optimizer: true }),
+            ("co_vla", None, co_vla(AdmmMode::Full)),
+        ]
+    };
+    let mut trainers = Vec::new();
     let mut sides = Vec::new();
-    for (label, strategy) in [
-        ("fedavg", StrategyConfig::FedAvg { persist_optimizer: true }),
-        ("co_vla", StrategyConfig::CoVla(Default::default())),
-    ] {
+    for (label, adapter, strategy) in plans {
+        let p = build(adapter)?;
+        let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?.into_iter().collect();
+        let settings = TrainSettings {
+            adamw: AdamWConfig::from_smolvla(&p.config),
+            schedule: None,
+            grad_accumulation: 1,
+            noise_seed: Some(0),
+        };
+        let trainer = Trainer::new(p, InMemoryBatches::new(vec![batch], b as u64), settings);
+        let init = trainer.params().map_err(|e| anyhow::anyhow!("{e}"))?;
+        let clients = [ClientInfo { num_samples: b as u64 }];
         sides.push(RoundSide {
             name: label,
             server: strategy.server(&init, &clients)?,
             client: strategy.client(0)?,
-            params: init.clone(),
+            params: init,
             trainer_state: Default::default(),
             times: Vec::new(),
         });
+        trainers.push(trainer);
     }
     for round in 0..=pairs {
-        for side in &mut sides {
+        for (side, trainer) in sides.iter_mut().zip(&mut trainers) {
             let t0 = std::time::Instant::now();
             trainer.load(&side.params).map_err(|e| anyhow::anyhow!("{e}"))?;
             trainer.load_trainer_state(&side.trainer_state)?;
             let bc = side.server.broadcast(0)?;
             let prox0 = trainer.prox_seconds();
-            let mut timed = TimedTrainer { inner: &mut trainer, train_s: 0.0 };
+            let mut timed = TimedTrainer { inner: trainer, train_s: 0.0 };
             let up = side.client.run_round(&bc, &mut timed, steps)?;
             let train_s = timed.train_s;
             let prox_s = trainer.prox_seconds() - prox0;
@@ -981,10 +1019,11 @@ fn bench_rounds(name: &str, dir: &Path, b: i64, steps: usize, pairs: usize) -> a
             }
         }
     }
-    let n = init.numel();
+    let n: Vec<String> = sides.iter().map(|s| format!("{} {}", s.params.numel(), s.name)).collect();
     println!(
-        "{name}: {n} trainable parameters, batch {b}, {steps} local steps per round, {pairs} \
-         rounds per strategy interleaved (medians [min, max])"
+        "{name}: trainable parameters {}, batch {b}, {steps} local steps per round, {pairs} \
+         rounds per strategy interleaved (medians [min, max])",
+        n.join(", ")
     );
     println!(
         "{:<8} {:>26} {:>26} {:>26}",
@@ -997,22 +1036,33 @@ fn bench_rounds(name: &str, dir: &Path, b: i64, steps: usize, pairs: usize) -> a
         };
         println!("{:<8} {:>26} {:>26} {:>26}", side.name, cell(0), cell(1), cell(2));
     }
-    let (fed, co) = (&sides[0].times, &sides[1].times);
-    let pct = |c: usize, base: usize| -> Vec<[f64; 4]> {
-        co.iter()
-            .zip(fed)
-            .map(|(c_, f)| [100.0 * (c_[c] - f[c]) / f[base], 0.0, 0.0, 0.0])
+    let (base, other) = (&sides[0].times, &sides[1].times);
+    let pct = |c: usize, of: usize| -> Vec<[f64; 4]> {
+        other
+            .iter()
+            .zip(base)
+            .map(|(o, f)| [100.0 * (o[c] - f[c]) / f[of], 0.0, 0.0, 0.0])
             .collect()
     };
+    let (a, b_) = (sides[1].name, sides[0].name);
     // Local steps vary by tens of percent from round to round on a shared machine, so the
     // prox term is timed where it runs and the passes as everything outside local training.
-    for (what, c) in [
-        ("round (noisy: local steps vary)", 0),
-        ("the prox term, timed in the step", 3),
-        ("rest (load, passes, copies, aggregation)", 2),
-    ] {
+    let rows: Vec<(&str, usize)> = if sora {
+        vec![
+            ("round (noisy: local steps vary)", 0),
+            ("local steps (the gates in the step)", 1),
+            ("rest (load, passes, thresholding, copies)", 2),
+        ]
+    } else {
+        vec![
+            ("round (noisy: local steps vary)", 0),
+            ("the prox term, timed in the step", 3),
+            ("rest (load, passes, copies, aggregation)", 2),
+        ]
+    };
+    for (what, c) in rows {
         let (m, lo, hi) = spread(&pct(c, 0), 0);
-        println!("co_vla over fedavg, {what}: {m:+.2}% [{lo:+.2}, {hi:+.2}] of fedavg's round");
+        println!("{a} over {b_}, {what}: {m:+.2}% [{lo:+.2}, {hi:+.2}] of {b_}'s round");
     }
     Ok(())
 }

@@ -131,7 +131,7 @@ fn bench_runs_on_the_tiny_config() {
 }
 
 #[test]
-fn bench_rounds_times_fedavg_and_co_vla_on_the_tiny_config() {
+fn bench_rounds_times_fedavg_against_co_vla_and_lora_against_sora_on_the_tiny_config() {
     let work = tempdir().join("bench-rounds");
     let out = covla(&[
         "policy",
@@ -154,6 +154,31 @@ fn bench_rounds_times_fedavg_and_co_vla_on_the_tiny_config() {
     let prox = out.lines().find(|l| l.contains("the prox term")).expect("a prox line");
     let pct: f64 = prox.split(": ").nth(1).unwrap().split('%').next().unwrap().parse().unwrap();
     assert!(pct > 0.0, "{out}");
+    // `--sora`: Co-VLA's SoRA mode against its LoRA mode, each on its own adapters (SoRA's
+    // with one gate per rank, so it trains more parameters).
+    let out = covla(&[
+        "policy",
+        "bench-rounds",
+        "--config",
+        "tiny",
+        "--sora",
+        "--steps",
+        "2",
+        "--pairs",
+        "2",
+        "--work-dir",
+        work.to_str().unwrap(),
+    ]);
+    for mode in ["lora", "sora"] {
+        assert!(out.lines().any(|l| l.starts_with(&format!("{mode} "))), "{mode}: {out}");
+    }
+    let head = out.lines().find(|l| l.contains("trainable parameters")).expect("a header");
+    let count = |mode: &str| -> u64 {
+        let before = head.split(&format!(" {mode}")).next().unwrap();
+        before.rsplit(' ').next().unwrap().parse().unwrap()
+    };
+    assert!(count("sora") > count("lora"), "{head}");
+    assert!(out.lines().any(|l| l.starts_with("sora over lora, round")), "{out}");
 }
 
 #[test]
