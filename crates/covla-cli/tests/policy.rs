@@ -133,18 +133,13 @@ fn bench_runs_on_the_tiny_config() {
 #[test]
 fn bench_rounds_times_fedavg_against_co_vla_and_lora_against_sora_on_the_tiny_config() {
     let work = tempdir().join("bench-rounds");
-    let out = covla(&[
-        "policy",
-        "bench-rounds",
-        "--config",
-        "tiny",
-        "--steps",
-        "2",
-        "--pairs",
-        "2",
-        "--work-dir",
-        work.to_str().unwrap(),
-    ]);
+    let bench = |extra: &[&str]| {
+        let mut args = vec!["policy", "bench-rounds", "--config", "tiny", "--steps", "2"];
+        args.extend(["--pairs", "2", "--work-dir", work.to_str().unwrap()]);
+        args.extend(extra);
+        covla(&args)
+    };
+    let out = bench(&[]);
     for strategy in ["fedavg", "co_vla"] {
         let row = out.lines().find(|l| l.starts_with(strategy)).expect("a row per strategy");
         let ms: f64 = row.split_whitespace().nth(1).unwrap().parse().unwrap();
@@ -156,19 +151,7 @@ fn bench_rounds_times_fedavg_against_co_vla_and_lora_against_sora_on_the_tiny_co
     assert!(pct > 0.0, "{out}");
     // `--sora`: Co-VLA's SoRA mode against its LoRA mode, each on its own adapters (SoRA's
     // with one gate per rank, so it trains more parameters).
-    let out = covla(&[
-        "policy",
-        "bench-rounds",
-        "--config",
-        "tiny",
-        "--sora",
-        "--steps",
-        "2",
-        "--pairs",
-        "2",
-        "--work-dir",
-        work.to_str().unwrap(),
-    ]);
+    let out = bench(&["--sora"]);
     for mode in ["lora", "sora"] {
         assert!(out.lines().any(|l| l.starts_with(&format!("{mode} "))), "{mode}: {out}");
     }
