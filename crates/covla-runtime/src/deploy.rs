@@ -928,23 +928,18 @@ pub fn run_client(
             task.kind,
             TaskKind::SecAggKeys | TaskKind::SecAggShares | TaskKind::SecAggUnmask
         );
-        // A training task of a secure-aggregation session this client does not hold (it
-        // restarted mid-round) is answered empty at once, without training: the server
-        // counts it as dropped instead of waiting for the deadline.
-        let refused = if phase {
-            None
+        // A secure-aggregation phase is answered here. So is a training task of a session this
+        // client does not hold (it restarted mid-round): at once and empty, without training,
+        // so the server counts it as dropped instead of waiting for the deadline.
+        let answer = if phase {
+            Some(phases.answer(task.kind, &task.secagg))
         } else if task.secagg.is_empty() {
-            Some(Ok(()))
+            None
         } else {
-            Some(phases.receive(&task.secagg))
+            phases.receive(&task.secagg).err().map(Err)
         };
-        if phase || matches!(refused, Some(Err(_))) {
-            let payload = match (phase, refused) {
-                (true, _) => phases.answer(task.kind, &task.secagg),
-                (false, Some(Err(e))) => Err(e),
-                (false, _) => Ok(Vec::new()),
-            }
-            .unwrap_or_else(|e| {
+        if let Some(answer) = answer {
+            let payload = answer.unwrap_or_else(|e| {
                 progress(DeployProgress::Phase(format!("round {round}: {e}; answering empty")));
                 Vec::new()
             });

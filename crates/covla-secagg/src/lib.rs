@@ -147,6 +147,24 @@ fn b_commitment(b: &[u8; 32], round: u64) -> [u8; 32] {
     kdf("covla-secagg b commitment", b, round)
 }
 
+impl Keys {
+    /// What a client with these secrets advertises in `round`.
+    fn of(c_sk: &StaticSecret, s_sk: &StaticSecret, b: &[u8; 32], round: u64) -> Self {
+        Self {
+            c_pk: PublicKey::from(c_sk).to_bytes(),
+            s_pk: PublicKey::from(s_sk).to_bytes(),
+            b_commit: b_commitment(b, round),
+        }
+    }
+
+    /// What a client drawing its secrets from `entropy` advertises in `round`, before it
+    /// knows its place in the round (a deployed client's keys phase).
+    pub(crate) fn of_entropy(entropy: &[u8; 96], round: u64) -> Self {
+        let (c, s, b) = secrets(entropy);
+        Self::of(&StaticSecret::from(c), &StaticSecret::from(s), &b, round)
+    }
+}
+
 /// Length of one encrypted share: the b and s shares and the authentication tag.
 pub const CIPHERTEXT_LEN: usize = 2 * SHARE_LEN + 16;
 
@@ -236,6 +254,11 @@ impl Graph {
             position[c] = p;
         }
         Self { n, degree, position, client_at }
+    }
+
+    /// Neighbours of each client besides itself (every other client at `n - 1` or more).
+    pub fn degree(&self) -> usize {
+        self.degree
     }
 
     /// Clients in the graph.
@@ -344,11 +367,7 @@ impl Client {
 
     /// Phase 1: the public keys.
     pub fn advertise(&self) -> Keys {
-        Keys {
-            c_pk: PublicKey::from(&self.c_sk).to_bytes(),
-            s_pk: PublicKey::from(&self.s_sk).to_bytes(),
-            b_commit: b_commitment(&self.b, self.round),
-        }
+        Keys::of(&self.c_sk, &self.s_sk, &self.b, self.round)
     }
 
     /// The key of the share `from` sends `to` (one of them this client): each direction of
@@ -497,23 +516,12 @@ fn recover<'a>(threshold: usize, shares: impl Iterator<Item = &'a Vec<u8>>) -> R
 impl Server {
     /// A round over `keys` (every client that advertised).
     pub fn new(threshold: usize, round: u64, keys: BTreeMap<usize, Keys>) -> Result<Self> {
-        let degree = keys.len().saturating_sub(1);
-        Self::sparse(threshold, round, keys, degree)
-    }
-
-    /// As [`Server::new`] for clients in the sparse graph of `degree` ([`Client::sparse`]);
-    /// the clients must be numbered `0..n`.
-    pub fn sparse(
-        threshold: usize,
-        round: u64,
-        keys: BTreeMap<usize, Keys>,
-        degree: usize,
-    ) -> Result<Self> {
-        let graph = Graph::ring(keys.len(), degree);
+        let graph = Graph::ring(keys.len(), keys.len().saturating_sub(1));
         Self::in_graph(threshold, round, keys, graph)
     }
 
-    /// As [`Server::new`] for clients in `graph` ([`Client::in_graph`]).
+    /// As [`Server::new`] for clients in `graph` ([`Client::in_graph`]); the clients must be
+    /// numbered `0..n`.
     pub fn in_graph(
         threshold: usize,
         round: u64,

@@ -99,14 +99,21 @@ pub struct Plan {
     pub graph: GraphKind,
 }
 
-impl Plan {
-    /// The round's graph on `n` clients; a random one is drawn from `seed` (the round, or a
-    /// deployment's session), which both sides know.
-    pub fn graph(&self, n: usize, seed: u64) -> Graph {
-        match self.graph {
-            GraphKind::Random => Graph::random(n, self.degree, seed),
-            GraphKind::Ring => Graph::ring(n, self.degree),
+impl GraphKind {
+    /// The graph of `degree` on `n` clients; a random one is drawn from `seed` (the round, or
+    /// a deployment's session id), which both sides know.
+    pub fn graph(self, n: usize, degree: usize, seed: u64) -> Graph {
+        match self {
+            GraphKind::Random => Graph::random(n, degree, seed),
+            GraphKind::Ring => Graph::ring(n, degree),
         }
+    }
+}
+
+impl Plan {
+    /// The round's graph on `n` clients (see [`GraphKind::graph`]).
+    pub fn graph(&self, n: usize, seed: u64) -> Graph {
+        self.graph.graph(n, self.degree, seed)
     }
 }
 

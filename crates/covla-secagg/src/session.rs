@@ -182,12 +182,6 @@ pub fn session_of_begin(msg: &[u8]) -> Result<u64> {
     Ok(u64::from_le_bytes(a))
 }
 
-/// The public keys (and seed commitment) of `session` derived from `entropy`, as
-/// [`Client::advertise`] gives them.
-fn keys_of(entropy: &[u8; 96], session: u64) -> Result<Keys> {
-    Ok(Client::sparse(0, 2, 2, session, entropy, 1)?.advertise())
-}
-
 /// A client's side of one session, across its phases.
 pub struct ClientSession {
     session: u64,
@@ -214,7 +208,7 @@ impl ClientSession {
     /// returns the session and the answer (the public keys).
     pub fn begin(msg: &[u8], entropy: [u8; 96]) -> Result<(Self, Vec<u8>)> {
         let session = session_of_begin(msg)?;
-        let keys = keys_of(&entropy, session)?;
+        let keys = Keys::of_entropy(&entropy, session);
         let mut out = header(Kind::Keys, session);
         out.extend(keys.c_pk);
         out.extend(keys.s_pk);
@@ -262,9 +256,9 @@ impl ClientSession {
         }
         let mut r = Reader::open(msg, Kind::Roster, self.session)?;
         let (index, threshold, degree) = (r.u16()?, r.u16()?, r.u16()?);
-        let random = match r.u8()? {
-            0 => false,
-            1 => true,
+        let kind = match r.u8()? {
+            0 => GraphKind::Ring,
+            1 => GraphKind::Random,
             k => return bad(format!("session {}: graph kind {k}", self.session)),
         };
         let n = r.count(96)?;
@@ -281,9 +275,7 @@ impl ClientSession {
                 self.session
             ));
         }
-        // A random graph is drawn from the session id, which both sides know.
-        let graph =
-            if random { Graph::random(n, degree, self.session) } else { Graph::ring(n, degree) };
+        let graph = kind.graph(n, degree, self.session);
         let mut client = Client::in_graph(index, &graph, threshold, self.session, &self.entropy)?;
         let shares = client.share(&keys)?;
         let mut out = header(Kind::Shares, self.session);
@@ -434,9 +426,8 @@ impl ClientSession {
 pub struct ServerSession {
     session: u64,
     threshold: usize,
-    degree: usize,
     graph: Graph,
-    random: bool,
+    kind: GraphKind,
     fp: FixedPoint,
     keys: BTreeMap<usize, Keys>,
     /// Recipient -> (sender, ciphertext).
@@ -467,9 +458,8 @@ impl ServerSession {
         Ok(Self {
             session,
             threshold: plan.threshold,
-            degree: plan.degree,
             graph: plan.graph(keys.len(), session),
-            random: plan.graph == GraphKind::Random,
+            kind: plan.graph,
             fp: plan.fp,
             keys: keys.into_iter().enumerate().collect(),
             relay: BTreeMap::new(),
@@ -532,8 +522,8 @@ impl ServerSession {
         let mut out = header(Kind::Roster, self.session);
         out.extend(u16_of(position, "position")?);
         out.extend(u16_of(self.threshold, "threshold")?);
-        out.extend(u16_of(self.degree, "degree")?);
-        out.push(u8::from(self.random));
+        out.extend(u16_of(self.graph.degree(), "degree")?);
+        out.push(u8::from(self.kind == GraphKind::Random));
         out.extend(u16_of(self.keys.len(), "client count")?);
         for k in self.keys.values() {
             out.extend(k.c_pk);
