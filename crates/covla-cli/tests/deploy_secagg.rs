@@ -24,6 +24,26 @@ const DP_NOISE: &str = "co_vla_secagg_dp";
 /// FedAvg's sample-weighted mean through the protocol (the three sites hold 34, 28 and 29
 /// frames).
 const FEDAVG: &str = "fedavg_secagg";
+/// FlexLoRA through the protocol: the clients mask their dense products s·B·A, whose
+/// weighted sum the server's SVD needs (an experiment of its own, with LoRA adapters).
+const FLEXLORA: &str = "flexlora_secagg";
+
+/// The LoRA experiment of [`FLEXLORA`], in the same output folder and on the same data.
+fn write_lora_experiment(path: &Path, out_dir: &Path) {
+    std::fs::write(
+        path,
+        format!(
+            "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+             [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
+             [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n\
+             [model]\nlora = {{ rank = 4, alpha = 8.0, targets = \"all_linear\" }}\n\n\
+             [[runs]]\nlabel = \"{FLEXLORA}\"\nstrategy = {{ name = \"flexlora\", lora_alpha = 8.0 }}\n\
+             secagg = {{ range = 1.0 }}\n",
+            s(out_dir)
+        ),
+    )
+    .unwrap();
+}
 
 fn write_experiment(path: &Path, out_dir: &Path) {
     std::fs::write(
@@ -46,6 +66,7 @@ fn write_experiment(path: &Path, out_dir: &Path) {
     .unwrap();
 }
 
+#[derive(Clone)]
 struct Setup {
     dir: PathBuf,
     exp: PathBuf,
@@ -248,6 +269,21 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         &run.join("policy/model.safetensors"),
         &tensors(&sim_out.join("runs").join(FEDAVG).join("policy/model.safetensors")),
     );
+
+    // FlexLoRA: the clients mask their dense products, and the server's SVD runs on their
+    // decoded weighted mean.
+    let lora_exp = dir.join("exp-lora.toml");
+    write_lora_experiment(&lora_exp, &sim_out);
+    let out = covla(&["simulate", "--config", s(&lora_exp)]);
+    assert!(out.status.success(), "simulate: {}", String::from_utf8_lossy(&out.stderr));
+    let lora_ctx = Setup { exp: lora_exp, ..ctx.clone() };
+    let run = deploy_run(&lora_ctx, "flexlora", FLEXLORA, 3, &[]);
+    assert_same_tensors(
+        &run.join("policy/model.safetensors"),
+        &tensors(&sim_out.join("runs").join(FLEXLORA).join("policy/model.safetensors")),
+    );
+    let log = rounds(&run.join("metrics.jsonl"));
+    assert!(log.iter().all(|r| r["svd_energy_kept"].as_f64().unwrap() > 0.0), "{log:?}");
 
     // Distributed DP: the clients clip (and noise) their own differences before masking.
     let run = deploy_run(&ctx, "clip", DP, 3, &[]);

@@ -222,6 +222,15 @@ impl StrategyConfig {
         })
     }
 
+    /// What a secure sum adds up for this strategy, as a client derives it from its own
+    /// configuration (its server's [`ServerStrategy::secure_sum`] says the same).
+    pub fn secure_sum(&self) -> crate::SecureSum {
+        match self {
+            Self::FlexLora(c) => crate::SecureSum::LoraProducts { alpha: c.lora_alpha },
+            _ => crate::SecureSum::Difference,
+        }
+    }
+
     /// The client half for client `id`.
     pub fn client(&self, id: usize) -> Result<Box<dyn ClientStrategy>, FedError> {
         if let Some(spec) = self.fedopt_spec() {

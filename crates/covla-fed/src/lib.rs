@@ -38,7 +38,7 @@ pub use error::{FedError, TrainError};
 pub use message::{AggregateReport, Broadcast, ClientInfo, Upload};
 pub use state::StrategyState;
 pub use strategy::{
-    ClientStrategy, RuledServer, ServerStrategy, UploadRule, align_to_global, check_upload_headers,
-    check_uploads, first_nonfinite_upload, known_client,
+    ClientStrategy, RuledServer, SecureSum, ServerStrategy, SummedServer, UploadRule,
+    align_to_global, check_upload_headers, check_uploads, first_nonfinite_upload, known_client,
 };
 pub use trainer::{LocalJob, LocalReport, LocalTrainer, Prox};

@@ -23,7 +23,7 @@ use crate::admm::client_metrics;
 use crate::linalg::{Mat, Svd};
 use crate::{
     AggregateReport, Broadcast, ClientInfo, ClientStrategy, FedError, LocalJob, LocalTrainer,
-    ServerStrategy, StrategyState, Upload, check_uploads, known_client,
+    SecureSum, ServerStrategy, StrategyState, Upload, check_uploads, known_client,
 };
 
 /// Suffix of LoRA A tensors.
@@ -185,6 +185,48 @@ impl LoraStrategyConfig {
     fn rank_of(&self, client: usize, default: usize) -> usize {
         if self.ranks.is_empty() { default } else { self.ranks[client % self.ranks.len()] }
     }
+}
+
+/// Suffix of the dense products s·B·A a secure sum of FlexLoRA's uploads adds up.
+pub const PRODUCT_SUFFIX: &str = ".lora_product";
+
+/// Each adapted layer of `params` as its dense product s·B·diag(g)·A (out x in, f64, named
+/// `P.lora_product`, s = `alpha` / rank), or zeros when `zero`, then `params`' full tensors:
+/// what clients of any rank can add up ([`crate::SecureSum::LoraProducts`]).
+pub fn products(params: &ParamSet, alpha: f64, zero: bool) -> Result<ParamSet, FedError> {
+    let mods = modules(params)?;
+    if mods.is_empty() {
+        return Err(FedError::Config("a sum of LoRA products needs LoRA factors".into()));
+    }
+    let mut out = ParamSet::new();
+    for m in &mods {
+        let data = if zero {
+            vec![0.0; m.out_features * m.in_features]
+        } else {
+            let mut a = mat_of(params.require(&m.a())?)?;
+            if m.gated {
+                let g = params.require(&m.gate())?.to_f64_vec();
+                for (r, gr) in g.iter().enumerate() {
+                    for c in 0..m.in_features {
+                        a.set(r, c, a.at(r, c) * gr);
+                    }
+                }
+            }
+            let b = mat_of(params.require(&m.b())?)?;
+            let s = alpha / m.rank as f64;
+            b.matmul(&a)?.data.into_iter().map(|v| s * v).collect()
+        };
+        out.insert(
+            format!("{}{PRODUCT_SUFFIX}", m.key),
+            vec![m.out_features, m.in_features],
+            Role::Frozen,
+            Data::F64(data),
+        )?;
+    }
+    for (n, t) in params.iter().filter(|(_, t)| t.role() == Role::Full) {
+        out.push(n, t.clone())?;
+    }
+    Ok(out)
 }
 
 /// Splits a parameter set into its LoRA part and its other (full, trainable) part.
@@ -555,6 +597,42 @@ impl FlexLoraServer {
         self.dense.as_deref()
     }
 
+    /// Ends a round on its aggregated products and full tensors: the SVDs every client's
+    /// factors are cut from, and the energy the largest rank keeps.
+    fn commit(
+        &mut self,
+        dense: Vec<Mat>,
+        full: ParamSet,
+        uploads: &[(usize, Upload)],
+    ) -> Result<AggregateReport, FedError> {
+        let max_rank = (0..self.clients.len())
+            .map(|c| self.cfg.rank_of(c, self.mods[0].rank))
+            .max()
+            .unwrap_or(0);
+        let mut svds = Vec::with_capacity(dense.len());
+        let (mut kept, mut energy) = (0.0, 0.0);
+        for wg in &dense {
+            let svd = wg.svd()?;
+            energy += svd.s.iter().map(|x| x * x).sum::<f64>();
+            kept += svd.s.iter().take(max_rank).map(|x| x * x).sum::<f64>();
+            svds.push(svd);
+        }
+        let mut report = AggregateReport {
+            round: self.round,
+            metrics: client_metrics(uploads),
+            ..Default::default()
+        };
+        self.full = full;
+        self.dense = Some(dense);
+        self.svds = Some(svds);
+        report.participants = uploads.iter().map(|(i, _)| *i).collect();
+        report
+            .metrics
+            .insert("svd_energy_kept".into(), if energy > 0.0 { kept / energy } else { 1.0 });
+        self.round += 1;
+        Ok(report)
+    }
+
     fn factors_for(&self, client: usize) -> Result<ParamSet, FedError> {
         let rank = self.cfg.rank_of(client, self.mods[0].rank);
         let scale = self.cfg.lora_alpha / rank as f64;
@@ -623,22 +701,13 @@ impl ServerStrategy for FlexLoraServer {
         tensors.extend(self.full.spec().tensors);
         Ok(ParamSpec { tensors })
     }
+    fn secure_sum(&self) -> SecureSum {
+        SecureSum::LoraProducts { alpha: self.cfg.lora_alpha }
+    }
     fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
         check_uploads(self, &uploads)?;
         let w = weights(&uploads)?;
-        let mut report = AggregateReport {
-            round: self.round,
-            metrics: client_metrics(&uploads),
-            ..Default::default()
-        };
         let mut dense = Vec::with_capacity(self.mods.len());
-        let mut svds = Vec::with_capacity(self.mods.len());
-        let max_rank = (0..self.clients.len())
-            .map(|c| self.cfg.rank_of(c, self.mods[0].rank))
-            .max()
-            .unwrap_or(0);
-        let mut kept = 0.0;
-        let mut energy = 0.0;
         for m in &self.mods {
             let mut wg = Mat::zeros(m.out_features, m.in_features);
             for ((_, up), &wk) in uploads.iter().zip(&w) {
@@ -647,23 +716,40 @@ impl ServerStrategy for FlexLoraServer {
                 let s = self.cfg.lora_alpha / a.rows as f64;
                 wg = wg.add_scaled(wk * s, &b.matmul(&a)?);
             }
-            let svd = wg.svd()?;
-            energy += svd.s.iter().map(|x| x * x).sum::<f64>();
-            kept += svd.s.iter().take(max_rank).map(|x| x * x).sum::<f64>();
             dense.push(wg);
-            svds.push(svd);
         }
         let mut full = self.full.clone();
         average_full(&mut full, &uploads, &w)?;
-        self.full = full;
-        self.dense = Some(dense);
-        self.svds = Some(svds);
-        report.participants = uploads.iter().map(|(i, _)| *i).collect();
-        report
-            .metrics
-            .insert("svd_energy_kept".into(), if energy > 0.0 { kept / energy } else { 1.0 });
-        self.round += 1;
-        Ok(report)
+        self.commit(dense, full, &uploads)
+    }
+    /// The decoded mean already is Σ p_i s_i B_i A_i and the full tensors' mean: the SVD
+    /// runs on it directly.
+    fn aggregate_summed(
+        &mut self,
+        uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        let spec = self.secure_sum().reference(&self.global())?.spec();
+        let Some((_, first)) = uploads.first() else {
+            return Err(FedError::Protocol("a round needs at least one upload".into()));
+        };
+        for (i, up) in &uploads {
+            up.params.check_layout(&spec, " (secure mean)")?;
+            if up.params != first.params || up.round != self.round {
+                return Err(FedError::Protocol(format!(
+                    "secure mean of client {i}: every upload must carry the round's one mean"
+                )));
+            }
+        }
+        first.params.check_finite()?;
+        let mut dense = Vec::with_capacity(self.mods.len());
+        for m in &self.mods {
+            dense.push(mat_of(first.params.require(&format!("{}{PRODUCT_SUFFIX}", m.key))?)?);
+        }
+        let full = first
+            .params
+            .filter(|_, t| t.role() == Role::Full)
+            .into_order(&self.full.spec(), " (secure mean)")?;
+        self.commit(dense, full, &uploads)
     }
     fn global(&self) -> ParamSet {
         // The largest rank's factors: the best approximation any client receives.

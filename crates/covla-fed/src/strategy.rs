@@ -1,4 +1,4 @@
-use covla_params::ParamSpec;
+use covla_params::{ParamSet, ParamSpec};
 
 use crate::{
     AggregateReport, Broadcast, ClientInfo, FedError, LocalTrainer, StrategyState, Upload,
@@ -30,9 +30,24 @@ pub trait ServerStrategy: Send {
     }
     /// The layout `client`'s upload must have this round.
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError>;
+    /// What a secure sum adds up for this strategy (the uploads' differences from the global
+    /// model, or FlexLoRA's dense products).
+    fn secure_sum(&self) -> SecureSum {
+        SecureSum::Difference
+    }
     /// Aggregates the uploads of the clients that took part. All uploads are validated first;
     /// on any error nothing changes.
     fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError>;
+    /// Aggregates a round from what secure aggregation reveals: every upload (one per
+    /// participant, with its metrics) carries the round's weighted mean in the layout of
+    /// [`SecureSum::reference`] of the global model. The mean rules aggregate the mean as
+    /// every client's upload, which is the default.
+    fn aggregate_summed(
+        &mut self,
+        uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        self.aggregate(uploads)
+    }
     /// The model to evaluate now (Co-VLA's z, FedAvg's global, FLoRA's merged base).
     fn global(&self) -> covla_params::ParamSet;
     /// Everything that persists between rounds.
@@ -54,6 +69,115 @@ pub trait ClientStrategy: Send {
     fn state(&self) -> Result<StrategyState, FedError>;
     /// Restores [`ClientStrategy::state`] output.
     fn restore(&mut self, state: &StrategyState) -> Result<(), FedError>;
+}
+
+/// What a round's secure sum adds up, taken by each client from its upload and the broadcast
+/// it trained from, as a difference from a reference that every client of the round shares.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SecureSum {
+    /// The upload's difference from the one global model every client received (the mean
+    /// rules: Co-VLA's z-update, FedAvg's weighted mean, DiLoCo's outer gradient).
+    Difference,
+    /// FlexLoRA's: each adapted layer's dense product s·B·A (s = `alpha` / rank), the sum
+    /// its server's SVD needs, then the full tensors. The products' reference is zero, since
+    /// clients of different ranks receive different factors; the full tensors' is the
+    /// broadcast's, which every client shares.
+    LoraProducts {
+        /// LoRA's alpha.
+        alpha: f64,
+    },
+}
+
+impl SecureSum {
+    /// What a client masks for its upload `params`, before its reference is subtracted.
+    pub fn summand(&self, params: &ParamSet) -> Result<ParamSet, FedError> {
+        match self {
+            SecureSum::Difference => Ok(params.clone()),
+            SecureSum::LoraProducts { alpha } => crate::lora::products(params, *alpha, false),
+        }
+    }
+
+    /// The reference of a round whose broadcast carried `params`: the same for every client
+    /// of the round, and the layout of the summands and of the decoded mean.
+    pub fn reference(&self, params: &ParamSet) -> Result<ParamSet, FedError> {
+        match self {
+            SecureSum::Difference => Ok(params.clone()),
+            SecureSum::LoraProducts { alpha } => crate::lora::products(params, *alpha, true),
+        }
+    }
+
+    /// `params`' summand in `reference`'s tensor order, flat; an error naming `client` when
+    /// its layout is another (FLoRA's stacked ranks, per-client ranks under the mean rules).
+    pub fn flat_summand(
+        &self,
+        params: &ParamSet,
+        reference: &ParamSpec,
+        client: usize,
+    ) -> Result<Vec<f64>, FedError> {
+        let s = self.summand(params)?;
+        let s = s.into_order(reference, "").map_err(|e| FedError::Rejected {
+            client,
+            reason: format!(
+                "a secure sum adds uploads of one layout, and this one differs from the \
+                 round's reference: {e}"
+            ),
+        })?;
+        Ok(s.to_flat_f64())
+    }
+}
+
+/// A server strategy as a deployment under secure aggregation drives it: the transport hands
+/// it what the server learns, every survivor's upload being the round's decoded mean
+/// ([`ServerStrategy::aggregate_summed`]), in the layout of [`SecureSum::reference`].
+pub struct SummedServer(pub Box<dyn ServerStrategy>);
+
+impl ServerStrategy for SummedServer {
+    fn name(&self) -> &'static str {
+        self.0.name()
+    }
+    fn num_clients(&self) -> usize {
+        self.0.num_clients()
+    }
+    fn client_info(&self, client: usize) -> Option<&ClientInfo> {
+        self.0.client_info(client)
+    }
+    fn round(&self) -> u64 {
+        self.0.round()
+    }
+    fn broadcast(&self, client: usize) -> Result<Broadcast, FedError> {
+        self.0.broadcast(client)
+    }
+    fn broadcast_is_shared(&self) -> bool {
+        self.0.broadcast_is_shared()
+    }
+    fn weights_by_samples(&self) -> bool {
+        self.0.weights_by_samples()
+    }
+    fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
+        known_client(client, self.0.num_clients())?;
+        Ok(self.0.secure_sum().reference(&self.0.global())?.spec())
+    }
+    fn secure_sum(&self) -> SecureSum {
+        self.0.secure_sum()
+    }
+    fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
+        self.0.aggregate_summed(uploads)
+    }
+    fn aggregate_summed(
+        &mut self,
+        uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        self.0.aggregate_summed(uploads)
+    }
+    fn global(&self) -> ParamSet {
+        self.0.global()
+    }
+    fn state(&self) -> Result<StrategyState, FedError> {
+        self.0.state()
+    }
+    fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
+        self.0.restore(state)
+    }
 }
 
 /// Fails unless `client` is one of the federation's `n` clients.
@@ -172,6 +296,11 @@ pub trait UploadRule: Send {
         inner: &dyn ServerStrategy,
         uploads: &mut [(usize, Upload)],
     ) -> Result<std::collections::BTreeMap<String, f64>, FedError>;
+    /// Whether `apply` leaves every upload as the round's secure mean, for
+    /// [`ServerStrategy::aggregate_summed`] (secure aggregation's rule).
+    fn yields_secure_mean(&self) -> bool {
+        false
+    }
 }
 
 /// A server strategy with an [`UploadRule`] in front of its aggregation; everything else is
@@ -229,12 +358,32 @@ impl<R: UploadRule> ServerStrategy for RuledServer<R> {
     ) -> Result<AggregateReport, FedError> {
         check_uploads(self.inner.as_ref(), &uploads)?;
         let metrics = self.rule.apply(self.inner.as_ref(), &mut uploads)?;
-        let mut report = self.inner.aggregate(uploads)?;
+        let mut report = if self.rule.yields_secure_mean() {
+            self.inner.aggregate_summed(uploads)?
+        } else {
+            self.inner.aggregate(uploads)?
+        };
         report.metrics.extend(metrics);
         Ok(report)
     }
 
-    fn global(&self) -> covla_params::ParamSet {
+    /// Refused: the rule reads each client's upload, which a secure mean from a transport
+    /// no longer holds.
+    fn aggregate_summed(
+        &mut self,
+        _uploads: Vec<(usize, Upload)>,
+    ) -> Result<AggregateReport, FedError> {
+        Err(FedError::Config(format!(
+            "{}'s upload rule reads each client's upload; a secure sum reveals only their mean",
+            self.inner.name()
+        )))
+    }
+
+    fn secure_sum(&self) -> SecureSum {
+        self.inner.secure_sum()
+    }
+
+    fn global(&self) -> ParamSet {
         self.inner.global()
     }
 

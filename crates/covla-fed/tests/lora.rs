@@ -250,3 +250,62 @@ fn shared_broadcasts_are_the_same_message_for_every_client() {
         assert_eq!(same, shared, "{name}: broadcasts {}", if same { "equal" } else { "differ" });
     }
 }
+
+/// FlexLoRA aggregated from the exact weighted mean of its clients' dense products (what
+/// secure aggregation reveals) is FlexLoRA aggregated from their factors; a "mean" that
+/// differs between survivors, or has another layout, is refused before anything changes.
+#[test]
+fn flexlora_from_the_mean_of_its_products_equals_flexlora_from_factors() {
+    use covla_fed::SecureSum;
+    let mut rng = StdRng::seed_from_u64(5);
+    let (m, n, alpha) = (5, 4, 8.0);
+    let ranks = vec![3usize, 1, 2];
+    let init = adapter("l", &rand_mat(3, n, &mut rng), &Mat::zeros(m, 3), None);
+    let clients: Vec<ClientInfo> =
+        [3u64, 1, 2].iter().map(|&n| ClientInfo { num_samples: n }).collect();
+    let cfg = LoraStrategyConfig { lora_alpha: alpha, ranks: ranks.clone(), seed: 0 };
+    let ups: Vec<(usize, Upload)> = ranks
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            let p = adapter("l", &rand_mat(r, n, &mut rng), &rand_mat(m, r, &mut rng), None);
+            (i, upload(p, [3, 1, 2][i]))
+        })
+        .collect();
+    let mut plain = FlexLoraServer::new(cfg.clone(), &init, clients.clone()).unwrap();
+    plain.aggregate(ups.clone()).unwrap();
+    let mut summed = FlexLoraServer::new(cfg, &init, clients).unwrap();
+    let form = summed.secure_sum();
+    let reference = form.reference(&summed.global()).unwrap();
+    assert!(reference.to_flat_f64().iter().all(|v| *v == 0.0), "products start from zero");
+    let mut mean = vec![0.0; reference.numel()];
+    for (i, u) in &ups {
+        for (a, v) in
+            mean.iter_mut().zip(form.flat_summand(&u.params, &reference.spec(), *i).unwrap())
+        {
+            *a += v * u.num_samples as f64 / 6.0;
+        }
+    }
+    let mean = reference.with_flat_f64(&mean).unwrap();
+    let as_upload = |i: usize, p: &ParamSet| (i, upload(p.clone(), 1));
+    // Another layout (the factors themselves), or two different means, are refused.
+    assert!(summed.aggregate_summed(vec![as_upload(0, &ups[0].1.params)]).is_err());
+    let other = reference.with_flat_f64(&vec![0.5; reference.numel()]).unwrap();
+    let e = summed.aggregate_summed(vec![as_upload(0, &mean), as_upload(1, &other)]).unwrap_err();
+    assert!(e.to_string().contains("one mean"), "{e}");
+    assert_eq!(summed.round(), 0, "a refused round changes nothing");
+    summed.aggregate_summed((0..3).map(|i| as_upload(i, &mean)).collect()).unwrap();
+    let d = plain.dense().unwrap()[0].add_scaled(-1.0, &summed.dense().unwrap()[0]).frobenius();
+    assert!(d < 1e-12, "{d}");
+    for c in 0..3 {
+        let (a, b) = (plain.broadcast(c).unwrap().params, summed.broadcast(c).unwrap().params);
+        let worst = a
+            .to_flat_f64()
+            .iter()
+            .zip(b.to_flat_f64())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-9, "client {c}: {worst}");
+    }
+    assert_eq!(SecureSum::Difference.reference(&init).unwrap(), init);
+}

@@ -595,14 +595,6 @@ impl ExperimentConfig {
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             let at =
                 |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
-            // What secure aggregation cannot carry is named before the LoRA settings are.
-            if r.secagg.is_some() && matches!(r.strategy, StrategyConfig::FlexLora(_)) {
-                return Err(at("FlexLoRA's server takes the SVD of the sum of the clients' \
-                     products B_i A_i; covla's secure aggregation sums the uploaded factors \
-                     themselves, whose mean is not that sum (masking the dense products is \
-                     not built)"
-                    .into()));
-            }
             self.validate_lora(r).map_err(at)?;
             if let Some(sa) = &r.secagg {
                 sa.validate().map_err(|e| at(e.to_string()))?;
@@ -864,10 +856,15 @@ mod tests {
         robust.runs[1].robust = covla_fed::robust::RobustRule::TrimmedMean { beta: 0.1 };
         let e = robust.validate("t").unwrap_err().to_string();
         assert!(e.contains("only their sum"), "{e}");
+        let mut flora = c.clone();
+        flora.runs[1].strategy = StrategyConfig::Flora(Default::default());
+        let e = flora.validate("t").unwrap_err().to_string();
+        assert!(e.contains("stacked factors"), "{e}");
+        // FlexLoRA's dense products go through the protocol: it asks only for its adapters.
         let mut flex = c.clone();
         flex.runs[1].strategy = StrategyConfig::FlexLora(Default::default());
         let e = flex.validate("t").unwrap_err().to_string();
-        assert!(e.contains("products"), "{e}");
+        assert!(e.contains("[model.lora]"), "{e}");
     }
 
     #[test]

@@ -137,6 +137,8 @@ pub struct GrpcTransport<'a> {
     /// Whether secure aggregation weighs the mean by the clients' sample counts (the
     /// strategy's own weighting; never under DP).
     pub weighted: bool,
+    /// What secure aggregation sums (the strategy's [`covla_fed::SecureSum`]).
+    pub secure_sum: covla_fed::SecureSum,
 }
 
 impl GrpcTransport<'_> {
@@ -158,6 +160,7 @@ impl GrpcTransport<'_> {
             phase_metrics: BTreeMap::new(),
             dp: None,
             weighted: false,
+            secure_sum: covla_fed::SecureSum::Difference,
         }
     }
 
@@ -263,6 +266,18 @@ pub fn model_setup(cfg: &ExperimentConfig) -> crate::Result<ModelSetup> {
 /// header the names, shapes and covla's metadata take.
 pub fn payload_limit(set: &covla_params::ParamSet) -> u64 {
     set.nbytes() as u64 + 64 * 1024 + 512 * set.len() as u64
+}
+
+/// [`payload_limit`] of a run's exchanged state `set`, or under secure aggregation the masked
+/// input if larger: four bytes a summed value whatever the exchanged dtype, and FlexLoRA sums
+/// dense products rather than factors.
+pub fn exchange_limit(set: &covla_params::ParamSet, run: &RunConfig) -> crate::Result<u64> {
+    let plain = payload_limit(set);
+    if run.secagg.is_none() {
+        return Ok(plain);
+    }
+    let summed = run.strategy.secure_sum().reference(set)?.numel() as u64;
+    Ok(plain.max(4 * summed + 1024))
 }
 
 /// The run labelled `label`, refused when it is the centralized baseline (nothing to federate).
@@ -376,8 +391,7 @@ pub fn serve_experiment(
     let run_dir = out.join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
 
-    // A masked input is four bytes a value whatever the exchanged dtype.
-    let max_payload = payload_limit(&server_init).max(4 * server_init.numel() as u64 + 1024);
+    let max_payload = exchange_limit(&server_init, run)?;
     let hub = HubConfig {
         run_id: format!("{}/{label}", cfg.name),
         // No payload in either direction is larger than the server's exchanged state (every
@@ -430,11 +444,13 @@ pub fn serve_experiment(
         privacy: if run.secagg.is_some() { None } else { run.privacy },
         ..run.clone()
     };
-    let mut coord = Coordinator {
-        server: plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?,
-        local_steps,
-        min_clients,
-    };
+    let mut strategy =
+        plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?;
+    let secure_sum = strategy.secure_sum();
+    if run.secagg.is_some() {
+        strategy = Box::new(covla_fed::SummedServer(strategy));
+    }
+    let mut coord = Coordinator { server: strategy, local_steps, min_clients };
 
     let ckpt_dir = run_dir.join("checkpoint");
     let metrics_path = run_dir.join("metrics.jsonl");
@@ -469,6 +485,7 @@ pub fn serve_experiment(
     transport.secagg = run.secagg.map(|sa| covla_secagg::rule::SecAggConfig { seed: 0, ..sa });
     if run.secagg.is_some() {
         transport.weighted = run.privacy.is_none() && coord.server.weights_by_samples();
+        transport.secure_sum = secure_sum;
         transport.dp = run.privacy.map(|dp| {
             let q = cfg.federation.participation.clamp(f64::MIN_POSITIVE, 1.0);
             (dp, covla_fed::privacy::Accountant::new(q, dp.noise_multiplier))
@@ -858,7 +875,7 @@ pub fn run_client(
         ),
     };
     let (init, server_view) = crate::experiment::federated_init(&worker.trainer.policy, run)?;
-    let max_payload = payload_limit(&server_view);
+    let max_payload = exchange_limit(&server_view, run)?;
     drop(server_view);
     let mut history = History::default();
     let mut saved_index = None;
@@ -900,7 +917,7 @@ pub fn run_client(
     let mut answered = 0usize;
     let mut received = 0usize;
     let mut frames = Some(frames);
-    let mut phases = crate::secure::ClientPhases::new(run.privacy);
+    let mut phases = crate::secure::ClientPhases::new(run.privacy, run.strategy.secure_sum());
     loop {
         if opts.stop_after.is_some_and(|s| answered >= s) {
             return Ok(ClientSummary {

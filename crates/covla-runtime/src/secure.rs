@@ -18,8 +18,9 @@
 //! that failed leaves no trace in the model.
 //!
 //! The server learns the sum of the survivors' clipped differences from the broadcast
-//! global model, and turns every survivor's upload into the global model plus their mean,
-//! which is what the simulation's `covla_secagg::rule` does; with the same clients the
+//! global model (FlexLoRA's: of their dense products s·B·A, [`covla_fed::SecureSum`]), and
+//! turns every survivor's upload into the global model plus their mean, which is what the
+//! simulation's `covla_secagg::rule` does; with the same clients the
 //! deployed model is bit-identical to the simulated one. The clients' scalar metrics
 //! (losses, timings, the count of clipped values) still travel in the clear.
 
@@ -28,7 +29,7 @@ use std::time::{Duration, Instant, SystemTime};
 
 use bytes::Bytes;
 use covla_fed::privacy::DpConfig;
-use covla_fed::{Broadcast, Upload};
+use covla_fed::{Broadcast, ParamSet, SecureSum, Upload};
 use covla_net::{NetError, Received, Task, TaskKind};
 use covla_params::st::Limits;
 use covla_secagg::rule::{NoiseShare, SecAggConfig, mean_around, prepare};
@@ -85,7 +86,7 @@ impl GrpcTransport<'_> {
         tasks: Vec<(usize, TaskMsg)>,
         config: &SecAggConfig,
     ) -> Result<Outcome> {
-        let z = global_of(&tasks)?;
+        let z = reference_of(&tasks, self.secure_sum)?;
         let asked: Vec<usize> = tasks.iter().map(|(i, _)| *i).collect();
         let tasks: BTreeMap<usize, TaskMsg> = tasks.into_iter().collect();
         let mut reasons = Vec::new();
@@ -160,7 +161,7 @@ impl GrpcTransport<'_> {
         round: u64,
         attempt: u64,
         tasks: &BTreeMap<usize, TaskMsg>,
-        z: &Broadcast,
+        z: &covla_params::ParamSet,
         config: &SecAggConfig,
     ) -> std::result::Result<Outcome, Attempt> {
         let retry = |m: String| Err(Attempt::Retry(m));
@@ -246,7 +247,7 @@ impl GrpcTransport<'_> {
         }
         let train_round = hub_round(round, attempt, 3);
         let mut got = self.phase(train_round, deadline, train_tasks)?;
-        let len = z.params.numel();
+        let len = z.numel();
         let mut masked = BTreeMap::new();
         let mut metrics = BTreeMap::new();
         for (pos, &i) in members.iter().enumerate() {
@@ -305,8 +306,8 @@ impl GrpcTransport<'_> {
             // in transit, or a hostile client's): this attempt's sum is unknown; try again.
             Err(e) => return retry(e.to_string()),
         };
-        let mean = mean_around(&z.params.to_flat_f64(), &sum, sess.total_weight(&survivors));
-        let params = z.params.with_flat_f64(&mean).map_err(RuntimeError::from)?;
+        let mean = mean_around(&z.to_flat_f64(), &sum, sess.total_weight(&survivors));
+        let params = z.with_flat_f64(&mean).map_err(RuntimeError::from)?;
         let server_s = t.elapsed().as_secs_f64();
         let out_metrics: Vec<BTreeMap<String, f64>> = metrics.values().cloned().collect();
         let mut out: Outcome = Vec::new();
@@ -336,6 +337,7 @@ impl GrpcTransport<'_> {
         pm.insert("secagg_clients".into(), members.len() as f64);
         pm.insert("secagg_dropped".into(), (members.len() - survivors.len()) as f64);
         pm.insert("secagg_bits".into(), f64::from(sess.encoding().bits));
+        pm.insert("secagg_values".into(), len as f64);
         pm.insert("time_secagg_keys_s".into(), keys_s);
         pm.insert("time_secagg_shares_s".into(), shares_s);
         pm.insert("time_secagg_train_s".into(), train_s);
@@ -350,16 +352,17 @@ fn metrics_sum(all: &[BTreeMap<String, f64>], key: &str) -> f64 {
     all.iter().filter_map(|m| m.get(key)).sum()
 }
 
-/// The global model every task's broadcast carries, which the clients' differences are
-/// taken from; the broadcasts may differ only in their loss scale.
-fn global_of(tasks: &[(usize, TaskMsg)]) -> Result<Broadcast> {
-    let mut first: Option<(Bytes, Broadcast)> = None;
+/// The reference every client's summand is taken from ([`SecureSum::reference`] of its
+/// broadcast), which must be the same for every client of the round: the broadcasts may
+/// differ only in their loss scale, or, for FlexLoRA, in the factors cut to each rank.
+fn reference_of(tasks: &[(usize, TaskMsg)], form: SecureSum) -> Result<ParamSet> {
+    let mut first: Option<(Bytes, ParamSet)> = None;
     for (i, t) in tasks {
         match &first {
             Some((bytes, _)) if bytes.as_ptr() == t.payload.as_ptr() => {}
-            Some((_, b)) => {
+            Some((_, r)) => {
                 let other = decode_broadcast(&t.payload, Limits::default())?;
-                if other.params != b.params {
+                if form.reference(&other.params)? != *r {
                     return Err(RuntimeError::Config(format!(
                         "secure aggregation needs one global model for every client, but \
                          client {i}'s broadcast differs"
@@ -367,20 +370,23 @@ fn global_of(tasks: &[(usize, TaskMsg)]) -> Result<Broadcast> {
                 }
             }
             None => {
-                first = Some((t.payload.clone(), decode_broadcast(&t.payload, Limits::default())?));
+                let b = decode_broadcast(&t.payload, Limits::default())?;
+                first = Some((t.payload.clone(), form.reference(&b.params)?));
             }
         }
     }
-    first.map(|(_, b)| b).ok_or_else(|| RuntimeError::Protocol("a round with no tasks".into()))
+    first.map(|(_, r)| r).ok_or_else(|| RuntimeError::Protocol("a round with no tasks".into()))
 }
 
 /// A deployed client's side of the secure-aggregation phases.
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct ClientPhases {
     session: Option<ClientSession>,
     /// The client's own privacy settings (distributed DP when set): it trusts its own
     /// configuration, not the server, for the noise it adds.
     dp: Option<DpConfig>,
+    /// What it masks (its strategy's).
+    form: SecureSum,
 }
 
 impl ClientPhases {
@@ -431,8 +437,9 @@ impl ClientPhases {
         bc: &Broadcast,
     ) -> Result<(Vec<u8>, BTreeMap<String, f64>)> {
         let ctx = "secure aggregation";
-        let spec = bc.params.spec();
-        let x = up.params.clone().into_order(&spec, "the upload under secure aggregation")?;
+        let z = self.form.reference(&bc.params)?;
+        let x = self.form.summand(&up.params)?;
+        let x = x.into_order(&z.spec(), "the upload under secure aggregation")?;
         let dp = self.dp;
         let s = self.current()?;
         let range = s.encoding().map_err(secagg_err(ctx))?.range;
@@ -443,13 +450,7 @@ impl ClientPhases {
         };
         let share = dp.as_ref().map(|config| NoiseShare { config, threshold });
         let weight = s.weight(up.num_samples).map_err(secagg_err(ctx))?;
-        let p = prepare(
-            &x.to_flat_f64(),
-            &bc.params.to_flat_f64(),
-            range,
-            weight,
-            share.zip(rng.as_mut()),
-        );
+        let p = prepare(&x.to_flat_f64(), &z.to_flat_f64(), range, weight, share.zip(rng.as_mut()));
         let y = s.mask(&p.values).map_err(secagg_err(ctx))?;
         let mut m = BTreeMap::from([("secagg_clipped_values".to_owned(), p.clipped_values as f64)]);
         if dp.is_some() {
@@ -461,8 +462,9 @@ impl ClientPhases {
 }
 
 impl ClientPhases {
-    /// A client with no session yet, under distributed DP when `dp` is set.
-    pub fn new(dp: Option<DpConfig>) -> Self {
-        Self { session: None, dp }
+    /// A client with no session yet, masking what `form` says, under distributed DP when
+    /// `dp` is set.
+    pub fn new(dp: Option<DpConfig>, form: SecureSum) -> Self {
+        Self { session: None, dp, form }
     }
 }

@@ -4,7 +4,8 @@
 //! Each round the uploads' differences from the global model z are clipped to
 //! `[-range, range]` per value, encoded, masked, summed and unmasked exactly as the protocol
 //! does between machines, and every upload is replaced by z + the decoded mean, which is all
-//! the server of a deployment would learn. Uploads are weighed as the strategy weighs them:
+//! the server of a deployment would learn (FlexLoRA's uploads are summed as their dense
+//! products s·B·A, [`covla_fed::SecureSum`], which is what its SVD needs). Uploads are weighed as the strategy weighs them:
 //! equally for Co-VLA's z-update, by sample count for FedAvg's mean (each client encodes
 //! w_i·d_i with w_i = n_i·m/Σn and the server divides the sum by Σ w_i), equally under DP. In
 //! one process the
@@ -15,7 +16,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use covla_fed::privacy::{Accountant, DpConfig, noise_rng, privatize};
-use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule, align_to_global};
+use covla_fed::{FedError, RuledServer, ServerStrategy, Upload, UploadRule};
 use rand::rngs::StdRng;
 use serde::{Deserialize, Serialize};
 
@@ -251,11 +252,15 @@ impl UploadRule for SecAggRule {
         uploads: &mut [(usize, Upload)],
     ) -> Result<BTreeMap<String, f64>, FedError> {
         let start = Instant::now();
-        let z = align_to_global(
-            inner,
-            uploads,
-            "secure aggregation sums uploads of the global model's layout",
-        )?;
+        // The uploads' differences from the global model, or FlexLoRA's dense products.
+        let form = inner.secure_sum();
+        let reference = form.reference(&inner.global())?;
+        let spec = reference.spec();
+        let z = reference.to_flat_f64();
+        let xs: Vec<Vec<f64>> = uploads
+            .iter()
+            .map(|(i, u)| form.flat_summand(&u.params, &spec, *i))
+            .collect::<Result<_, _>>()?;
         let n = uploads.len();
         let plan = self.config.plan(n)?;
         let (t, fp) = (plan.threshold, plan.fp);
@@ -287,16 +292,11 @@ impl UploadRule for SecAggRule {
         let (mut clipped, mut norms, mut norm_clipped) = (0usize, 0.0, 0usize);
         let xs: Vec<Vec<f32>> = uploads
             .iter()
-            .map(|(i, u)| {
+            .zip(&xs)
+            .map(|((i, u), x)| {
                 let mut rng = self.dp.as_ref().map(|(dp, _)| noise_rng(dp.seed, round, *i));
                 let share = self.dp.as_ref().map(|(config, _)| NoiseShare { config, threshold: t });
-                let p = prepare(
-                    &u.params.to_flat_f64(),
-                    &z,
-                    self.config.range,
-                    weight_of(u),
-                    share.zip(rng.as_mut()),
-                );
+                let p = prepare(x, &z, self.config.range, weight_of(u), share.zip(rng.as_mut()));
                 clipped += p.clipped_values;
                 norms += p.norm;
                 norm_clipped += usize::from(p.norm_clipped);
@@ -320,14 +320,19 @@ impl UploadRule for SecAggRule {
             })
             .collect();
         let sum = local_round(&xs, &entropy, t, &plan.graph(n, round), round, &fp, &[])?.sum;
-        let mean = mean_around(&z, &sum, total_weight);
+        let mean = reference.with_flat_f64(&mean_around(&z, &sum, total_weight))?;
         for (_, u) in uploads.iter_mut() {
-            u.params = u.params.with_flat_f64(&mean)?;
+            u.params = mean.clone();
             u.num_samples = 1;
         }
         metrics.insert("secagg_bits".to_owned(), f64::from(fp.bits));
+        metrics.insert("secagg_values".to_owned(), z.len() as f64);
         metrics.insert("secagg_clipped_values".to_owned(), clipped as f64);
         metrics.insert("time_secagg_s".to_owned(), start.elapsed().as_secs_f64());
         Ok(metrics)
+    }
+
+    fn yields_secure_mean(&self) -> bool {
+        true
     }
 }

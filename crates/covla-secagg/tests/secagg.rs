@@ -432,3 +432,106 @@ fn fedavg_weighted_mean_through_secure_aggregation_matches_plain_fedavg() {
     let unweighted: f64 = (0..n).map(|i| ((i * 13) % 17) as f64 / 40.0).sum::<f64>() / n as f64;
     assert!((b[0] - 0.5 - unweighted).abs() > 1e-3);
 }
+
+/// FlexLoRA's clients of ranks 4, 2 and 3 mask their dense products s·B·A (and the full
+/// tensors), which no mean of factors could give; the server's SVD runs on the decoded
+/// weighted sum, equal to plain FlexLoRA's to the stated quantisation error.
+#[test]
+fn flexlora_through_secure_aggregation_sums_the_products_of_every_rank() {
+    use covla_fed::lora::{FlexLoraServer, LoraStrategyConfig, PRODUCT_SUFFIX};
+    use covla_fed::{ClientInfo, DType, Data, ParamSet, Role, SecureSum, ServerStrategy, Upload};
+    let (m, k, alpha) = (6usize, 5usize, 8.0);
+    let ranks = vec![4usize, 2, 3];
+    let samples = [10u64, 30, 20];
+    let value = |i: usize, j: usize, salt: usize| ((i * 31 + j * 17 + salt * 7) % 23) as f64 / 60.0;
+    let adapter = |rank: usize, i: usize, bias: f64| {
+        let mut p = ParamSet::new();
+        let a: Vec<f64> = (0..rank * k).map(|j| value(i, j, 1) - 0.2).collect();
+        let b: Vec<f64> = (0..m * rank).map(|j| value(i, j, 2) - 0.2).collect();
+        p.insert("l.lora_A.weight", vec![rank, k], Role::LoraA, Data::from_f64(DType::F32, &a))
+            .unwrap();
+        p.insert("l.lora_B.weight", vec![m, rank], Role::LoraB, Data::from_f64(DType::F32, &b))
+            .unwrap();
+        p.insert("norm", vec![m], Role::Full, Data::from_f64(DType::F32, &vec![bias; m])).unwrap();
+        p
+    };
+    let init = adapter(4, 9, 1.0);
+    let infos: Vec<ClientInfo> = samples.iter().map(|&s| ClientInfo { num_samples: s }).collect();
+    let cfg = LoraStrategyConfig { lora_alpha: alpha, ranks: ranks.clone(), seed: 0 };
+    let flex = covla_fed::StrategyConfig::FlexLora(cfg.clone());
+    let uploads: Vec<(usize, Upload)> = ranks
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            let up = adapter(r, i, 1.0 + 0.1 * i as f64);
+            (
+                i,
+                Upload {
+                    round: 0,
+                    params: up,
+                    num_samples: samples[i],
+                    metrics: Default::default(),
+                },
+            )
+        })
+        .collect();
+    let mut plain = FlexLoraServer::new(cfg.clone(), &init, infos.clone()).unwrap();
+    assert_eq!(plain.secure_sum(), flex.secure_sum(), "client and server sum the same form");
+    assert_eq!(plain.secure_sum(), SecureSum::LoraProducts { alpha });
+    plain.aggregate(uploads.clone()).unwrap();
+    let config = covla_secagg::rule::SecAggConfig {
+        range: 1.0,
+        threshold: None,
+        degree: None,
+        seed: 3,
+        graph: Default::default(),
+    };
+    let mut secure = covla_secagg::rule::wrap(flex.server(&init, &infos).unwrap(), config).unwrap();
+    let report = secure.aggregate(uploads.clone()).unwrap();
+    assert!(report.metrics["svd_energy_kept"] > 0.0);
+    let fp = FixedPoint::for_clients(ranks.len(), 1.0).unwrap();
+    let (p, q) = (plain.state().unwrap(), secure.state().unwrap());
+    for set in ["dense", "full"] {
+        let (a, b) = (p.sets[set].to_flat_f64(), q.sets[set].to_flat_f64());
+        let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        // Half a step per client's weighted value, plus the f32 roundings of the full
+        // tensors (values near 1.1: an ulp is 1.2e-7).
+        assert!(worst < ranks.len() as f64 * fp.step_error() + 2.5e-7, "{set}: {worst}");
+        assert!(a.iter().any(|x| *x != 0.0), "{set} is all zeros");
+    }
+    // The mean of the factors (what summing the uploads as they are would give) is not
+    // even defined across ranks; the products' sum is, and it is the weighted one.
+    let summand = SecureSum::LoraProducts { alpha }.summand(&uploads[1].1.params).unwrap();
+    let prod = summand.get(&format!("l{PRODUCT_SUFFIX}")).unwrap();
+    assert_eq!(prod.shape(), &[m, k]);
+    // A secure mean's rule cannot sit behind another upload rule.
+    let robust = covla_fed::robust::RobustServer::wrap(
+        flex.server(&init, &infos).unwrap(),
+        covla_fed::robust::RobustRule::Median,
+    )
+    .unwrap();
+    let mut summed = covla_fed::SummedServer(robust);
+    let mean = uploads.iter().map(|(i, _)| (*i, secure_mean_of(&uploads, alpha))).collect();
+    let e = summed.aggregate(mean).unwrap_err().to_string();
+    assert!(e.contains("reveals only their mean"), "{e}");
+}
+
+/// The exact weighted mean of `uploads`' FlexLoRA summands, as every survivor's upload.
+fn secure_mean_of(uploads: &[(usize, covla_fed::Upload)], alpha: f64) -> covla_fed::Upload {
+    let form = covla_fed::SecureSum::LoraProducts { alpha };
+    let reference = form.reference(&uploads[0].1.params).unwrap();
+    let total: f64 = uploads.iter().map(|(_, u)| u.num_samples as f64).sum();
+    let mut mean = vec![0.0; reference.numel()];
+    for (i, u) in uploads {
+        let x = form.flat_summand(&u.params, &reference.spec(), *i).unwrap();
+        for (m, v) in mean.iter_mut().zip(x) {
+            *m += v * u.num_samples as f64 / total;
+        }
+    }
+    covla_fed::Upload {
+        round: 0,
+        params: reference.with_flat_f64(&mean).unwrap(),
+        num_samples: 1,
+        metrics: Default::default(),
+    }
+}
