@@ -208,7 +208,7 @@ async fn measure(cfg: NetBenchConfig, dir: &std::path::Path) -> Result<NetReport
         }
         drop(got);
         let t0 = Instant::now();
-        client.upload(round, &payload, &no_metrics).await?;
+        client.upload(round, payload.clone(), &no_metrics).await?;
         let received = hub.collect(round, deadline, 1).await?;
         let push = t0.elapsed().as_secs_f64();
         match received.first() {

@@ -225,14 +225,19 @@ impl FedClient {
         Ok(Some(Assignment::Task { round: header.round, task }))
     }
 
-    /// Uploads the result of `round`; a refusal comes back as [`NetError::Rejected`].
+    /// Uploads the result of `round`; a refusal comes back as [`NetError::Rejected`]. The
+    /// payload is taken by value: uncompressed, its chunks are slices of it, never a copy.
     pub async fn upload(
         &mut self,
         round: u64,
-        payload: &[u8],
+        payload: impl Into<bytes::Bytes>,
         metrics: &BTreeMap<String, f64>,
     ) -> Result<(), NetError> {
-        let wire = compress(payload, self.options.upload_compression)?;
+        let payload: bytes::Bytes = payload.into();
+        let wire = match self.options.upload_compression {
+            crate::Compression::None => payload,
+            c => bytes::Bytes::from(compress(&payload, c)?),
+        };
         let header = pb::UploadHeader {
             round,
             payload_bytes: wire.len() as u64,
@@ -257,10 +262,10 @@ impl FedClient {
 /// The messages of one upload: the header, then the payload in chunks.
 pub fn upload_chunks(
     header: pb::UploadHeader,
-    wire: Vec<u8>,
+    wire: impl Into<bytes::Bytes>,
     chunk_bytes: usize,
 ) -> Vec<pb::UploadChunk> {
-    let wire = bytes::Bytes::from(wire);
+    let wire: bytes::Bytes = wire.into();
     let step = chunk_bytes.clamp(1, MAX_CHUNK_BYTES);
     let mut chunks = vec![pb::UploadChunk { body: Some(pb::upload_chunk::Body::Header(header)) }];
     let mut start = 0;
@@ -321,7 +326,7 @@ impl BlockingFedClient {
     pub fn upload(
         &mut self,
         round: u64,
-        payload: &[u8],
+        payload: impl Into<bytes::Bytes>,
         metrics: &BTreeMap<String, f64>,
     ) -> Result<(), NetError> {
         self.runtime.block_on(self.client.upload(round, payload, metrics))

@@ -166,7 +166,7 @@ async fn full_round_with_three_clients() {
         if i == 1 {
             back = vec![i as u8; 2_000_000];
         }
-        client.upload(1, &back, &metrics(i as f64 + 0.5)).await.unwrap();
+        client.upload(1, back.clone(), &metrics(i as f64 + 0.5)).await.unwrap();
         uploads.push(back);
     }
     let got = fed.hub.collect(1, deadline, 3).await.unwrap();
@@ -214,12 +214,12 @@ async fn uploads_only_for_the_round_given() {
     let mut a = joined(&fed, 0, ClientOptions::default()).await;
     let mut b = joined(&fed, 1, ClientOptions::default()).await;
     fed.hub.dispatch(1, vec![("site-0".to_owned(), task(vec![1; 10], far()))]).unwrap();
-    let r = reason(b.upload(1, b"x", &metrics(0.0)).await.unwrap_err());
+    let r = reason(b.upload(1, &b"x"[..], &metrics(0.0)).await.unwrap_err());
     assert!(r.contains("not given"), "{r}");
-    let r = reason(a.upload(2, b"x", &metrics(0.0)).await.unwrap_err());
+    let r = reason(a.upload(2, &b"x"[..], &metrics(0.0)).await.unwrap_err());
     assert!(r.contains("not given"), "{r}");
     // The refusals left the round untouched: site-0 can still upload round 1.
-    a.upload(1, b"ok", &metrics(0.0)).await.unwrap();
+    a.upload(1, &b"ok"[..], &metrics(0.0)).await.unwrap();
     let got = fed.hub.collect(1, far(), 1).await.unwrap();
     assert_eq!(got[0].1.payload, b"ok");
 }
@@ -241,7 +241,7 @@ async fn size_violations_are_refused() {
     let reply = raw_upload(&fed.creds[0], header(2 << 20, pb::Compression::None), vec![], 1).await;
     assert!(!reply.accepted);
     assert!(reply.reason.contains("exceeds the limit"), "{}", reply.reason);
-    let r = reason(a.upload(1, &vec![0; (1 << 20) + 1], &metrics(0.0)).await.unwrap_err());
+    let r = reason(a.upload(1, vec![0; (1 << 20) + 1], &metrics(0.0)).await.unwrap_err());
     assert!(r.contains("exceeds the limit"), "{r}");
 
     // More bytes than declared.
@@ -269,7 +269,7 @@ async fn size_violations_are_refused() {
     assert!(reply.reason.contains("exceeds the limit"), "{}", reply.reason);
 
     // None of that consumed the client's upload for the round.
-    a.upload(1, b"fine", &metrics(1.0)).await.unwrap();
+    a.upload(1, &b"fine"[..], &metrics(1.0)).await.unwrap();
     assert_eq!(fed.hub.collect(1, far(), 1).await.unwrap()[0].1.payload, b"fine");
 }
 
@@ -278,8 +278,8 @@ async fn second_upload_is_refused() {
     let fed = start(HubConfig::default(), 1).await;
     let mut a = joined(&fed, 0, ClientOptions::default()).await;
     fed.hub.dispatch(1, vec![("site-0".to_owned(), task(vec![1; 10], far()))]).unwrap();
-    a.upload(1, b"first", &metrics(1.0)).await.unwrap();
-    let r = reason(a.upload(1, b"second", &metrics(2.0)).await.unwrap_err());
+    a.upload(1, &b"first"[..], &metrics(1.0)).await.unwrap();
+    let r = reason(a.upload(1, &b"second"[..], &metrics(2.0)).await.unwrap_err());
     assert!(r.contains("already uploaded"), "{r}");
     let got = fed.hub.collect(1, far(), 1).await.unwrap();
     assert_eq!((got[0].1.payload.as_slice(), got[0].1.metrics["loss"]), (&b"first"[..], 1.0));
@@ -298,14 +298,14 @@ async fn collect_returns_at_the_deadline_without_the_silent_client() {
     fed.hub.dispatch(1, tasks).unwrap();
     for (i, c) in clients.iter_mut().enumerate().take(2) {
         assert!(matches!(c.next_task(0).await.unwrap(), Assignment::Task { round: 1, .. }));
-        c.upload(1, &[i as u8; 5], &metrics(0.0)).await.unwrap();
+        c.upload(1, vec![i as u8; 5], &metrics(0.0)).await.unwrap();
     }
     let got = fed.hub.collect(1, deadline, 2).await.unwrap();
     assert!(SystemTime::now() >= deadline);
     let ids: Vec<_> = got.iter().map(|(id, r)| (id.as_str(), r.payload.clone())).collect();
     assert_eq!(ids, [("site-0", vec![0; 5]), ("site-1", vec![1; 5])]);
     // The late client is refused once the round has closed.
-    let r = reason(clients[2].upload(1, b"late", &metrics(0.0)).await.unwrap_err());
+    let r = reason(clients[2].upload(1, &b"late"[..], &metrics(0.0)).await.unwrap_err());
     assert!(r.contains("deadline"), "{r}");
 }
 
@@ -317,7 +317,7 @@ async fn too_few_uploads_is_an_error() {
     let deadline = SystemTime::now() + Duration::from_millis(500);
     let tasks = (0..2).map(|i| (format!("site-{i}"), task(vec![0; 4], deadline))).collect();
     fed.hub.dispatch(1, tasks).unwrap();
-    a.upload(1, b"a", &metrics(0.0)).await.unwrap();
+    a.upload(1, &b"a"[..], &metrics(0.0)).await.unwrap();
     match fed.hub.collect(1, deadline, 2).await {
         Err(NetError::TooFewUploads { round: 1, got: 1, need: 2 }) => {}
         other => panic!("expected TooFewUploads, got {other:?}"),
@@ -421,7 +421,7 @@ fn blocking_round_trip_and_heartbeat_lapse() {
         std::thread::sleep(Duration::from_secs(4));
         let mut out = task.payload.to_vec();
         out.push(round as u8);
-        c.upload(round, &out, &BTreeMap::new()).unwrap();
+        c.upload(round, out.clone(), &BTreeMap::new()).unwrap();
         assert_eq!(c.next_task(round).unwrap(), Assignment::Stop);
     });
     server.wait_for_clients(1, Duration::from_secs(10)).unwrap();
@@ -468,7 +468,7 @@ async fn a_stalled_upload_is_dropped_after_the_idle_timeout() {
     assert!(!reply.accepted);
     assert!(reply.reason.contains("no upload data"), "{}", reply.reason);
     assert!(t0.elapsed() < Duration::from_secs(5), "dropped after {:?}", t0.elapsed());
-    a.upload(1, b"fine", &metrics(1.0)).await.unwrap();
+    a.upload(1, &b"fine"[..], &metrics(1.0)).await.unwrap();
     assert_eq!(fed.hub.collect(1, far(), 1).await.unwrap()[0].1.payload, b"fine");
 }
 

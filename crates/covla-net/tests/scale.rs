@@ -54,7 +54,7 @@ async fn two_hundred_clients_share_one_broadcast() {
                         // A digest of what arrived, so the payload need not be kept.
                         seen.push((round, task.payload.len(), task.payload[..8].to_vec()));
                         let up = vec![i as u8; UPLOAD_BYTES];
-                        c.upload(round, &up, &BTreeMap::new()).await.unwrap();
+                        c.upload(round, up.clone(), &BTreeMap::new()).await.unwrap();
                         after = round;
                     }
                 }

@@ -840,6 +840,17 @@ mod tests {
     }
 
     #[test]
+    fn the_flexlora_secagg_example_config_parses() {
+        let c = ExperimentConfig::from_toml(
+            include_str!("../../../examples/configs/tabletop_lora_secagg.toml"),
+            "tabletop_lora_secagg.toml",
+        )
+        .unwrap();
+        let labels: Vec<String> = c.runs.iter().map(RunConfig::label).collect();
+        assert_eq!(labels, ["flexlora", "flexlora+secagg"]);
+    }
+
+    #[test]
     fn the_secagg_example_config_parses() {
         let c = ExperimentConfig::from_toml(
             include_str!("../../../examples/configs/tabletop_secagg.toml"),

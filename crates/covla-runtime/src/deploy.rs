@@ -961,7 +961,7 @@ pub fn run_client(
                 Vec::new()
             });
             after_round = round;
-            match client.upload(round, &payload, &BTreeMap::new()) {
+            match client.upload(round, payload, &BTreeMap::new()) {
                 Ok(()) | Err(NetError::Rejected { .. }) => {}
                 Err(e) if is_transient(&e) && !opts.reconnect.is_zero() => {
                     progress(DeployProgress::Phase(format!(
@@ -1091,7 +1091,7 @@ pub fn run_client(
             history.save(d, n.id)?;
         }
         crash(ClientCrash::Saved, progress);
-        match client.upload(round, &result.payload, &result.metrics) {
+        match client.upload(round, result.payload, &result.metrics) {
             Ok(()) => {
                 crash(ClientCrash::Uploaded, progress);
                 answered += 1;
