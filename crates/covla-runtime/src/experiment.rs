@@ -92,7 +92,8 @@ pub struct RunSummary {
     /// The saved policy.
     pub policy_dir: PathBuf,
     /// Extra results: for SoRA, the ranks kept after pruning (`sora_kept_rank_total` of
-    /// `sora_rank_total`, `sora_kept_fraction`).
+    /// `sora_rank_total`, `sora_kept_fraction`; the adapter parameters kept,
+    /// `sora_kept_param_fraction`), and the saved adapter's size (`adapter_bytes`).
     pub metrics: BTreeMap<String, f64>,
 }
 
@@ -340,9 +341,33 @@ pub fn finish_lora(
             "sora_modules_pruned_away".into(),
             ranks.values().filter(|r| **r == 0).count() as f64,
         );
+        // A rank of a layer carries a row of A, a column of B and its gate: in + out + 1
+        // values, so the parameters kept weigh each layer's ranks by its size.
+        let (mut kept_params, mut all_params) = (0usize, 0usize);
+        for (key, &r) in &ranks {
+            let a = trained.get(&format!("{key}{}", covla_fed::lora::A_SUFFIX));
+            let b = trained.get(&format!("{key}{}", covla_fed::lora::B_SUFFIX));
+            if let (Some(a), Some(b)) = (a, b) {
+                let per_rank = a.shape().get(1).copied().unwrap_or(0)
+                    + b.shape().first().copied().unwrap_or(0)
+                    + 1;
+                let full_rank = a.shape().first().copied().unwrap_or(0);
+                kept_params += r * per_rank;
+                all_params += full_rank * per_rank;
+            }
+        }
+        metrics.insert("sora_adapter_params_kept".into(), kept_params as f64);
+        metrics.insert("sora_adapter_params_total".into(), all_params as f64);
+        metrics.insert(
+            "sora_kept_param_fraction".into(),
+            kept_params as f64 / all_params.max(1) as f64,
+        );
     }
     if save_adapter && (ranks.is_empty() || ranks.values().any(|r| *r > 0)) {
         save_adapter_atomic(policy, adapter_dir, base_name)?;
+        let file = adapter_dir.join("adapter_model.safetensors");
+        let bytes = std::fs::metadata(&file).map_err(|e| RuntimeError::io(&file, e))?.len();
+        metrics.insert("adapter_bytes".into(), bytes as f64);
     }
     // Zero gates contribute nothing to B·diag(g)·A, so merging the unpruned adapter equals
     // merging the pruned one.

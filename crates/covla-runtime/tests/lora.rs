@@ -163,6 +163,20 @@ fn lora_strategies_run_and_exchange_only_adapters() {
         covla_fed::lora::modules(&federated_init(&p, &cfg.runs[1]).unwrap().0).unwrap().len();
     assert_eq!(total, (4 * n_mods) as f64);
     assert!(kept <= total && kept >= 0.0);
+    // The parameters kept weigh each layer's ranks by its size: every rank kept is all of them.
+    let params = so.metrics["sora_kept_param_fraction"];
+    assert!((0.0..=1.0).contains(&params), "{params}");
+    assert_eq!(params == 1.0, kept == total, "{params} with {kept} of {total} ranks");
+    assert!(
+        so.metrics["sora_adapter_params_total"] > so.metrics["sora_adapter_params_kept"]
+            || kept == total
+    );
+    // The saved adapter's size is reported, as the compact adapter's for SoRA.
+    for l in ["co_vla_lora", "co_vla_sora", "flexlora"] {
+        let file = out.join("runs").join(l).join("adapter/adapter_model.safetensors");
+        let bytes = std::fs::metadata(&file).unwrap().len() as f64;
+        assert_eq!(run(&s, l).metrics["adapter_bytes"], bytes, "{l}");
+    }
     // Only SoRA reports ranks.
     assert!(!run(&s, "co_vla_lora").metrics.keys().any(|k| k.starts_with("sora_")));
 }
