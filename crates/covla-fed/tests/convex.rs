@@ -216,3 +216,39 @@ fn fedadmm_rule_matches_its_reference_loop() {
         }
     }
 }
+
+/// Co-VLA with its uploads x̂_i + u_i rounded to bfloat16 on the way (what a run's
+/// `federation.upload_dtype = "bf16"` sends): the fixed point moves by the rounding's size,
+/// about 2^-9 relative, instead of reaching the minimiser to 1e-6. Printed with --nocapture.
+#[test]
+fn bf16_uploads_move_the_admm_fixed_point_by_their_rounding() {
+    use covla_fed::sim::Federation;
+    let p = problem(false);
+    let x_star = p.minimizer(&p.uniform_weights()).unwrap();
+    let cfg = StrategyConfig::CoVla(co_vla(1.8, WarmStart::Local));
+    let mut fed =
+        Federation::new(&cfg, &p.init(DType::F64), p.trainers(LocalSolver::Exact, DType::F64))
+            .unwrap();
+    let mut last = Vec::new();
+    for round in 0..400 {
+        let mut uploads = Vec::new();
+        for i in 0..N {
+            let bc = fed.server.broadcast(i).unwrap();
+            let mut up = fed.clients[i].run_round(&bc, fed.trainers[i].as_mut(), 1).unwrap();
+            // There as bf16, back as the exchanged f64: the protocol's cast both ways.
+            up.params = up.params.cast(DType::BF16).cast(DType::F64);
+            uploads.push((i, up));
+        }
+        fed.server.aggregate(uploads).unwrap();
+        if round >= 390 {
+            last.push(dist(&fed.server.global().to_flat_f64(), &x_star));
+        }
+    }
+    let worst = last.iter().copied().fold(0.0, f64::max);
+    let native = run(&p, &cfg, LocalSolver::Exact, 400, 1, 1.0, 0).unwrap();
+    let exact = dist(native.last().unwrap(), &x_star);
+    eprintln!("bf16 uploads: relative distance {worst:.3e} (last 10 rounds); native {exact:.3e}");
+    assert!(exact < 1e-6, "{exact}");
+    // Well above the native floor, and of the order of bf16's 2^-9 = 2.0e-3 rounding.
+    assert!(worst > 1e-5 && worst < 1e-2, "{worst}");
+}

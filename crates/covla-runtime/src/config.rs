@@ -320,6 +320,11 @@ pub struct FederationConfig {
     pub min_clients: usize,
     /// Per-round deadline for a deployment's clients, seconds.
     pub round_deadline_s: f64,
+    /// The element type uploads travel in: `"native"` (the exchanged state's own) or
+    /// `"bf16"` (half an f32 upload's bytes; rounding perturbs the fixed point, measured in
+    /// docs/benchmarks.md).
+    #[serde(skip_serializing_if = "crate::protocol::UploadDtype::is_native")]
+    pub upload_dtype: crate::protocol::UploadDtype,
 }
 
 impl Default for FederationConfig {
@@ -330,6 +335,7 @@ impl Default for FederationConfig {
             participation: 1.0,
             min_clients: 1,
             round_deadline_s: 600.0,
+            upload_dtype: crate::protocol::UploadDtype::Native,
         }
     }
 }
@@ -598,6 +604,12 @@ impl ExperimentConfig {
             self.validate_lora(r).map_err(at)?;
             if let Some(sa) = &r.secagg {
                 sa.validate().map_err(|e| at(e.to_string()))?;
+                if !self.federation.upload_dtype.is_native() {
+                    return Err(at("federation.upload_dtype: under secure aggregation the \
+                         upload is the masked fixed-point input, not the model's values; \
+                         leave it native"
+                        .into()));
+                }
                 if r.robust != covla_fed::robust::RobustRule::None {
                     return Err(at(format!(
                         "robust = {} needs each client's upload, and secure aggregation shows \

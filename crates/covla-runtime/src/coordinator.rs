@@ -10,7 +10,7 @@ use std::time::Instant;
 use covla_fed::{AggregateReport, ServerStrategy, Upload};
 
 use crate::node::{ClientNode, DeviceWorker};
-use crate::protocol::{ResultMsg, TaskMsg, decode_upload, encode_broadcast};
+use crate::protocol::{ResultMsg, TaskMsg, UploadDtype, decode_upload_as, encode_broadcast};
 use crate::{Result, RuntimeError};
 
 /// Carries tasks to clients and their results back.
@@ -144,6 +144,8 @@ pub struct Coordinator {
     pub local_steps: usize,
     /// Fewest usable uploads per round.
     pub min_clients: usize,
+    /// The element type uploads travel in.
+    pub upload_dtype: UploadDtype,
 }
 
 impl Coordinator {
@@ -172,7 +174,16 @@ impl Coordinator {
                 }
             };
             bytes_down += payload.len() as u64;
-            tasks.push((i, TaskMsg { round, steps: self.local_steps, client: i, payload }));
+            tasks.push((
+                i,
+                TaskMsg {
+                    round,
+                    steps: self.local_steps,
+                    client: i,
+                    payload,
+                    upload_dtype: self.upload_dtype,
+                },
+            ));
         }
         let t1 = Instant::now();
         let results = transport.exchange(round, tasks)?;
@@ -196,7 +207,14 @@ impl Coordinator {
             }
             let spec = self.server.upload_spec(i)?;
             let ctx = format!("upload of client {i}, round {round}");
-            match decode_upload(&msg.payload, msg.metrics.clone(), &spec, &ctx).and_then(|u| {
+            match decode_upload_as(
+                &msg.payload,
+                msg.metrics.clone(),
+                &spec,
+                self.upload_dtype,
+                &ctx,
+            )
+            .and_then(|u| {
                 // Validated one by one here so that one bad client cannot sink the round.
                 covla_fed::check_uploads(
                     self.server.as_ref(),

@@ -450,7 +450,12 @@ pub fn serve_experiment(
     if run.secagg.is_some() {
         strategy = Box::new(covla_fed::SummedServer(strategy));
     }
-    let mut coord = Coordinator { server: strategy, local_steps, min_clients };
+    let mut coord = Coordinator {
+        server: strategy,
+        local_steps,
+        min_clients,
+        upload_dtype: cfg.federation.upload_dtype,
+    };
 
     let ckpt_dir = run_dir.join("checkpoint");
     let metrics_path = run_dir.join("metrics.jsonl");
@@ -1074,6 +1079,7 @@ pub fn run_client(
             steps: task.steps as usize,
             client: n.id,
             payload: task.payload,
+            upload_dtype: cfg.federation.upload_dtype,
         };
         let result = if task.secagg.is_empty() {
             n.handle(&msg, &mut worker)?

@@ -793,6 +793,7 @@ fn run_one(
         } else {
             cfg.federation.min_clients.min(n_clients)
         },
+        upload_dtype: cfg.federation.upload_dtype,
     };
     // Resume.
     let ckpt_dir = run_dir.join("checkpoint");

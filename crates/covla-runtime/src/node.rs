@@ -16,7 +16,7 @@ use covla_policies::nn::Device;
 use covla_policies::smolvla::Batch;
 use covla_policies::train::{BatchSource, VlaTrainer};
 
-use crate::protocol::{ResultMsg, TaskMsg, decode_broadcast, encode_upload};
+use crate::protocol::{ResultMsg, TaskMsg, decode_broadcast, encode_upload_as};
 use crate::source::DatasetSource;
 use crate::{Result, RuntimeError};
 
@@ -73,9 +73,10 @@ impl std::fmt::Debug for ClientNode {
 
 impl ClientNode {
     /// Runs one task on `worker`: the broadcast is decoded from bytes and the upload encoded
-    /// to bytes, as over the network. On error the node's state is left as before the turn.
+    /// to bytes in the task's upload dtype, as over the network. On error the node's state is left as before the turn.
     pub fn handle(&mut self, task: &TaskMsg, worker: &mut DeviceWorker) -> Result<ResultMsg> {
-        self.handle_with(task, worker, |up, _| Ok((encode_upload(up), BTreeMap::new())))
+        let dtype = task.upload_dtype;
+        self.handle_with(task, worker, |up, _| Ok((encode_upload_as(up, dtype), BTreeMap::new())))
     }
 
     /// [`ClientNode::handle`] with the upload encoded by `encode` (given the upload and the

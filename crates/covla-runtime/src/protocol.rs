@@ -6,7 +6,7 @@ use std::collections::BTreeMap;
 
 use covla_fed::{Broadcast, Upload};
 use covla_params::st::{self, Limits, Metadata};
-use covla_params::{ParamSet, ParamSpec};
+use covla_params::{DType, ParamSet, ParamSpec};
 
 use crate::{Result, RuntimeError};
 
@@ -31,6 +31,50 @@ pub struct TaskMsg {
     /// The encoded broadcast; when the strategy sends everyone the same message, every
     /// client's task shares these bytes.
     pub payload: bytes::Bytes,
+    /// The element type the upload travels in (the run's `federation.upload_dtype`; a
+    /// deployed client takes it from its own configuration).
+    pub upload_dtype: UploadDtype,
+}
+
+/// The element type uploads travel in.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UploadDtype {
+    /// The exchanged state's own.
+    #[default]
+    Native,
+    /// bfloat16, rounded to nearest even: half of an f32 upload's bytes, at a relative
+    /// rounding error of at most 2^-9 per value.
+    Bf16,
+}
+
+impl UploadDtype {
+    /// Whether uploads travel as the exchanged state's own types.
+    pub fn is_native(&self) -> bool {
+        *self == UploadDtype::Native
+    }
+
+    /// `params` as they travel.
+    pub fn to_wire(self, params: &ParamSet) -> ParamSet {
+        match self {
+            UploadDtype::Native => params.clone(),
+            UploadDtype::Bf16 => params.cast(DType::BF16),
+        }
+    }
+
+    /// The layout an upload of `spec` has on the wire.
+    fn wire_spec(self, spec: &ParamSpec) -> ParamSpec {
+        match self {
+            UploadDtype::Native => spec.clone(),
+            UploadDtype::Bf16 => ParamSpec {
+                tensors: spec
+                    .tensors
+                    .iter()
+                    .map(|t| covla_params::TensorSpec { dtype: DType::BF16, ..t.clone() })
+                    .collect(),
+            },
+        }
+    }
 }
 
 /// A client's answer.
@@ -94,13 +138,21 @@ pub fn decode_broadcast(bytes: &[u8], limits: Limits) -> Result<Broadcast> {
 
 /// Encodes an upload (its metrics travel beside it, in [`ResultMsg::metrics`]).
 pub fn encode_upload(u: &Upload) -> Vec<u8> {
+    encode_upload_as(u, UploadDtype::Native)
+}
+
+/// Encodes an upload with its values in `dtype`.
+pub fn encode_upload_as(u: &Upload, dtype: UploadDtype) -> Vec<u8> {
     let meta = Metadata::from([
         (K_VERSION.into(), PAYLOAD_VERSION.into()),
         (K_KIND.into(), "upload".into()),
         (K_ROUND.into(), u.round.to_string()),
         (K_SAMPLES.into(), u.num_samples.to_string()),
     ]);
-    st::to_bytes(&u.params, &meta)
+    match dtype {
+        UploadDtype::Native => st::to_bytes(&u.params, &meta),
+        _ => st::to_bytes(&dtype.to_wire(&u.params), &meta),
+    }
 }
 
 /// Decodes an untrusted upload: at most `spec`'s size, its exact layout, put in `spec`'s order.
@@ -112,6 +164,29 @@ pub fn decode_upload(
     spec: &ParamSpec,
     context: &str,
 ) -> Result<Upload> {
+    decode_upload_as(bytes, metrics, spec, UploadDtype::Native, context)
+}
+
+/// [`decode_upload`] of an upload whose values travel in `dtype`, returned in `spec`'s own
+/// types.
+pub fn decode_upload_as(
+    bytes: &[u8],
+    metrics: BTreeMap<String, f64>,
+    spec: &ParamSpec,
+    dtype: UploadDtype,
+    context: &str,
+) -> Result<Upload> {
+    if !dtype.is_native() {
+        let mut up =
+            decode_upload_as(bytes, metrics, &dtype.wire_spec(spec), UploadDtype::Native, context)?;
+        let mut params = ParamSet::new();
+        for (t, (name, wire)) in spec.tensors.iter().zip(up.params.iter()) {
+            let data = wire.data().cast(t.dtype);
+            params.push(name, covla_params::Tensor::new(name, t.shape.clone(), t.role, data)?)?;
+        }
+        up.params = params;
+        return Ok(up);
+    }
     // A header larger than the names need, or more data than the layout, is refused before
     // anything is allocated for it.
     let limits = Limits {
@@ -207,5 +282,40 @@ mod fuzz {
             let _ = decode_broadcast(&bytes, Limits { max_header: 1 << 16, max_data: 1 << 20 });
             let _ = decode_upload(&bytes, BTreeMap::new(), &params().spec(), "fuzz");
         }
+    }
+}
+
+#[cfg(test)]
+mod upload_dtype {
+    #![allow(clippy::unwrap_used)]
+    use super::*;
+    use covla_params::{Data, Role};
+
+    #[test]
+    fn bf16_uploads_travel_in_half_the_bytes_and_arrive_rounded_in_the_model_dtype() {
+        let v = vec![1.0f32, 1.0 + 2f32.powi(-9), 3.141_592_7, -2.5e-3];
+        let mut p = ParamSet::new();
+        p.insert("w", vec![4], Role::Full, Data::F32(v.clone())).unwrap();
+        let big = vec![0.25f32; 4096];
+        p.insert("big", vec![4096], Role::Full, Data::F32(big)).unwrap();
+        let up = Upload { round: 2, params: p.clone(), num_samples: 5, metrics: BTreeMap::new() };
+        let native = encode_upload(&up);
+        let wire = encode_upload_as(&up, UploadDtype::Bf16);
+        assert!(wire.len() * 10 < native.len() * 6, "{} vs {}", wire.len(), native.len());
+        let spec = p.spec();
+        let got = decode_upload_as(&wire, BTreeMap::new(), &spec, UploadDtype::Bf16, "t").unwrap();
+        assert_eq!(got.params.spec(), spec, "arrives in the model's own dtype and order");
+        assert_eq!((got.round, got.num_samples), (2, 5));
+        let w = got.params.get("w").unwrap().to_f64_vec();
+        // Rounded to 8 significant bits, ties to even: 1 + 2^-9 is a tie and goes to 1.
+        assert_eq!(w, vec![1.0, 1.0, 3.140625, -0.002_502_441_406_25]);
+        for (a, b) in w.iter().zip(&v) {
+            assert!((a - f64::from(*b)).abs() <= f64::from(b.abs()) * 2f64.powi(-9));
+        }
+        // A native upload where bf16 is expected (or the reverse) is refused, not reinterpreted.
+        let e = decode_upload_as(&native, BTreeMap::new(), &spec, UploadDtype::Bf16, "client 3")
+            .unwrap_err();
+        assert!(e.to_string().contains("client 3"), "{e}");
+        assert!(decode_upload_as(&wire, BTreeMap::new(), &spec, UploadDtype::Native, "t").is_err());
     }
 }

@@ -167,6 +167,7 @@ fn bad_uploads_are_dropped_with_their_reason_and_never_reach_the_model() {
         server: run.strategy.server(&init, &infos).unwrap(),
         local_steps: steps,
         min_clients: 2,
+        upload_dtype: Default::default(),
     };
     let all: Vec<usize> = (0..n).collect();
     type Corruption = fn(&mut ResultMsg);
@@ -531,4 +532,35 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
         assert!(r.values.contains_key("dp_epsilon") && r.values.contains_key("secagg_bits"));
     }
     let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn bf16_uploads_halve_the_bytes_up_and_stay_near_the_native_run() {
+    let out = tmp("bf16-native");
+    let cfg = co_vla_only(&out);
+    let native = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
+    let out16 = tmp("bf16");
+    let mut half = co_vla_only(&out16);
+    half.federation.upload_dtype = covla_runtime::protocol::UploadDtype::Bf16;
+    half.validate("test").unwrap();
+    let s = run_experiment(&half, &RunOptions::default(), &mut |_| {}).unwrap();
+    let (a, b) = (&native.runs[0], &s.runs[0]);
+    let ratio = b.bytes_up as f64 / a.bytes_up as f64;
+    assert!((0.49..0.56).contains(&ratio), "bf16 uploads are {ratio:.3} of native");
+    assert_eq!(a.bytes_down, b.bytes_down, "broadcasts are not affected");
+    assert!(((a.final_loss - b.final_loss) / a.final_loss).abs() < 2e-2, "{a:?} vs {b:?}");
+    assert_ne!(model_bytes(&out, "co_vla"), model_bytes(&out16, "co_vla"), "rounding is applied");
+    // Under secure aggregation the upload is the masked fixed-point input: refused.
+    let mut sec = half.clone();
+    sec.runs[0].secagg = Some(covla_secagg::rule::SecAggConfig {
+        range: 4.0,
+        threshold: None,
+        degree: None,
+        seed: 0,
+        graph: Default::default(),
+    });
+    let e = sec.validate("test").unwrap_err().to_string();
+    assert!(e.contains("upload_dtype"), "{e}");
+    let _ = std::fs::remove_dir_all(&out);
+    let _ = std::fs::remove_dir_all(&out16);
 }
