@@ -293,7 +293,7 @@ mod upload_dtype {
 
     #[test]
     fn bf16_uploads_travel_in_half_the_bytes_and_arrive_rounded_in_the_model_dtype() {
-        let v = vec![1.0f32, 1.0 + 2f32.powi(-9), 3.141_592_7, -2.5e-3];
+        let v = vec![1.0f32, 1.0 + 2f32.powi(-9), std::f32::consts::PI, -2.5e-3];
         let mut p = ParamSet::new();
         p.insert("w", vec![4], Role::Full, Data::F32(v.clone())).unwrap();
         let big = vec![0.25f32; 4096];
