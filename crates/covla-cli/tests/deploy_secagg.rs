@@ -28,42 +28,46 @@ const FEDAVG: &str = "fedavg_secagg";
 /// weighted sum the server's SVD needs (an experiment of its own, with LoRA adapters).
 const FLEXLORA: &str = "flexlora_secagg";
 
+/// The smoke preset for three deployed clients writing into `out_dir`, then `rest` (the
+/// model section and the runs).
+fn write_smoke(path: &Path, out_dir: &Path, rest: &str) {
+    let head = format!(
+        "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+         [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
+         [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n",
+        s(out_dir)
+    );
+    std::fs::write(path, head + rest).unwrap();
+}
+
 /// The LoRA experiment of [`FLEXLORA`], in the same output folder and on the same data.
 fn write_lora_experiment(path: &Path, out_dir: &Path) {
-    std::fs::write(
+    write_smoke(
         path,
-        format!(
-            "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
-             [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
-             [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n\
-             [model]\nlora = {{ rank = 4, alpha = 8.0, targets = \"all_linear\" }}\n\n\
+        out_dir,
+        &format!(
+            "[model]\nlora = {{ rank = 4, alpha = 8.0, targets = \"all_linear\" }}\n\n\
              [[runs]]\nlabel = \"{FLEXLORA}\"\nstrategy = {{ name = \"flexlora\", lora_alpha = 8.0 }}\n\
-             secagg = {{ range = 1.0 }}\n",
-            s(out_dir)
+             secagg = {{ range = 1.0 }}\n"
         ),
-    )
-    .unwrap();
+    );
 }
 
 fn write_experiment(path: &Path, out_dir: &Path) {
-    std::fs::write(
+    write_smoke(
         path,
-        format!(
-            "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
-             [runtime]\ndevices = [\"cpu\"]\ncheckpoint_every = 1\n\n\
-             [data]\nloader_workers = 0\n\n[federation]\nround_deadline_s = 300\nmin_clients = 2\n\n\
-             [[runs]]\nlabel = \"{RUN}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
+        out_dir,
+        &format!(
+            "[[runs]]\nlabel = \"{RUN}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
              secagg = {{ range = 1.0 }}\n\n\
              [[runs]]\nlabel = \"{DP}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
              secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.0 }}\n\n\
              [[runs]]\nlabel = \"{DP_NOISE}\"\nstrategy = {{ name = \"co_vla\", rho = 0.01, alpha = 1.8 }}\n\
              secagg = {{ range = 1.0 }}\nprivacy = {{ clip_norm = 0.05, noise_multiplier = 0.5 }}\n\n\
              [[runs]]\nlabel = \"{FEDAVG}\"\nstrategy = {{ name = \"fedavg\" }}\n\
-             secagg = {{ range = 1.0 }}\n",
-            s(out_dir)
+             secagg = {{ range = 1.0 }}\n"
         ),
-    )
-    .unwrap();
+    );
 }
 
 #[derive(Clone)]

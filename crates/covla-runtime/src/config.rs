@@ -601,6 +601,24 @@ impl ExperimentConfig {
                 .map_err(|e| RuntimeError::Config(format!("{origin}: run `{}`: {e}", r.label())))?;
             let at =
                 |m: String| RuntimeError::Config(format!("{origin}: run `{}`: {m}", r.label()));
+            // What privacy and secure aggregation cannot carry is named before the LoRA
+            // settings are.
+            let rules: Vec<&str> = [
+                r.privacy.as_ref().map(|_| "privacy"),
+                r.secagg.as_ref().map(|_| "secure aggregation"),
+            ]
+            .into_iter()
+            .flatten()
+            .collect();
+            if !rules.is_empty()
+                && matches!(r.strategy, StrategyConfig::Centralized | StrategyConfig::Flora(_))
+            {
+                return Err(at(format!(
+                    "{} works on clients' uploads in the global model's layout: the centralized \
+                     baseline has none, FLoRA uploads stacked factors",
+                    rules.join(" and ")
+                )));
+            }
             self.validate_lora(r).map_err(at)?;
             if let Some(sa) = &r.secagg {
                 sa.validate().map_err(|e| at(e.to_string()))?;
@@ -620,22 +638,6 @@ impl ExperimentConfig {
             }
             if let Some(dp) = &r.privacy {
                 dp.validate().map_err(|e| at(e.to_string()))?;
-            }
-            let rules: Vec<&str> = [
-                r.privacy.as_ref().map(|_| "privacy"),
-                r.secagg.as_ref().map(|_| "secure aggregation"),
-            ]
-            .into_iter()
-            .flatten()
-            .collect();
-            if !rules.is_empty()
-                && matches!(r.strategy, StrategyConfig::Centralized | StrategyConfig::Flora(_))
-            {
-                return Err(at(format!(
-                    "{} works on clients' uploads in the global model's layout: the centralized \
-                     baseline has none, FLoRA uploads stacked factors",
-                    rules.join(" and ")
-                )));
             }
         }
         if self.federation.rounds == 0 || self.federation.local_steps == 0 {

@@ -486,13 +486,7 @@ fn a_securely_aggregated_run_matches_the_plain_run_to_the_quantisation_error() {
     let out = tmp("secagg");
     let mut cfg = co_vla_only(&out);
     let mut sec = cfg.runs[0].clone();
-    sec.secagg = Some(covla_secagg::rule::SecAggConfig {
-        range: 4.0,
-        threshold: None,
-        degree: None,
-        seed: 0,
-        graph: Default::default(),
-    });
+    sec.secagg = Some(covla_secagg::rule::SecAggConfig::with_range(4.0));
     cfg.runs.push(sec);
     cfg.validate("test").unwrap();
     let s = run_experiment(&cfg, &RunOptions::default(), &mut |_| {}).unwrap();
@@ -552,13 +546,7 @@ fn bf16_uploads_halve_the_bytes_up_and_stay_near_the_native_run() {
     assert_ne!(model_bytes(&out, "co_vla"), model_bytes(&out16, "co_vla"), "rounding is applied");
     // Under secure aggregation the upload is the masked fixed-point input: refused.
     let mut sec = half.clone();
-    sec.runs[0].secagg = Some(covla_secagg::rule::SecAggConfig {
-        range: 4.0,
-        threshold: None,
-        degree: None,
-        seed: 0,
-        graph: Default::default(),
-    });
+    sec.runs[0].secagg = Some(covla_secagg::rule::SecAggConfig::with_range(4.0));
     let e = sec.validate("test").unwrap_err().to_string();
     assert!(e.contains("upload_dtype"), "{e}");
     let _ = std::fs::remove_dir_all(&out);

@@ -55,6 +55,13 @@ pub enum GraphKind {
 }
 
 impl SecAggConfig {
+    /// Values clipped to `[-range, range]`, every pair masked, a majority threshold, key
+    /// material from seed 0 (the simulation's; a deployment draws its own), SecAgg+'s graph
+    /// rule.
+    pub fn with_range(range: f32) -> Self {
+        Self { range, threshold: None, degree: None, seed: 0, graph: GraphKind::default() }
+    }
+
     /// Checks the settings; the error names the field.
     pub fn validate(&self) -> Result<(), FedError> {
         if !(self.range.is_finite() && self.range > 0.0) {

@@ -191,11 +191,8 @@ fn co_vla_through_secure_aggregation_reaches_the_optimum_to_the_quantisation_flo
         p.samples.iter().map(|&s| covla_fed::ClientInfo { num_samples: s }).collect();
     let inner = cfg.server(&p.init(covla_fed::DType::F64), &infos).unwrap();
     let config = covla_secagg::rule::SecAggConfig {
-        range: 64.0,
-        threshold: None,
-        degree: None,
         seed: 1,
-        graph: Default::default(),
+        ..covla_secagg::rule::SecAggConfig::with_range(64.0)
     };
     let server = Box::new(covla_secagg::rule::wrap(inner, config).unwrap());
     let clients = (0..n).map(|i| cfg.client(i).unwrap()).collect();
@@ -414,11 +411,8 @@ fn fedavg_weighted_mean_through_secure_aggregation_matches_plain_fedavg() {
     let mut plain = fedavg.server(&z, &infos).unwrap();
     plain.aggregate(uploads.clone()).unwrap();
     let config = covla_secagg::rule::SecAggConfig {
-        range: 1.0,
-        threshold: None,
-        degree: None,
         seed: 1,
-        graph: Default::default(),
+        ..covla_secagg::rule::SecAggConfig::with_range(1.0)
     };
     let mut secure = covla_secagg::rule::wrap(fedavg.server(&z, &infos).unwrap(), config).unwrap();
     assert!(secure.weights_by_samples());
@@ -480,11 +474,8 @@ fn flexlora_through_secure_aggregation_sums_the_products_of_every_rank() {
     assert_eq!(plain.secure_sum(), SecureSum::LoraProducts { alpha });
     plain.aggregate(uploads.clone()).unwrap();
     let config = covla_secagg::rule::SecAggConfig {
-        range: 1.0,
-        threshold: None,
-        degree: None,
         seed: 3,
-        graph: Default::default(),
+        ..covla_secagg::rule::SecAggConfig::with_range(1.0)
     };
     let mut secure = covla_secagg::rule::wrap(flex.server(&init, &infos).unwrap(), config).unwrap();
     let report = secure.aggregate(uploads.clone()).unwrap();
