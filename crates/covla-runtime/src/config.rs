@@ -862,6 +862,14 @@ mod tests {
         .unwrap();
         let labels: Vec<String> = c.runs.iter().map(RunConfig::label).collect();
         assert_eq!(labels, ["flexlora", "flexlora+secagg"]);
+        // The LoRA table at 30 rounds, SoRA among its seven runs.
+        let c = ExperimentConfig::from_toml(
+            include_str!("../../../examples/configs/tabletop_lora_30.toml"),
+            "tabletop_lora_30.toml",
+        )
+        .unwrap();
+        assert_eq!((c.federation.rounds, c.runs.len()), (30, 7));
+        assert!(c.runs.iter().any(RunConfig::uses_gates));
     }
 
     #[test]
