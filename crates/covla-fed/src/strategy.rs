@@ -129,7 +129,16 @@ impl SecureSum {
 /// A server strategy as a deployment under secure aggregation drives it: the transport hands
 /// it what the server learns, every survivor's upload being the round's decoded mean
 /// ([`ServerStrategy::aggregate_summed`]), in the layout of [`SecureSum::reference`].
-pub struct SummedServer(pub Box<dyn ServerStrategy>);
+pub struct SummedServer(Box<dyn ServerStrategy>, ParamSpec);
+
+impl SummedServer {
+    /// `inner` fed the secure mean; the mean's layout is fixed for the run, so it is derived
+    /// once here rather than for every upload.
+    pub fn new(inner: Box<dyn ServerStrategy>) -> Result<Self, FedError> {
+        let spec = inner.secure_sum().reference(&inner.global())?.spec();
+        Ok(Self(inner, spec))
+    }
+}
 
 impl ServerStrategy for SummedServer {
     fn name(&self) -> &'static str {
@@ -155,18 +164,12 @@ impl ServerStrategy for SummedServer {
     }
     fn upload_spec(&self, client: usize) -> Result<ParamSpec, FedError> {
         known_client(client, self.0.num_clients())?;
-        Ok(self.0.secure_sum().reference(&self.0.global())?.spec())
+        Ok(self.1.clone())
     }
     fn secure_sum(&self) -> SecureSum {
         self.0.secure_sum()
     }
     fn aggregate(&mut self, uploads: Vec<(usize, Upload)>) -> Result<AggregateReport, FedError> {
-        self.0.aggregate_summed(uploads)
-    }
-    fn aggregate_summed(
-        &mut self,
-        uploads: Vec<(usize, Upload)>,
-    ) -> Result<AggregateReport, FedError> {
         self.0.aggregate_summed(uploads)
     }
     fn global(&self) -> ParamSet {

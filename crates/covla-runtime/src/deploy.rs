@@ -448,7 +448,7 @@ pub fn serve_experiment(
         plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?;
     let secure_sum = strategy.secure_sum();
     if run.secagg.is_some() {
-        strategy = Box::new(covla_fed::SummedServer(strategy));
+        strategy = Box::new(covla_fed::SummedServer::new(strategy)?);
     }
     let mut coord = Coordinator {
         server: strategy,

@@ -54,11 +54,11 @@ impl UploadDtype {
         *self == UploadDtype::Native
     }
 
-    /// `params` as they travel.
-    pub fn to_wire(self, params: &ParamSet) -> ParamSet {
+    /// `params` as they travel (borrowed as they are when native).
+    pub fn to_wire(self, params: &ParamSet) -> std::borrow::Cow<'_, ParamSet> {
         match self {
-            UploadDtype::Native => params.clone(),
-            UploadDtype::Bf16 => params.cast(DType::BF16),
+            UploadDtype::Native => std::borrow::Cow::Borrowed(params),
+            UploadDtype::Bf16 => std::borrow::Cow::Owned(params.cast(DType::BF16)),
         }
     }
 
@@ -149,10 +149,7 @@ pub fn encode_upload_as(u: &Upload, dtype: UploadDtype) -> Vec<u8> {
         (K_ROUND.into(), u.round.to_string()),
         (K_SAMPLES.into(), u.num_samples.to_string()),
     ]);
-    match dtype {
-        UploadDtype::Native => st::to_bytes(&u.params, &meta),
-        _ => st::to_bytes(&dtype.to_wire(&u.params), &meta),
-    }
+    st::to_bytes(&dtype.to_wire(&u.params), &meta)
 }
 
 /// Decodes an untrusted upload: at most `spec`'s size, its exact layout, put in `spec`'s order.

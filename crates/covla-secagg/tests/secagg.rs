@@ -501,7 +501,7 @@ fn flexlora_through_secure_aggregation_sums_the_products_of_every_rank() {
         covla_fed::robust::RobustRule::Median,
     )
     .unwrap();
-    let mut summed = covla_fed::SummedServer(robust);
+    let mut summed = covla_fed::SummedServer::new(robust).unwrap();
     let mean = uploads.iter().map(|(i, _)| (*i, secure_mean_of(&uploads, alpha))).collect();
     let e = summed.aggregate(mean).unwrap_err().to_string();
     assert!(e.contains("reveals only their mean"), "{e}");
