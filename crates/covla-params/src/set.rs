@@ -1,4 +1,5 @@
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use crate::{DType, Data, ParamError};
 
@@ -61,11 +62,15 @@ impl Role {
 }
 
 /// One tensor of a parameter set.
+///
+/// The elements are shared copy-on-write: a clone (a checkpoint's snapshot of the server's
+/// per-client state, a check of an upload) costs no copy of the values, and the first write
+/// through either copy gives that copy its own.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tensor {
     shape: Vec<usize>,
     role: Role,
-    data: Data,
+    data: Arc<Data>,
 }
 
 impl Tensor {
@@ -85,7 +90,7 @@ impl Tensor {
                 actual: data.len(),
             });
         }
-        Ok(Self { shape, role, data })
+        Ok(Self { shape, role, data: Arc::new(data) })
     }
 
     /// Dimensions, outermost first.
@@ -115,7 +120,12 @@ impl Tensor {
 
     /// The elements, mutable in place (the length cannot change through this view).
     pub fn data_mut(&mut self) -> crate::data::DataMut<'_> {
-        self.data.as_mut()
+        Arc::make_mut(&mut self.data).as_mut()
+    }
+
+    /// Whether `self` and `other` hold the same buffer (a clone not yet written to).
+    pub fn shares_data(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.data, &other.data)
     }
 
     /// Replaces the elements, checking the length.
@@ -128,7 +138,7 @@ impl Tensor {
                 actual: data.len(),
             });
         }
-        self.data = data;
+        self.data = Arc::new(data);
         Ok(())
     }
 
@@ -384,8 +394,10 @@ impl ParamSet {
         for (n, t) in self.iter() {
             let data = Data::zeros(dtype.unwrap_or(t.dtype()), t.numel());
             out.index.insert(n.to_string(), out.entries.len());
-            out.entries
-                .push((n.to_string(), Tensor { shape: t.shape.clone(), role: t.role, data }));
+            out.entries.push((
+                n.to_string(),
+                Tensor { shape: t.shape.clone(), role: t.role, data: Arc::new(data) },
+            ));
         }
         out
     }
@@ -394,7 +406,7 @@ impl ParamSet {
     pub fn cast(&self, dtype: DType) -> Self {
         let mut out = self.clone();
         for (_, t) in out.entries.iter_mut() {
-            t.data = t.data.cast(dtype);
+            t.data = Arc::new(t.data.cast(dtype));
         }
         out
     }
@@ -404,7 +416,7 @@ impl ParamSet {
         other.check_layout(&self.spec(), " in assign")?;
         for (n, t) in self.entries.iter_mut() {
             if let Some(src) = other.get(n) {
-                t.data = src.data.clone();
+                t.data = Arc::clone(&src.data);
             }
         }
         Ok(())
@@ -501,6 +513,22 @@ mod tests {
         assert_eq!(q.get("l.lora_A.weight").unwrap().dtype(), DType::BF16);
         let e = p.with_flat_f64(&values[..8]).unwrap_err().to_string();
         assert!(e.contains("8 values for 9 elements"), "{e}");
+    }
+
+    #[test]
+    fn a_clone_shares_its_values_until_either_side_writes() {
+        let p = set();
+        let mut q = p.clone();
+        let (pw, qw) = (p.get("w").unwrap(), q.get("w").unwrap());
+        assert!(pw.shares_data(qw), "a clone copied the values");
+        if let crate::data::DataMut::F32(v) = q.get_mut("w").unwrap().data_mut() {
+            v[0] = 5.0;
+        }
+        assert!(!p.get("w").unwrap().shares_data(q.get("w").unwrap()));
+        assert_eq!(p.get("w").unwrap().data(), &Data::F32(vec![1.0; 6]));
+        assert_eq!(q.get("w").unwrap().to_f64_vec()[..2], [5.0, 1.0]);
+        // The tensor nobody wrote to is still shared.
+        assert!(p.get("l.lora_A.weight").unwrap().shares_data(q.get("l.lora_A.weight").unwrap()));
     }
 
     #[test]
