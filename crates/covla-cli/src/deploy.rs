@@ -146,12 +146,14 @@ pub fn server(a: &ServerArgs) -> anyhow::Result<()> {
     let s = serve_experiment(&cfg, &a.run, &opts, &mut report)
         .with_context(|| format!("serving run `{}` of `{}`", a.run, cfg.name))?;
     println!(
-        "covla server: {} rounds of `{}` done ({:.0} s, {} B down, {} B up); policy {}{}",
+        "covla server: {} rounds of `{}` done ({:.0} s, {} B down, {} B up, peak heap {} B); \
+         policy {}{}",
         s.rounds,
         s.label,
         s.train_seconds,
         s.bytes_down,
         s.bytes_up,
+        crate::heap::peak_bytes(),
         s.policy_dir.display(),
         if s.with_processors { "" } else { " (weights only)" }
     );

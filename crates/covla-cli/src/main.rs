@@ -6,6 +6,7 @@ mod credentials;
 mod dataset;
 mod deploy;
 mod eval;
+mod heap;
 mod policy;
 mod serve;
 mod sim;
@@ -71,6 +72,11 @@ fn init_logging() {
         .with_ansi(false)
         .try_init();
 }
+
+// Counted so that `covla server` can report the most memory its rounds held (issue 15's
+// server row); the cost is two relaxed atomics per Rust allocation.
+#[global_allocator]
+static ALLOC: heap::Counting = heap::Counting;
 
 fn main() -> anyhow::Result<()> {
     init_logging();

@@ -378,13 +378,14 @@ fn secure_aggregation_overhead_per_deployed_round() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
-/// The server's own peak memory with 10 and 50 clients (issue 15's server row): plain Co-VLA
-/// on the tiny SmolVLA, every client training on the pooled demonstrations, two rounds. The
-/// growth from 10 to 50 clients over the 40 extra uploads says how many copies of an upload
-/// the server holds per client.
+/// The server's own peak memory with 10, 30 and 50 clients (issue 15's server row): Co-VLA
+/// and FedAvg on the tiny SmolVLA, every client training on the pooled demonstrations, two
+/// rounds each. The growth per client (the least-squares slope) over one upload's size says
+/// how many copies of an upload the server holds per client: Co-VLA keeps each client's contribution x̂_i + u_i
+/// between rounds (its state), FedAvg nothing.
 #[test]
 #[ignore = "a measurement (up to 51 processes, minutes): cargo test -p covla-cli --test deploy_secagg -- --ignored --nocapture server_peak"]
-fn server_peak_memory_at_10_and_50_clients() {
+fn server_peak_memory_at_10_30_and_50_clients() {
     let dir = tempdir("server-rss");
     let data = dir.join("data");
     let o = covla(&[
@@ -399,68 +400,95 @@ fn server_peak_memory_at_10_and_50_clients() {
     ]);
     assert!(o.status.success(), "record: {}", String::from_utf8_lossy(&o.stderr));
     let (ca, cert, key) = pki(&dir);
-    let mut peaks = Vec::new();
-    for n in [10usize, 50] {
-        let tag = format!("n{n}");
-        let sub = dir.join(&tag);
-        std::fs::create_dir_all(&sub).unwrap();
-        let exp = sub.join("exp.toml");
-        std::fs::write(
-            &exp,
-            format!(
-                "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
-                 [runtime]\ndevices = [\"cpu\"]\nthreads = 1\n\n[data]\nloader_workers = 0\n\n\
-                 [federation]\nrounds = 2\nlocal_steps = 1\nmin_clients = {n}\nround_deadline_s = 600\n\n\
-                 [[runs]]\nlabel = \"plain\"\nstrategy = {{ name = \"co_vla\", rho = 0.1, alpha = 1.8 }}\n",
-                s(&sub.join("out"))
-            ),
-        )
-        .unwrap();
-        let reg = issue_credentials(&sub, &ca, n);
-        let ctx = Setup {
-            dir: sub.clone(),
-            exp,
-            reg,
-            cert: cert.clone(),
-            key: key.clone(),
-            data: data.clone(),
-        };
-        let sargs = server_args(&ctx, &tag, "plain", "127.0.0.1:0", false);
-        let (mut server, port) = start(&sargs);
-        let mut clients: Vec<Proc> = (0..n)
-            .map(|i| {
-                let mut a = client_args(&ctx, &tag, "plain", port, i);
-                // Every client on the pooled demonstrations (the suite has ten tasks).
-                let k = a.iter().position(|x| x == "--task").unwrap();
-                a.drain(k..k + 2);
-                spawn(&format!("client {i}"), &a)
-            })
-            .collect();
-        let mut peak = 0u64;
-        let until = std::time::Instant::now() + Duration::from_secs(1200);
-        while clients.iter_mut().any(Proc::running) {
-            assert!(std::time::Instant::now() < until, "{n} clients did not finish");
+    for (label, strategy) in [
+        ("co_vla", "{ name = \"co_vla\", rho = 0.1, alpha = 1.8 }"),
+        ("fedavg", "{ name = \"fedavg\" }"),
+    ] {
+        let mut peaks = Vec::new();
+        for n in [10usize, 30, 50] {
+            let tag = format!("{label}-n{n}");
+            let sub = dir.join(&tag);
+            std::fs::create_dir_all(&sub).unwrap();
+            let exp = sub.join("exp.toml");
+            std::fs::write(
+                &exp,
+                format!(
+                    "preset = \"tabletop-smoke\"\nout_dir = {:?}\n\n[eval]\nepisodes_per_task = 0\n\n\
+                     [runtime]\ndevices = [\"cpu\"]\nthreads = 1\n\n[data]\nloader_workers = 0\n\n\
+                     [federation]\nrounds = 2\nlocal_steps = 1\nmin_clients = {n}\nround_deadline_s = 600\n\n\
+                     [[runs]]\nlabel = \"{label}\"\nstrategy = {strategy}\n",
+                    s(&sub.join("out"))
+                ),
+            )
+            .unwrap();
+            let reg = issue_credentials(&sub, &ca, n);
+            let ctx = Setup {
+                dir: sub.clone(),
+                exp,
+                reg,
+                cert: cert.clone(),
+                key: key.clone(),
+                data: data.clone(),
+            };
+            let sargs = server_args(&ctx, &tag, label, "127.0.0.1:0", false);
+            let (mut server, port) = start(&sargs);
+            let mut clients: Vec<Proc> = (0..n)
+                .map(|i| {
+                    let mut a = client_args(&ctx, &tag, label, port, i);
+                    // Every client on the pooled demonstrations (the suite has ten tasks).
+                    let k = a.iter().position(|x| x == "--task").unwrap();
+                    a.drain(k..k + 2);
+                    spawn(&format!("client {i}"), &a)
+                })
+                .collect();
+            let mut peak = 0u64;
+            let until = std::time::Instant::now() + Duration::from_secs(1200);
+            while clients.iter_mut().any(Proc::running) {
+                assert!(std::time::Instant::now() < until, "{n} clients did not finish");
+                peak = peak.max(server.peak_rss_kib().unwrap_or(0));
+                std::thread::sleep(Duration::from_millis(100));
+            }
             peak = peak.max(server.peak_rss_kib().unwrap_or(0));
-            std::thread::sleep(Duration::from_millis(100));
+            finish(&mut clients, &mut server, Duration::from_secs(10));
+            let log = rounds(&sub.join(&tag).join(format!("runs/{label}/metrics.jsonl")));
+            let up = log[0]["bytes_up"].as_f64().unwrap() / n as f64;
+            // The server's own count of what it held through Rust's allocator at most.
+            let line = server.wait_line("peak heap", Duration::from_secs(5));
+            let heap: f64 = line
+                .split("peak heap ")
+                .nth(1)
+                .unwrap()
+                .split(' ')
+                .next()
+                .unwrap()
+                .parse()
+                .unwrap();
+            println!(
+                "{label}, {n} clients: server peak RSS {:.1} MiB, peak heap {:.1} MiB; one upload {:.2} MiB",
+                peak as f64 / 1024.0,
+                heap / 1048576.0,
+                up / 1048576.0
+            );
+            peaks.push((n, peak as f64 * 1024.0, up, heap));
         }
-        peak = peak.max(server.peak_rss_kib().unwrap_or(0));
-        finish(&mut clients, &mut server, Duration::from_secs(10));
-        let log = rounds(&sub.join(&tag).join("runs/plain/metrics.jsonl"));
-        let up = log[0]["bytes_up"].as_f64().unwrap() / n as f64;
+        // Least-squares slopes over the client count, of peak RSS and of the peak heap.
+        let slope = |y: fn(&(usize, f64, f64, f64)) -> f64| {
+            let k = peaks.len() as f64;
+            let mx = peaks.iter().map(|p| p.0 as f64).sum::<f64>() / k;
+            let my = peaks.iter().map(y).sum::<f64>() / k;
+            let sxy: f64 = peaks.iter().map(|p| (p.0 as f64 - mx) * (y(p) - my)).sum();
+            let sxx: f64 = peaks.iter().map(|p| (p.0 as f64 - mx).powi(2)).sum();
+            sxy / sxx
+        };
+        let up = peaks[0].2;
+        let (rss, heap) = (slope(|p| p.1), slope(|p| p.3));
         println!(
-            "{n} clients: server peak RSS {:.1} MiB; one upload {:.2} MiB",
-            peak as f64 / 1024.0,
-            up / 1048576.0
+            "{label}: growth per client: RSS {:.2} MiB = {:.2} uploads; heap {:.2} MiB = {:.2} uploads",
+            rss / 1048576.0,
+            rss / up,
+            heap / 1048576.0,
+            heap / up
         );
-        peaks.push((n, peak as f64 * 1024.0, up));
     }
-    let (n0, p0, up) = peaks[0];
-    let (n1, p1, _) = peaks[1];
-    let per_client = (p1 - p0) / (n1 - n0) as f64;
-    println!(
-        "growth per client {:.2} MiB = {:.2} uploads",
-        per_client / 1048576.0,
-        per_client / up
-    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
