@@ -36,11 +36,22 @@ def load_config(policy_dir, **overrides):
 
 
 def build(policy_dir, vlm_config_path, **overrides):
+    """The policy, with the weights of `policy_dir/model.safetensors` when that file exists
+    (covla's bench writes its own random weights there, so both sides compute on the same
+    values), LeRobot's random init otherwise."""
+    import os
+
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
     patch_hub(vlm_config_path)
     torch.manual_seed(0)
-    return SmolVLAPolicy(load_config(policy_dir, **overrides))
+    policy = SmolVLAPolicy(load_config(policy_dir, **overrides))
+    weights = os.path.join(policy_dir, "model.safetensors")
+    if os.path.exists(weights):
+        from safetensors.torch import load_file
+
+        policy.load_state_dict(load_file(weights), strict=True)
+    return policy
 
 
 def one_step(policy, batch, opt, trainable, clip_norm):
@@ -69,6 +80,16 @@ def one_step(policy, batch, opt, trainable, clip_norm):
 
 
 def peak_rss_mib():
+    """This process's own peak RSS: `VmHWM` on Linux. `ru_maxrss` survives `execve`, so a
+    script started by a large process (covla's bench, after it built its model) would report
+    that process's peak instead of its own."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     import resource
 
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -2,8 +2,10 @@
 """LeRobot 0.6.1 SmolVLA training-step benchmark on the CPU: the counterpart of
 `covla policy bench`.
 
-Builds `SmolVLAPolicy` (random init, default expert-only training) from a folder holding
-`config.json` and `vlm_config.json` (what `covla policy bench` writes), loads the batch it wrote
+Builds `SmolVLAPolicy` (default expert-only training) from a folder holding `config.json` and
+`vlm_config.json` (what `covla policy bench` writes) with the weights of its `model.safetensors`
+when there is one (covla's bench writes its own there; LeRobot's random init otherwise), loads
+the batch it wrote
 (`batch.safetensors`), and times `policy.forward(batch)` + `loss.backward()` +
 `clip_grad_norm_(trainable, grad_clip_norm)` + `AdamW(trainable, SmolVLA preset).step()` +
 `zero_grad()`, the body of `lerobot-train`'s `update_policy` without AMP. Prints the median step

@@ -96,8 +96,8 @@ pub enum Policy {
         force: bool,
     },
     /// Training-step time (forward + backward + clipping + AdamW, LeRobot's default
-    /// expert-only mode) and peak RSS on the CPU, against LeRobot on the same batch when a
-    /// Python with lerobot 0.6.1 is given.
+    /// expert-only mode) and peak RSS on the CPU, against LeRobot on the same weights and
+    /// batch when a Python with lerobot 0.6.1 is given.
     Bench {
         /// Configs: `tiny` (the test fixture's), `mid` (VLM hidden 256, 4 layers, expert
         /// 192, two 128x128 cameras, chunk 50), `base` (smolvla_base, LIBERO-shaped: two
@@ -576,6 +576,13 @@ fn bench_covla(
     let cfg = SmolVlaConfig::from_file(&dir.join("config.json"))?;
     let mut p = SmolVlaPolicy::new(cfg, vlm, device)?;
     p.set_train_mode(TrainMode::ExpertOnly);
+    if lerobot.is_some() {
+        // LeRobot's side loads these: both sides compute on the same values, so that no
+        // difference between two random inits (activation scales, denormals) is timed.
+        p.save_weights(dir)?;
+        // Writing them held a copy of every weight; that peak is not the step's.
+        let _ = std::fs::write("/proc/self/clear_refs", "5");
+    }
     let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?
         .into_iter()
         .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
