@@ -381,8 +381,9 @@ fn secure_aggregation_overhead_per_deployed_round() {
 /// The server's own peak memory with 10, 30 and 50 clients (issue 15's server row): Co-VLA
 /// and FedAvg on the tiny SmolVLA, every client training on the pooled demonstrations, two
 /// rounds each. The growth per client (the least-squares slope) over one upload's size says
-/// how many copies of an upload the server holds per client: Co-VLA keeps each client's contribution x̂_i + u_i
-/// between rounds (its state), FedAvg nothing.
+/// how many copies of an upload the server holds per client: Co-VLA keeps each client's
+/// contribution x̂_i + u_i between rounds (its state), FedAvg nothing. Peak RSS is too noisy
+/// for one 1.38 MiB upload a client; the server's own peak heap count is exact.
 #[test]
 #[ignore = "a measurement (up to 51 processes, minutes): cargo test -p covla-cli --test deploy_secagg -- --ignored --nocapture server_peak"]
 fn server_peak_memory_at_10_30_and_50_clients() {
