@@ -39,19 +39,25 @@ def build(policy_dir, vlm_config_path, **overrides):
     """The policy, with the weights of `policy_dir/model.safetensors` when that file exists
     (covla's bench writes its own random weights there, so both sides compute on the same
     values), LeRobot's random init otherwise."""
-    import os
-
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
     patch_hub(vlm_config_path)
     torch.manual_seed(0)
     policy = SmolVLAPolicy(load_config(policy_dir, **overrides))
+    load_weights_if_present(policy, policy_dir)
+    return policy
+
+
+def load_weights_if_present(policy, policy_dir):
+    """Loads `policy_dir/model.safetensors` into `policy` as LeRobot's `from_pretrained` does
+    (`safetensors.torch.load_model`, strict, tied weights stored once), if the file exists."""
+    import os
+
     weights = os.path.join(policy_dir, "model.safetensors")
     if os.path.exists(weights):
-        from safetensors.torch import load_file
+        from safetensors.torch import load_model
 
-        policy.load_state_dict(load_file(weights), strict=True)
-    return policy
+        load_model(policy, weights, strict=True)
 
 
 def one_step(policy, batch, opt, trainable, clip_norm):

@@ -2,8 +2,9 @@
 """LeRobot 0.6.1 X-VLA training-step benchmark on the CPU: the counterpart of
 `covla policy bench --config xvla-...`.
 
-Builds `XVLAPolicy` (random init, LeRobot's default: every parameter trains) from a folder
-holding `config.json` (what `covla policy bench` writes), loads the batch it wrote
+Builds `XVLAPolicy` (LeRobot's default: every parameter trains) from a folder holding
+`config.json` (what `covla policy bench` writes) with the weights of its `model.safetensors`
+when there is one (covla's own; LeRobot's random init otherwise), loads the batch it wrote
 (`batch.safetensors`), and times `policy.forward(batch)` (train mode: dropout on) +
 `loss.backward()` + `clip_grad_norm_(trainable, grad_clip_norm)` + the `XVLAAdamWConfig`
 optimiser's step (the vlm group at 0.1x) + `zero_grad()`, the body of `lerobot-train`'s
@@ -22,7 +23,7 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from lerobot_common import serve_steps, time_steps  # noqa: E402
+from lerobot_common import load_weights_if_present, serve_steps, time_steps  # noqa: E402
 
 
 def main():
@@ -47,6 +48,8 @@ def main():
     cfg.device = a.device
     torch.manual_seed(0)
     policy = XVLAPolicy(cfg)
+    # covla's bench writes its weights beside the config: both sides then share them.
+    load_weights_if_present(policy, a.config_dir)
     policy.to(a.device)
     policy.train()
     batch = load_file(a.batch or os.path.join(a.config_dir, "batch.safetensors"), device=a.device)

@@ -788,6 +788,11 @@ fn bench_covla_xvla(
     use covla_policies::xvla::XVlaPolicy;
     let cfg = covla_policies::xvla::XVlaConfig::from_file(&dir.join("config.json"))?;
     let mut p = XVlaPolicy::new(cfg, device)?;
+    if lerobot.is_some() {
+        // As for SmolVLA: LeRobot's side loads these, so both time the same values.
+        p.save_weights(dir)?;
+        let _ = std::fs::write("/proc/self/clear_refs", "5");
+    }
     let batch: covla_policies::smolvla::Batch = xvla_bench_batch(&p, b, dir)?
         .into_iter()
         .map(|(k, t)| Ok((k, t.f_to_device(device.tch())?)))
