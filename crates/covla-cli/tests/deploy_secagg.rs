@@ -89,6 +89,21 @@ fn rounds(metrics: &Path) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// The most bytes `server` held through Rust's allocator, from the line it ends with.
+fn peak_heap(server: &Proc) -> f64 {
+    // The server has exited; its last lines may still be on their way through the reader.
+    let until = std::time::Instant::now() + Duration::from_secs(5);
+    let out = loop {
+        let out = server.output();
+        if out.contains("peak heap ") || std::time::Instant::now() > until {
+            break out;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let tail = out.split("peak heap ").nth(1).unwrap_or_else(|| panic!("no peak heap in:\n{out}"));
+    tail.split(' ').next().unwrap().parse().unwrap()
+}
+
 /// A server and three clients; the clients in `crash` exit after training their first
 /// round (before its masked input) and are started again on their state folders. Returns
 /// the server's run folder.
@@ -179,6 +194,11 @@ fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> P
             clients[i].output()
         );
     }
+    // The server's heap count saw at least one whole upload held at once.
+    let log = rounds(&out.join("runs").join(run).join("metrics.jsonl"));
+    let one = log.iter().map(|r| r["bytes_up"].as_f64().unwrap()).fold(0.0, f64::max) / n as f64;
+    let heap = peak_heap(&server);
+    assert!(heap >= one, "peak heap {heap} B below one upload of {one} B");
     out.join("runs").join(run)
 }
 
@@ -453,17 +473,7 @@ fn server_peak_memory_at_10_30_and_50_clients() {
             finish(&mut clients, &mut server, Duration::from_secs(10));
             let log = rounds(&sub.join(&tag).join(format!("runs/{label}/metrics.jsonl")));
             let up = log[0]["bytes_up"].as_f64().unwrap() / n as f64;
-            // The server's own count of what it held through Rust's allocator at most.
-            let line = server.wait_line("peak heap", Duration::from_secs(5));
-            let heap: f64 = line
-                .split("peak heap ")
-                .nth(1)
-                .unwrap()
-                .split(' ')
-                .next()
-                .unwrap()
-                .parse()
-                .unwrap();
+            let heap = peak_heap(&server);
             println!(
                 "{label}, {n} clients: server peak RSS {:.1} MiB, peak heap {:.1} MiB; one upload {:.2} MiB",
                 peak as f64 / 1024.0,
