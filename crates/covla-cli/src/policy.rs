@@ -501,6 +501,11 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
 }
 
 /// VmHWM of this process in MiB.
+/// Starts [`peak_rss_mib`]'s count afresh (writing 5 to `clear_refs` resets `VmHWM`).
+fn reset_peak_rss() {
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
+}
+
 fn peak_rss_mib() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines()
@@ -567,8 +572,7 @@ fn bench_covla(
 ) -> anyhow::Result<BenchResult> {
     use covla_policies::smolvla::TrainMode;
     use covla_policies::train::AdamWConfig;
-    // Peak RSS from here on (writing 5 to clear_refs resets VmHWM).
-    let _ = std::fs::write("/proc/self/clear_refs", "5");
+    reset_peak_rss();
     if policy_type(dir)? == "xvla" {
         return bench_covla_xvla(dir, b, steps, warmup, device, lerobot);
     }
@@ -581,7 +585,7 @@ fn bench_covla(
         // difference between two random inits (activation scales, denormals) is timed.
         p.save_weights(dir)?;
         // Writing them held a copy of every weight; that peak is not the step's.
-        let _ = std::fs::write("/proc/self/clear_refs", "5");
+        reset_peak_rss();
     }
     let batch: covla_policies::smolvla::Batch = bench_batch(&p, b, dir)?
         .into_iter()
@@ -791,7 +795,7 @@ fn bench_covla_xvla(
     if lerobot.is_some() {
         // As for SmolVLA: LeRobot's side loads these, so both time the same values.
         p.save_weights(dir)?;
-        let _ = std::fs::write("/proc/self/clear_refs", "5");
+        reset_peak_rss();
     }
     let batch: covla_policies::smolvla::Batch = xvla_bench_batch(&p, b, dir)?
         .into_iter()
