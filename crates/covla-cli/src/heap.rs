@@ -1,7 +1,8 @@
 //! Counts the bytes this process holds through Rust's allocator, so that `covla server` can
 //! report the most its rounds held at once: exact, unlike peak RSS, which moves by tens of
-//! MiB with allocator arenas and libtorch's lazy loading (libtorch's own allocations do not
-//! pass through here, and a server allocates none).
+//! MiB with allocator arenas and libtorch's lazy loading. libtorch's own allocations do not
+//! pass through here: for a server that is its one model, while every upload, contribution
+//! and checkpoint snapshot is a Rust allocation.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering::Relaxed};
