@@ -121,12 +121,14 @@ fn socket_copy(payload: &[u8]) -> Result<f64, NetError> {
     use std::io::{Read, Write};
     let listener = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| fail("bind", e))?;
     let addr = listener.local_addr().map_err(|e| fail("local address", e))?;
-    let mut buf = vec![0u8; payload.len()];
+    // Filled while timed, in the same kind of buffer the real receivers reassemble into, so
+    // page faults fall on both sides alike.
+    let mut buf = crate::buffer::payload_buffer(payload.len());
     let t0 = Instant::now();
     std::thread::scope(|sc| {
         let reader = sc.spawn(|| -> std::io::Result<()> {
-            let (mut s, _) = listener.accept()?;
-            s.read_exact(&mut buf)
+            let (s, _) = listener.accept()?;
+            s.take(payload.len() as u64).read_to_end(&mut buf).map(drop)
         });
         let mut s = std::net::TcpStream::connect(addr).map_err(|e| fail("connect", e))?;
         s.write_all(payload).map_err(|e| fail("socket write", e))?;

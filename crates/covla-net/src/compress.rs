@@ -54,8 +54,13 @@ pub fn decompress(
             let decoder = zstd::stream::read::Decoder::with_buffer(&data[..])
                 .map_err(|e| NetError::Decompress(e.to_string()))?;
             // Reading one byte past the limit tells "exactly at the limit" from "over it"
-            // while never holding more than limit + 1 bytes, whatever the frame claims.
-            let mut out = Vec::new();
+            // while never holding more than limit + 1 bytes, whatever the frame claims. The
+            // size the first frame declares (capped there too) is only a reservation, so the
+            // output is not regrown and copied on the way up; a frame that claims more than it
+            // holds costs address space, not memory.
+            let hint = zstd::zstd_safe::get_frame_content_size(&data).ok().flatten().unwrap_or(0);
+            let hint = usize::try_from(hint.min(limit.saturating_add(1))).unwrap_or(0);
+            let mut out = crate::buffer::payload_buffer(hint);
             decoder
                 .take(limit.saturating_add(1))
                 .read_to_end(&mut out)
@@ -95,6 +100,21 @@ mod tests {
             }
             other => panic!("expected TooLarge, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn output_is_reserved_at_the_declared_size_and_later_frames_still_decode() {
+        let data: Vec<u8> = (0..50_000u32).map(|i| (i % 7) as u8).collect();
+        let packed = compress(&data, Compression::Zstd { level: 1 }).unwrap();
+        let out = decompress(packed.clone(), Wire::Zstd, 1 << 20).unwrap();
+        assert_eq!(out, data);
+        assert_eq!(out.capacity(), data.len(), "filled without regrowing");
+        // The first frame's size is only a hint: a second frame grows the output past it.
+        let mut two = packed.clone();
+        two.extend_from_slice(&packed);
+        let mut both = data.clone();
+        both.extend_from_slice(&data);
+        assert_eq!(decompress(two, Wire::Zstd, 1 << 20).unwrap(), both);
     }
 
     #[test]

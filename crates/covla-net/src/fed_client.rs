@@ -190,7 +190,7 @@ impl FedClient {
         }
         // Reserved at the declared size (within this client's own limit, checked above): the
         // payload is copied once, not regrown; untouched capacity is only address space.
-        let mut wire: Vec<u8> = Vec::with_capacity(usize::try_from(declared).unwrap_or(0));
+        let mut wire = crate::buffer::payload_buffer(usize::try_from(declared).unwrap_or(0));
         while let Some(chunk) = stream.message().await.map_err(rpc_err)? {
             let Some(pb::task_chunk::Body::Data(data)) = chunk.body else {
                 return Err(NetError::Protocol("second header in a task stream".into()));

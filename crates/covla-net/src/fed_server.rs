@@ -178,7 +178,7 @@ async fn receive_upload(
     // Reserved at the declared size (at most max_payload_bytes, checked by begin_upload), so
     // the payload is copied once, not regrown; untouched capacity is only address space, so
     // a client that declares much and sends little costs no memory.
-    let mut wire: Vec<u8> = Vec::with_capacity(usize::try_from(declared).unwrap_or(0));
+    let mut wire = crate::buffer::payload_buffer(usize::try_from(declared).unwrap_or(0));
     loop {
         // Each message must come within the idle timeout and before the round's deadline.
         let left = slot.deadline.duration_since(std::time::SystemTime::now()).unwrap_or_default();

@@ -131,6 +131,7 @@
 pub mod auth;
 pub mod bench;
 mod blocking;
+pub mod buffer;
 #[cfg(feature = "codegen")]
 pub mod codegen;
 mod compress;
