@@ -79,7 +79,25 @@ pub enum Bench {
     },
 }
 
+/// The 1-minute load average (`/proc/loadavg`), or `?`: every benchmark prints it before and
+/// after, since a ratio on a shared machine means little without it.
+pub(crate) fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().map(str::to_string))
+        .unwrap_or_else(|| "?".into())
+}
+
 pub fn run(b: &Bench) -> anyhow::Result<()> {
+    let before = load_average();
+    let out = run_one(b);
+    if out.is_ok() {
+        println!("machine load (1-min average): {before} before, {} after", load_average());
+    }
+    out
+}
+
+fn run_one(b: &Bench) -> anyhow::Result<()> {
     match b {
         &Bench::Aggregate { params, clients, threads, repeats } => {
             let r = covla_fed::bench::aggregate(params, clients, threads, repeats)?;

@@ -368,9 +368,9 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
                 let dir = work.join(name);
                 write_bench_config(name, &dir)?;
                 let lerobot = lerobot_python.as_deref().map(|py| (py, *threads));
-                let load_before = load_average();
+                let load_before = crate::bench::load_average();
                 let r = bench_covla(&dir, *batch, *steps, *warmup, device, lerobot)?;
-                let load_after = load_average();
+                let load_after = crate::bench::load_average();
                 rows.push(bench_row(name, *batch, &r, &load_before, &load_after)?);
             }
             println!(
@@ -679,14 +679,6 @@ fn spread<const N: usize>(v: &[[f64; N]], col: usize) -> (f64, f64, f64) {
     let min = xs.iter().copied().fold(f64::INFINITY, f64::min);
     let max = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     (median(xs), min, max)
-}
-
-/// The 1-minute load average (`/proc/loadavg`), or `?`.
-fn load_average() -> String {
-    std::fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().map(str::to_string))
-        .unwrap_or_else(|| "?".into())
 }
 
 /// Prints one config's phases and returns its table row.

@@ -171,4 +171,5 @@ fn bench_net_moves_a_payload_over_tls() {
     {
         assert!(out.lines().any(|l| l.starts_with(what)), "{what}: {out}");
     }
+    assert!(out.lines().any(|l| l.starts_with("machine load (1-min average): ")), "{out}");
 }
