@@ -79,6 +79,40 @@ pub enum Bench {
     },
 }
 
+/// A benchmark's working folder: the one the user named (kept), or a fresh temporary one that
+/// is removed when this is dropped, whether the benchmark succeeded or not (a full-size
+/// policy bench writes gigabytes of weights there).
+pub(crate) struct WorkDir {
+    path: std::path::PathBuf,
+    remove: bool,
+}
+
+impl WorkDir {
+    /// `given`, or `<temp>/<prefix>-<pid>`.
+    pub(crate) fn new(given: Option<&std::path::Path>, prefix: &str) -> Self {
+        match given {
+            Some(p) => Self { path: p.to_path_buf(), remove: false },
+            None => Self {
+                path: std::env::temp_dir().join(format!("{prefix}-{}", std::process::id())),
+                remove: true,
+            },
+        }
+    }
+
+    /// The folder.
+    pub(crate) fn path(&self) -> &std::path::Path {
+        &self.path
+    }
+}
+
+impl Drop for WorkDir {
+    fn drop(&mut self) {
+        if self.remove {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
 /// The 1-minute load average (`/proc/loadavg`), or `?`: every benchmark prints it before and
 /// after, since a ratio on a shared machine means little without it.
 pub(crate) fn load_average() -> String {
@@ -168,7 +202,8 @@ fn bench_data(
 ) -> anyhow::Result<()> {
     use covla_data::bench::{bench_dataset, synthetic_dataset};
     use covla_data::sampler::ImageTransform;
-    let scratch = std::env::temp_dir().join(format!("covla-bench-data-{}", std::process::id()));
+    let work = WorkDir::new(None, "covla-bench-data");
+    let scratch = work.path();
     println!(
         "{:<22} {:>12} {:>14} {:>8}   (decode + resize-with-pad to {resize} + [-1, 1] + batch 8, {workers} workers)",
         "dataset", "covla fr/s", "LeRobot fr/s", "ratio"

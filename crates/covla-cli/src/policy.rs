@@ -122,7 +122,8 @@ pub enum Policy {
         /// A Python interpreter with lerobot 0.6.1 (runs scripts/bench/lerobot_train_step.py).
         #[arg(long)]
         lerobot_python: Option<PathBuf>,
-        /// Where the configs and batches are written (default: a temporary folder).
+        /// Where the configs and batches are written and kept (default: a temporary folder,
+        /// removed at the end).
         #[arg(long)]
         work_dir: Option<PathBuf>,
         /// The device of both sides (`cpu`, `cuda`, `cuda:N`).
@@ -153,7 +154,8 @@ pub enum Policy {
         /// against FedAvg.
         #[arg(long)]
         sora: bool,
-        /// Where the config is written (default: a temporary folder).
+        /// Where the config is written and kept (default: a temporary folder, removed at the
+        /// end).
         #[arg(long)]
         work_dir: Option<PathBuf>,
     },
@@ -342,11 +344,9 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             print_init(out, info, t0);
         }
         Policy::BenchRounds { config, batch, steps, pairs, threads, sora, work_dir } => {
-            let work = work_dir.clone().unwrap_or_else(|| {
-                std::env::temp_dir().join(format!("covla-bench-rounds-{}", std::process::id()))
-            });
+            let work = crate::bench::WorkDir::new(work_dir.as_deref(), "covla-bench-rounds");
             tch::set_num_threads(*threads);
-            bench_rounds(config, &work.join(config), *batch, *steps, *pairs, *sora)?;
+            bench_rounds(config, &work.path().join(config), *batch, *steps, *pairs, *sora)?;
         }
         Policy::Bench {
             config,
@@ -359,13 +359,11 @@ pub fn run(p: &Policy) -> anyhow::Result<()> {
             device,
         } => {
             let device = parse_device(device)?;
-            let work = work_dir.clone().unwrap_or_else(|| {
-                std::env::temp_dir().join(format!("covla-policy-bench-{}", std::process::id()))
-            });
+            let work = crate::bench::WorkDir::new(work_dir.as_deref(), "covla-policy-bench");
             tch::set_num_threads(*threads);
             let mut rows = Vec::new();
             for name in config {
-                let dir = work.join(name);
+                let dir = work.path().join(name);
                 write_bench_config(name, &dir)?;
                 let lerobot = lerobot_python.as_deref().map(|py| (py, *threads));
                 let load_before = crate::bench::load_average();

@@ -131,6 +131,27 @@ fn bench_runs_on_the_tiny_config() {
 }
 
 #[test]
+fn bench_without_a_work_dir_removes_its_temporary_folder() {
+    let tmp = tempdir().join("tmpdir");
+    std::fs::create_dir_all(&tmp).unwrap();
+    let args = ["policy", "bench", "--config", "tiny", "--steps", "1", "--warmup", "0"];
+    let out = Command::new(env!("CARGO_BIN_EXE_covla"))
+        .args(args)
+        .args(["--threads", "1"])
+        .env("TMPDIR", &tmp)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).lines().any(|l| l.starts_with("tiny")));
+    let left: Vec<_> = std::fs::read_dir(&tmp)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("covla-"))
+        .collect();
+    assert!(left.is_empty(), "left behind in TMPDIR: {left:?}");
+}
+
+#[test]
 fn bench_rounds_times_fedavg_against_co_vla_and_lora_against_sora_on_the_tiny_config() {
     let work = tempdir().join("bench-rounds");
     let bench = |extra: &[&str]| {
