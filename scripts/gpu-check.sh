@@ -8,24 +8,48 @@
 #      full-size smolvla_base (LIBERO-shaped) configs, interleaved with LeRobot's on the same GPU
 #      when LEROBOT_PYTHON is set.
 # Usage: scripts/gpu-check.sh [OUT_DIR]   (about 15 minutes, most of it the first build)
+#
+# On a machine without Rust or network (a lent device machine), use a binary packed here by
+# scripts/gpu-pack.sh instead of building: COVLA_BIN_XZ=.gpu/covla.xz (or COVLA_BIN=path), and
+# PYTHON=python3 for a Python with torch 2.11, whose libtorch the binary then loads.
+# GPU_CHECK_DEVICE=cpu runs the same script without a GPU (a dry run of its own steps);
+# GPU_CHECK_CONFIGS and GPU_CHECK_STEPS shorten the benchmark (default mid,base and 20).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 OUT=${1:-$(mktemp -d -t covla-gpu-XXXXXX)}
 mkdir -p "$OUT"
-scripts/setup.sh
+DEV=${GPU_CHECK_DEVICE:-cuda}
+CONFIGS=${GPU_CHECK_CONFIGS:-mid,base}
+STEPS=${GPU_CHECK_STEPS:-20}
+if [ -n "${COVLA_BIN_XZ:-}" ]; then
+    BIN="$(mktemp -d -t covla-bin-XXXXXX)/covla"
+    xz -d -c "$COVLA_BIN_XZ" > "$BIN" 2>/dev/null \
+        || "${PYTHON:-python3}" -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$COVLA_BIN_XZ" "$BIN"
+    chmod +x "$BIN"
+elif [ -n "${COVLA_BIN:-}" ]; then
+    BIN=$COVLA_BIN
+else
+    scripts/setup.sh
+    cargo build --release --locked -p covla-cli
+    BIN=target/release/covla
+fi
+PY=${PYTHON:-.venv/bin/python}
+if [ -n "${COVLA_BIN_XZ:-}${COVLA_BIN:-}" ]; then
+    # The packed binary's runpath names the build machine's .venv: load this Python's libtorch.
+    torch_lib=$("$PY" -W ignore -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')
+    export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+fi
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-cargo build --release --locked -p covla-cli
-BIN=target/release/covla
 F=crates/covla-policies/tests/data/smolvla_tiny
 
-for dev in cuda cpu; do
+for dev in "$DEV" cpu; do
     "$BIN" policy forward --policy "$F/policy" --vlm-config "$F/vlm_config.json" \
         --inputs "$F/inputs.safetensors" --out "$OUT/forward_$dev.safetensors" --device "$dev"
 done
 
 # f32 on the GPU: cuBLAS matmuls run in full f32 (libtorch leaves TF32 off for them), cuDNN's
 # convolution (the patch embedding) may use TF32, so the tolerance is 1e-3 relative L2.
-.venv/bin/python - "$OUT" "$F/outputs.safetensors" <<'EOF'
+"$PY" - "$OUT" "$F/outputs.safetensors" "$DEV" <<'EOF'
 import json, struct, sys
 import torch
 
@@ -45,8 +69,8 @@ def load(path):
         out[k] = t.reshape(v["shape"])
     return out
 
-out, golden = sys.argv[1], load(sys.argv[2])
-gpu, cpu = load(f"{out}/forward_cuda.safetensors"), load(f"{out}/forward_cpu.safetensors")
+out, golden, dev = sys.argv[1], load(sys.argv[2]), sys.argv[3]
+gpu, cpu = load(f"{out}/forward_{dev}.safetensors"), load(f"{out}/forward_cpu.safetensors")
 worst = 0.0
 for k in ("loss", "loss_per_sample", "losses_elementwise", "v_t_train", "predict_action_chunk"):
     if k not in golden:
@@ -55,7 +79,7 @@ for k in ("loss", "loss_per_sample", "losses_elementwise", "v_t_train", "predict
     rel = ((gpu[k].double() - g).norm() / g.norm().clamp_min(1e-30)).item()
     rel_cpu = ((gpu[k].double() - cpu[k].double()).norm() / g.norm().clamp_min(1e-30)).item()
     worst = max(worst, rel)
-    print(f"  {k:<22} GPU vs LeRobot golden rel L2 {rel:.2e}   GPU vs covla CPU {rel_cpu:.2e}")
+    print(f"  {k:<22} {dev} vs LeRobot golden rel L2 {rel:.2e}   {dev} vs covla CPU {rel_cpu:.2e}")
 print(f"worst relative L2 against the golden: {worst:.2e} (tolerance 1e-3)")
 sys.exit(0 if worst <= 1e-3 else 1)
 EOF
@@ -64,6 +88,6 @@ EOF
 # 0.6.1 (both sides f32: neither side's mixed precision is wired into the benchmark yet).
 LR=()
 if [ -n "${LEROBOT_PYTHON:-}" ]; then LR=(--lerobot-python "$LEROBOT_PYTHON"); fi
-"$BIN" policy bench --config mid,base --batch 8 --steps 20 --warmup 3 --device cuda \
-    "${LR[@]}" --work-dir "$OUT/bench" | tee "$OUT/bench_cuda.txt"
+"$BIN" policy bench --config "$CONFIGS" --batch 8 --steps "$STEPS" --warmup 3 --device "$DEV" \
+    "${LR[@]}" | tee "$OUT/bench_$DEV.txt"
 echo "gpu-check: OK ($OUT)"
