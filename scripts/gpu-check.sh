@@ -85,8 +85,17 @@ sys.exit(0 if worst <= 1e-3 else 1)
 EOF
 
 # Interleaved with LeRobot on the same GPU when LEROBOT_PYTHON names a Python with lerobot
-# 0.6.1 (both sides f32: neither side's mixed precision is wired into the benchmark yet).
+# 0.6.1 (both sides f32: neither side's mixed precision is wired into the benchmark yet). With
+# no LEROBOT_PYTHON and the wheels scripts/gpu-pack.sh packed, they are installed for $PY.
 LR=()
+WHEELS=${GPU_CHECK_WHEELS:-.gpu/wheels}
+if [ -z "${LEROBOT_PYTHON:-}" ] && [ -n "${COVLA_BIN_XZ:-}${COVLA_BIN:-}" ] && [ -d "$WHEELS" ]; then
+    site=$(mktemp -d -t covla-site-XXXXXX)
+    "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" "$WHEELS"/*.whl
+    export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
+    LEROBOT_PYTHON=$(command -v "$PY")
+    "$PY" -W ignore -c 'import lerobot, transformers; print("LeRobot", lerobot.__version__, "transformers", transformers.__version__)'
+fi
 if [ -n "${LEROBOT_PYTHON:-}" ]; then LR=(--lerobot-python "$LEROBOT_PYTHON"); fi
 "$BIN" policy bench --config "$CONFIGS" --batch 8 --steps "$STEPS" --warmup 3 --device "$DEV" \
     "${LR[@]}" | tee "$OUT/bench_$DEV.txt"
