@@ -28,7 +28,8 @@ fn deployed_run_equals_the_simulation() {
     let (ca, cert, key) = pki(&dir);
     let reg = issue_credentials(&dir, &ca, 3);
     let stats = data.join("meta/stats.json");
-    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data, stats, run: "co_vla".into() };
+    let ctx =
+        Setup { dir: dir.to_path_buf(), exp, reg, cert, key, data, stats, run: "co_vla".into() };
 
     // A plain run, with an intruder refused on the way.
     let deployed = deploy(&ctx, "deploy", false);
@@ -77,8 +78,16 @@ fn deployed_xvla_sora_run_equals_the_simulation() {
     let (ca, cert, key) = pki(&dir);
     let reg = issue_credentials(&dir, &ca, 3);
     let stats = data.join("meta/stats.json");
-    let ctx =
-        Setup { dir: dir.clone(), exp, reg, cert, key, data, stats, run: "co_vla_sora".into() };
+    let ctx = Setup {
+        dir: dir.to_path_buf(),
+        exp,
+        reg,
+        cert,
+        key,
+        data,
+        stats,
+        run: "co_vla_sora".into(),
+    };
     let deployed = deploy(&ctx, "deploy", true);
     // The merged X-VLA and its pruned PEFT adapter, both as the simulation wrote them.
     assert_same_tensors(

@@ -46,7 +46,8 @@ const ROUNDS_3: &str = "rounds = 3\nround_deadline_s = 300";
 fn fixture() -> &'static Fixture {
     static F: OnceLock<Fixture> = OnceLock::new();
     F.get_or_init(|| {
-        let dir = tempdir("deploy-faults");
+        // Shared by the tests; `done` removes it after the last one passes.
+        let dir = tempdir("deploy-faults").keep();
         let sim_out = dir.join("sim");
         let exp = dir.join("exp.toml");
         write_experiment(&exp, &sim_out, ROUNDS_3);

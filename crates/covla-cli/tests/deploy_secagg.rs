@@ -214,7 +214,7 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     let (ca, cert, key) = pki(&dir);
     let reg = issue_credentials(&dir, &ca, 3);
     let data = sim_out.join("data").join("spatial");
-    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data };
+    let ctx = Setup { dir: dir.to_path_buf(), exp, reg, cert, key, data };
 
     // Two of three clients lost before their masked inputs: one survivor is below the
     // threshold of two, so round 1 fails and is tried again with fresh keys once they are
@@ -370,7 +370,7 @@ fn secure_aggregation_overhead_per_deployed_round() {
     let (ca, cert, key) = pki(&dir);
     let reg = issue_credentials(&dir, &ca, 10);
     let data = sim_out.join("data").join("spatial");
-    let ctx = Setup { dir: dir.clone(), exp, reg, cert, key, data };
+    let ctx = Setup { dir: dir.to_path_buf(), exp, reg, cert, key, data };
     let mut seconds = Vec::new();
     for run in ["plain", "secagg"] {
         let folder = deploy_run(&ctx, run, run, 10, &[]);

@@ -1,6 +1,9 @@
 //! `covla policy` run as a binary on the tiny SmolVLA fixture of covla-policies.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use common::tempdir;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::Command;
@@ -37,7 +40,7 @@ const NAMES: [&str; 6] = [
 ];
 
 fn forward_matches(adapter: bool, reference: &str, prefix: &str) {
-    let dir = tempdir();
+    let dir = tempdir(&format!("policy-forward-{adapter}"));
     let out = dir.join(format!("out_{adapter}.safetensors"));
     let f = fixture();
     let (policy, inputs, lora) = (f.join("policy"), f.join("inputs.safetensors"), f.join("lora"));
@@ -62,12 +65,6 @@ fn forward_matches(adapter: bool, reference: &str, prefix: &str) {
         println!("{prefix}{n}: rel L2 {e:.3e}");
         assert!(e <= 1e-6, "{prefix}{n}: rel L2 {e:.3e}");
     }
-}
-
-fn tempdir() -> PathBuf {
-    let d = std::env::temp_dir().join(format!("covla-cli-policy-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
 }
 
 #[test]
@@ -107,7 +104,8 @@ fn info_json_has_lerobot_counts() {
 
 #[test]
 fn bench_runs_on_the_tiny_config() {
-    let work = tempdir().join("bench");
+    let base = tempdir("policy-bench");
+    let work = base.join("bench");
     let out = covla(&[
         "policy",
         "bench",
@@ -132,7 +130,8 @@ fn bench_runs_on_the_tiny_config() {
 
 #[test]
 fn bench_without_a_work_dir_removes_its_temporary_folder() {
-    let tmp = tempdir().join("tmpdir");
+    let base = tempdir("policy-bench-tmpdir");
+    let tmp = base.join("tmpdir");
     std::fs::create_dir_all(&tmp).unwrap();
     let args = ["policy", "bench", "--config", "tiny", "--steps", "1", "--warmup", "0"];
     let out = Command::new(env!("CARGO_BIN_EXE_covla"))
@@ -153,7 +152,8 @@ fn bench_without_a_work_dir_removes_its_temporary_folder() {
 
 #[test]
 fn bench_rounds_times_fedavg_against_co_vla_and_lora_against_sora_on_the_tiny_config() {
-    let work = tempdir().join("bench-rounds");
+    let base = tempdir("policy-bench-rounds");
+    let work = base.join("bench-rounds");
     let bench = |extra: &[&str]| {
         let mut args = vec!["policy", "bench-rounds", "--config", "tiny", "--steps", "2"];
         args.extend(["--pairs", "2", "--work-dir", work.to_str().unwrap()]);

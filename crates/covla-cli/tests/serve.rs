@@ -4,6 +4,7 @@
 
 mod common;
 
+use common::tempdir;
 use std::collections::BTreeMap;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -21,13 +22,6 @@ use covla_policies::tabletop::{
 };
 use covla_tabletop::{Env, EnvConfig, Policy, PolicyInput, Suite};
 use tonic::Code;
-
-fn tempdir(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("covla-cli-{tag}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 fn covla(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_covla")).args(args).output().unwrap()

@@ -2,6 +2,9 @@
 //! covla-policies (LeRobot 0.6.1's numbers), info, and init of a folder that loads back.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+mod common;
+
+use common::tempdir;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -28,15 +31,9 @@ fn rel_l2(a: &Tensor, b: &Tensor) -> f64 {
     (&a - &b).norm().double_value(&[]) / b.norm().double_value(&[]).max(f64::MIN_POSITIVE)
 }
 
-fn tempdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("covla-cli-xvla-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
 #[test]
 fn forward_matches_lerobot_on_every_case() {
-    let tmp = tempdir("forward");
+    let tmp = tempdir("xvla-forward");
     for case in ["ee6d", "joint_hetero", "auto_noproprio", "so101", "agibot_ee6d", "franka_joint7"]
     {
         let dir = goldens().join(case);
@@ -91,7 +88,7 @@ fn info_reports_groups_and_modes() {
 
 #[test]
 fn init_writes_a_folder_that_loads_and_runs() {
-    let tmp = tempdir("init");
+    let tmp = tempdir("xvla-init");
     let dir = tmp.join("tiny");
     let text = covla(&[
         "policy",

@@ -11,12 +11,50 @@ use std::time::{Duration, Instant};
 
 use covla_net::ClientCredential;
 
-/// A fresh, empty folder under the system's temporary folder.
-pub fn tempdir(tag: &str) -> PathBuf {
+/// A fresh, empty folder under the system's temporary folder, removed when the test passes
+/// (a deployment test writes hundreds of MB there) and kept, with its path printed, when it
+/// fails.
+pub fn tempdir(tag: &str) -> TempDir {
     let dir = std::env::temp_dir().join(format!("covla-cli-{tag}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
-    dir
+    TempDir(dir)
+}
+
+/// See [`tempdir`].
+pub struct TempDir(PathBuf);
+
+impl TempDir {
+    /// The path, no longer removed on drop (for a fixture that outlives one test).
+    pub fn keep(mut self) -> PathBuf {
+        std::mem::take(&mut self.0)
+    }
+}
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if self.0.as_os_str().is_empty() {
+            return;
+        }
+        if std::thread::panicking() {
+            eprintln!("kept for inspection: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// Runs `covla ARGS` to completion.
