@@ -50,7 +50,7 @@ impl Drop for TempDir {
             return;
         }
         if std::thread::panicking() {
-            eprintln!("kept for inspection: {}", self.0.display());
+            println!("kept for inspection: {}", self.0.display());
         } else {
             let _ = std::fs::remove_dir_all(&self.0);
         }
