@@ -22,7 +22,9 @@ DEV=${GPU_CHECK_DEVICE:-cuda}
 CONFIGS=${GPU_CHECK_CONFIGS:-mid,base}
 STEPS=${GPU_CHECK_STEPS:-20}
 if [ -n "${COVLA_BIN_XZ:-}" ]; then
-    BIN="$(mktemp -d -t covla-bin-XXXXXX)/covla"
+    bindir=$(mktemp -d -t covla-bin-XXXXXX)
+    trap 'rm -rf "$bindir" "${site:-}"' EXIT
+    BIN="$bindir/covla"
     xz -d -c "$COVLA_BIN_XZ" > "$BIN" 2>/dev/null \
         || "${PYTHON:-python3}" -c 'import lzma, shutil, sys; shutil.copyfileobj(lzma.open(sys.argv[1]), open(sys.argv[2], "wb"))' "$COVLA_BIN_XZ" "$BIN"
     chmod +x "$BIN"

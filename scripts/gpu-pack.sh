@@ -23,9 +23,16 @@ mv "$tmp.xz" .gpu/covla.xz
 
 # Wheels for Python 3.12 (the GPU machines' python3): pure-Python ones built or fetched by a
 # 3.12 pip, pydantic-core's binary wheel fetched for that platform.
-PY312=${PY312:-python3.12}
-command -v "$PY312" >/dev/null || PY312=$(ls -d ~/.pyenv/versions/3.12*/bin/python 2>/dev/null | head -1)
-[ -n "$PY312" ] || { echo "gpu-pack: needs a Python 3.12 (PY312=...) to fetch LeRobot's wheels" >&2; exit 1; }
+if [ -z "${PY312:-}" ]; then
+    # A pyenv shim can exist and still fail to run, so each candidate is run, not looked up.
+    for c in python3.12 ~/.pyenv/versions/3.12*/bin/python; do
+        if "$c" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then
+            PY312=$c
+            break
+        fi
+    done
+fi
+[ -n "${PY312:-}" ] || { echo "gpu-pack: needs a Python 3.12 (PY312=...) to fetch LeRobot's wheels" >&2; exit 1; }
 rm -rf .gpu/wheels.tmp
 "$PY312" -m pip wheel -q --no-deps -w .gpu/wheels.tmp \
     lerobot==0.6.1 transformers==5.5.4 draccus==0.11.6 gymnasium==1.4.0 num2words==0.5.14 \
