@@ -49,7 +49,6 @@ fn deployed_run_equals_the_simulation() {
     // moments and data position survive, so the result is still the simulation's.
     let rejoined = deploy(&ctx, "rejoin", true);
     assert_same_tensors(&rejoined.join("policy/model.safetensors"), &want);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -113,7 +112,6 @@ fn deployed_xvla_sora_run_equals_the_simulation() {
         "64",
     ]);
     assert!(o.status.success(), "eval: {}", String::from_utf8_lossy(&o.stderr));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 struct Setup {

@@ -330,7 +330,6 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     let noisy = tensors(&run.join("policy/model.safetensors"));
     let seeded = tensors(&sim_out.join("runs").join(DP_NOISE).join("policy/model.safetensors"));
     assert!(noisy.iter().zip(&seeded).any(|(a, b)| a.3 != b.3), "deployed noise is the seeded one");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Median of `v`.
@@ -395,7 +394,6 @@ fn secure_aggregation_overhead_per_deployed_round() {
         seconds[0],
         seconds[1] / seconds[0]
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// The server's own peak memory with 10, 30 and 50 clients (issue 15's server row): Co-VLA
@@ -501,5 +499,4 @@ fn server_peak_memory_at_10_30_and_50_clients() {
             heap / up
         );
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -128,7 +128,6 @@ fn a_libero_shaped_smolvla_base_folder_is_written_opened_and_served() {
         let e = client.infer(bad).await.unwrap_err();
         assert!(e.to_string().contains("state has 7 values"), "{e}");
     });
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -165,7 +164,6 @@ fn a_folder_covla_simulate_wrote_opens_with_no_extra_flags() {
     assert_eq!(names.len(), 1);
     assert!(std::path::Path::new(names[0]).is_absolute(), "{names:?}");
     assert!(std::path::Path::new(names[0]).join("tokenizer.json").is_file());
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
@@ -210,5 +208,4 @@ fn simulate_fine_tunes_a_hub_id_from_the_cache_with_the_example_config() {
     assert!(!missing.status.success());
     let e = String::from_utf8_lossy(&missing.stderr);
     assert!(e.contains("lerobot/smolvla_base") && e.contains("cache"), "{e}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -159,7 +159,6 @@ fn credentials_are_issued_once_with_private_permissions() {
     let ids: Vec<String> =
         covla_net::RegistryFile::load(&reg).unwrap().clients.into_iter().map(|e| e.id).collect();
     assert_eq!(ids, ["site-a", "site-b"]);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -167,7 +166,6 @@ fn serve_answers_like_the_policy_in_process() {
     let dir = tempdir("serve");
     let policy = policy_dir(&dir);
     serve_case(&dir, &policy, 5);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// A trained X-VLA folder (covla-policies' xvla_pipeline golden: the tabletop's features,
@@ -178,7 +176,6 @@ fn serve_answers_an_xvla_like_the_policy_in_process() {
     let policy = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../covla-policies/tests/data/xvla_pipeline/policy");
     serve_case(&dir, &policy, 10);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// Serves `policy` (the tabletop's features: two 64x64 cameras, state 4, action 3, chunk 10,
@@ -345,7 +342,6 @@ fn rotated_and_revoked_tokens_take_effect_while_serving() {
     eventually("the revoked token still works", &|| !accepted(&new));
     let out = covla(&["credentials", "revoke", "--client-id", "sim", "--registry", s(&reg)]);
     assert!(!out.status.success(), "revoking twice succeeded");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 fn s(p: &Path) -> &str {

@@ -60,7 +60,6 @@ fn forward_matches_lerobot_on_every_case() {
             assert!(e <= 1e-5, "{case}/{n}: rel L2 {e:.3e}");
         }
     }
-    let _ = std::fs::remove_dir_all(&tmp);
 }
 
 #[test]
@@ -127,5 +126,4 @@ fn init_writes_a_folder_that_loads_and_runs() {
         .output()
         .unwrap();
     assert!(!out.status.success());
-    let _ = std::fs::remove_dir_all(&tmp);
 }
