@@ -498,12 +498,12 @@ fn write_bench_config(name: &str, dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// VmHWM of this process in MiB.
 /// Starts [`peak_rss_mib`]'s count afresh (writing 5 to `clear_refs` resets `VmHWM`).
 fn reset_peak_rss() {
     let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
+/// VmHWM of this process in MiB.
 fn peak_rss_mib() -> f64 {
     let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
     s.lines()
