@@ -21,6 +21,7 @@ mkdir -p "$OUT"
 DEV=${GPU_CHECK_DEVICE:-cuda}
 CONFIGS=${GPU_CHECK_CONFIGS:-mid,base}
 STEPS=${GPU_CHECK_STEPS:-20}
+PREBUILT=$([ -n "${COVLA_BIN_XZ:-}${COVLA_BIN:-}" ] && echo 1 || true)
 if [ -n "${COVLA_BIN_XZ:-}" ]; then
     bindir=$(mktemp -d -t covla-bin-XXXXXX)
     trap 'rm -rf "$bindir" "${site:-}"' EXIT
@@ -36,7 +37,7 @@ else
     BIN=target/release/covla
 fi
 PY=${PYTHON:-.venv/bin/python}
-if [ -n "${COVLA_BIN_XZ:-}${COVLA_BIN:-}" ]; then
+if [ -n "$PREBUILT" ]; then
     # The packed binary's runpath names the build machine's .venv: load this Python's libtorch.
     torch_lib=$("$PY" -W ignore -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')
     export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
@@ -91,7 +92,7 @@ EOF
 # no LEROBOT_PYTHON and the wheels scripts/gpu-pack.sh packed, they are installed for $PY.
 LR=()
 WHEELS=${GPU_CHECK_WHEELS:-.gpu/wheels}
-if [ -z "${LEROBOT_PYTHON:-}" ] && [ -n "${COVLA_BIN_XZ:-}${COVLA_BIN:-}" ] && [ -d "$WHEELS" ]; then
+if [ -z "${LEROBOT_PYTHON:-}" ] && [ -n "$PREBUILT" ] && [ -d "$WHEELS" ]; then
     site=$(mktemp -d -t covla-site-XXXXXX)
     "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" "$WHEELS"/*.whl
     export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
