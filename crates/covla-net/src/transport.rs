@@ -7,16 +7,25 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
-use tokio::io::{AsyncRead, AsyncWrite, ReadBuf};
+use hyper_util::rt::TokioIo;
+use tokio::io::{AsyncRead, AsyncWrite, BufReader, ReadBuf};
 use tokio::net::TcpStream;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, oneshot};
 use tokio_stream::Stream;
+use tonic::codegen::http::Uri;
 use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 use tonic::transport::{
     Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
 };
 
 use crate::NetError;
+
+/// Bytes one read from a socket may take, below TLS, on both sides of every connection. rustls
+/// reads at most one record (16 KiB) from its transport at a time, so an unbuffered 400 MiB
+/// payload cost 25,600 `recvfrom` calls; through this buffer a read takes whatever the kernel
+/// holds, up to 256 KiB. At most `max_connections` (1,024) such buffers exist on a server: a
+/// bound of 256 MiB, and pages are only committed as far as a peer's bytes fill them.
+pub(crate) const SOCKET_READ_BYTES: usize = 256 << 10;
 
 /// How a server secures its listening socket.
 #[derive(Clone)]
@@ -235,6 +244,7 @@ impl Stream for CappedIncoming {
                 Poll::Ready(Some(Ok(stream))) => {
                     match self.permits.clone().try_acquire_owned() {
                         Ok(permit) => {
+                            let stream = BufReader::with_capacity(SOCKET_READ_BYTES, stream);
                             return Poll::Ready(Some(Ok(CappedStream { stream, _permit: permit })));
                         }
                         Err(_) => {
@@ -255,7 +265,7 @@ impl Stream for CappedIncoming {
 
 /// An accepted socket holding one of the server's connection permits.
 pub(crate) struct CappedStream {
-    stream: TcpStream,
+    stream: BufReader<TcpStream>,
     _permit: OwnedSemaphorePermit,
 }
 
@@ -263,7 +273,7 @@ impl Connected for CappedStream {
     type ConnectInfo = TcpConnectInfo;
 
     fn connect_info(&self) -> TcpConnectInfo {
-        self.stream.connect_info()
+        self.stream.get_ref().connect_info()
     }
 }
 
@@ -303,7 +313,7 @@ impl AsyncWrite for CappedStream {
     }
 
     fn is_write_vectored(&self) -> bool {
-        self.stream.is_write_vectored()
+        self.stream.get_ref().is_write_vectored()
     }
 }
 
@@ -348,8 +358,7 @@ pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel,
         .keep_alive_while_idle(true)
         .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW_BYTES))
         .initial_connection_window_size(Some(HTTP2_STREAM_WINDOW_BYTES.saturating_mul(2)))
-        .max_frame_size(Some(HTTP2_MAX_FRAME_BYTES))
-        .tcp_nodelay(true);
+        .max_frame_size(Some(HTTP2_MAX_FRAME_BYTES));
     let endpoint = match uri.scheme_str() {
         Some("https") => {
             let ca = tls_files
@@ -374,9 +383,19 @@ pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel,
         _ => return Err(bad("scheme must be https (or http on loopback)")),
     };
     endpoint
-        .connect()
+        .connect_with_connector(tower::service_fn(open_socket))
         .await
         .map_err(|source| NetError::Transport { context: format!("connecting to {url}"), source })
+}
+
+/// The TCP connection under a client's channel, read through a [`SOCKET_READ_BYTES`] buffer
+/// like the server's sockets; tonic wraps it in TLS for `https` URLs.
+async fn open_socket(uri: Uri) -> std::io::Result<TokioIo<BufReader<TcpStream>>> {
+    let host = uri.host().unwrap_or_default().trim_start_matches('[').trim_end_matches(']');
+    let default_port = if uri.scheme_str() == Some("http") { 80 } else { 443 };
+    let stream = TcpStream::connect((host, uri.port_u16().unwrap_or(default_port))).await?;
+    stream.set_nodelay(true)?;
+    Ok(TokioIo::new(BufReader::with_capacity(SOCKET_READ_BYTES, stream)))
 }
 
 /// Reads the CA file a credential names, if any.
@@ -457,5 +476,40 @@ mod tests {
             Err(NetError::PlaintextNotLoopback { .. })
         ));
         assert!(server_builder(&opts("127.0.0.1")).is_ok());
+    }
+
+    /// Connects `open_socket` to a fresh listener at `ip`, sends 200 KiB from the accepted
+    /// side, and reads 4 KiB as rustls would: the buffer below must then hold more than a
+    /// TLS record's worth of what the kernel had.
+    async fn reads_ahead_of_the_caller(ip: &str) {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let listener = tokio::net::TcpListener::bind((ip, 0)).await.unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let host = if ip.contains(':') { format!("[{ip}]") } else { ip.to_owned() };
+        let uri: Uri = format!("https://{host}:{port}").parse().unwrap();
+        let (io, accepted) = tokio::join!(open_socket(uri), listener.accept());
+        let mut socket = io.unwrap().into_inner();
+        let (mut peer, _) = accepted.unwrap();
+        assert!(socket.get_ref().nodelay().unwrap());
+        let sent = vec![7u8; 200 << 10];
+        peer.write_all(&sent).await.unwrap();
+        peer.flush().await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+        let mut first = [0u8; 4096];
+        socket.read_exact(&mut first).await.unwrap();
+        assert!(socket.buffer().len() > 17 << 10, "{} bytes buffered", socket.buffer().len());
+        let mut rest = Vec::new();
+        drop(peer);
+        socket.read_to_end(&mut rest).await.unwrap();
+        assert_eq!(first.len() + rest.len(), sent.len());
+    }
+
+    #[tokio::test]
+    async fn client_sockets_read_ahead_of_tls_records() {
+        reads_ahead_of_the_caller("127.0.0.1").await;
+        // IPv6 loopback where the machine has it: the URL's brackets must not reach the resolver.
+        if std::net::TcpListener::bind("[::1]:0").is_ok() {
+            reads_ahead_of_the_caller("::1").await;
+        }
     }
 }
