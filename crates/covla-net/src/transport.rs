@@ -478,9 +478,10 @@ mod tests {
         assert!(server_builder(&opts("127.0.0.1")).is_ok());
     }
 
-    /// Connects `open_socket` to a fresh listener at `ip`, sends 200 KiB from the accepted
-    /// side, and reads 4 KiB as rustls would: the buffer below must then hold more than a
-    /// TLS record's worth of what the kernel had.
+    /// Connects `open_socket` to a fresh listener at `ip`, sends 64 KiB from the accepted
+    /// side, and reads 4 KiB as rustls would: the buffer below must then hold more than the
+    /// largest TLS record (18,437 bytes on the wire). 64 KiB fits the default loopback
+    /// receive queue, so the write completes before anything reads.
     async fn reads_ahead_of_the_caller(ip: &str) {
         use tokio::io::{AsyncReadExt, AsyncWriteExt};
         let listener = tokio::net::TcpListener::bind((ip, 0)).await.unwrap();
@@ -491,17 +492,16 @@ mod tests {
         let mut socket = io.unwrap().into_inner();
         let (mut peer, _) = accepted.unwrap();
         assert!(socket.get_ref().nodelay().unwrap());
-        let sent = vec![7u8; 200 << 10];
+        let sent: Vec<u8> = (0..64u32 << 10).map(|i| (i % 251) as u8).collect();
         peer.write_all(&sent).await.unwrap();
         peer.flush().await.unwrap();
-        tokio::time::sleep(Duration::from_millis(50)).await;
-        let mut first = [0u8; 4096];
-        socket.read_exact(&mut first).await.unwrap();
-        assert!(socket.buffer().len() > 17 << 10, "{} bytes buffered", socket.buffer().len());
-        let mut rest = Vec::new();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let mut got = vec![0u8; 4096];
+        socket.read_exact(&mut got).await.unwrap();
+        assert!(socket.buffer().len() > 32 << 10, "{} bytes buffered", socket.buffer().len());
         drop(peer);
-        socket.read_to_end(&mut rest).await.unwrap();
-        assert_eq!(first.len() + rest.len(), sent.len());
+        socket.read_to_end(&mut got).await.unwrap();
+        assert_eq!(got, sent);
     }
 
     #[tokio::test]
