@@ -7,6 +7,7 @@ use std::sync::Arc;
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
+use hyper_util::client::legacy::connect::HttpConnector;
 use hyper_util::rt::TokioIo;
 use tokio::io::{AsyncRead, AsyncWrite, BufReader, ReadBuf};
 use tokio::net::TcpStream;
@@ -17,6 +18,7 @@ use tonic::transport::server::{Connected, TcpConnectInfo, TcpIncoming};
 use tonic::transport::{
     Certificate, Channel, ClientTlsConfig, Endpoint, Identity, ServerTlsConfig,
 };
+use tower::ServiceExt;
 
 use crate::NetError;
 
@@ -353,7 +355,7 @@ pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel,
     let host = uri.host().ok_or_else(|| bad("no host"))?.to_owned();
     let endpoint = Endpoint::from_shared(url.to_owned())
         .map_err(|source| NetError::Transport { context: format!("endpoint {url}"), source })?
-        .connect_timeout(Duration::from_secs(10))
+        .connect_timeout(CONNECT_TIMEOUT)
         .http2_keep_alive_interval(Duration::from_secs(30))
         .keep_alive_while_idle(true)
         .initial_stream_window_size(Some(HTTP2_STREAM_WINDOW_BYTES))
@@ -383,19 +385,33 @@ pub(crate) async fn connect(url: &str, tls_files: &ClientTls) -> Result<Channel,
         _ => return Err(bad("scheme must be https (or http on loopback)")),
     };
     endpoint
-        .connect_with_connector(tower::service_fn(open_socket))
+        .connect_with_connector(socket_connector())
         .await
         .map_err(|source| NetError::Transport { context: format!("connecting to {url}"), source })
 }
 
-/// The TCP connection under a client's channel, read through a [`SOCKET_READ_BYTES`] buffer
-/// like the server's sockets; tonic wraps it in TLS for `https` URLs.
-async fn open_socket(uri: Uri) -> std::io::Result<TokioIo<BufReader<TcpStream>>> {
-    let host = uri.host().unwrap_or_default().trim_start_matches('[').trim_end_matches(']');
-    let default_port = if uri.scheme_str() == Some("http") { 80 } else { 443 };
-    let stream = TcpStream::connect((host, uri.port_u16().unwrap_or(default_port))).await?;
-    stream.set_nodelay(true)?;
-    Ok(TokioIo::new(BufReader::with_capacity(SOCKET_READ_BYTES, stream)))
+/// How long a client waits for one TCP connection attempt.
+const CONNECT_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Opens the TCP connection under a client's channel as tonic's own connector does (hyper's
+/// `HttpConnector`: every resolved address, happy eyeballs between IPv6 and IPv4, nodelay),
+/// then reads it through a [`SOCKET_READ_BYTES`] buffer like the server's sockets. tonic puts
+/// TLS on top for `https` URLs.
+fn socket_connector() -> impl tower::Service<
+    Uri,
+    Response = TokioIo<BufReader<TcpStream>>,
+    Error = Box<dyn std::error::Error + Send + Sync>,
+    Future = impl Send,
+> + Send
++ Clone {
+    let mut http = HttpConnector::new();
+    http.enforce_http(false);
+    http.set_nodelay(true);
+    http.set_connect_timeout(Some(CONNECT_TIMEOUT));
+    http.map_response(|io: TokioIo<TcpStream>| {
+        TokioIo::new(BufReader::with_capacity(SOCKET_READ_BYTES, io.into_inner()))
+    })
+    .map_err(Into::into)
 }
 
 /// Reads the CA file a credential names, if any.
@@ -478,7 +494,7 @@ mod tests {
         assert!(server_builder(&opts("127.0.0.1")).is_ok());
     }
 
-    /// Connects `open_socket` to a fresh listener at `ip`, sends 64 KiB from the accepted
+    /// Connects `socket_connector` to a fresh listener at `ip`, sends 64 KiB from the accepted
     /// side, and reads 4 KiB as rustls would: the buffer below must then hold more than the
     /// largest TLS record (18,437 bytes on the wire). 64 KiB fits the default loopback
     /// receive queue, so the write completes before anything reads.
@@ -488,7 +504,7 @@ mod tests {
         let port = listener.local_addr().unwrap().port();
         let host = if ip.contains(':') { format!("[{ip}]") } else { ip.to_owned() };
         let uri: Uri = format!("https://{host}:{port}").parse().unwrap();
-        let (io, accepted) = tokio::join!(open_socket(uri), listener.accept());
+        let (io, accepted) = tokio::join!(socket_connector().oneshot(uri), listener.accept());
         let mut socket = io.unwrap().into_inner();
         let (mut peer, _) = accepted.unwrap();
         assert!(socket.get_ref().nodelay().unwrap());
