@@ -26,7 +26,7 @@ use crate::NetError;
 /// reads at most one record (16 KiB) from its transport at a time, so an unbuffered 400 MiB
 /// payload cost 25,600 `recvfrom` calls; through this buffer a read takes whatever the kernel
 /// holds, up to 256 KiB. At most `max_connections` (1,024) such buffers exist on a server: a
-/// bound of 256 MiB, and pages are only committed as far as a peer's bytes fill them.
+/// bound of 256 MiB (the allocator may commit a buffer in full when it is made).
 pub(crate) const SOCKET_READ_BYTES: usize = 256 << 10;
 
 /// How a server secures its listening socket.
