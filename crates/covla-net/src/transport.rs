@@ -315,7 +315,7 @@ impl AsyncWrite for CappedStream {
     }
 
     fn is_write_vectored(&self) -> bool {
-        self.stream.get_ref().is_write_vectored()
+        self.stream.is_write_vectored()
     }
 }
 
@@ -523,7 +523,7 @@ mod tests {
     #[tokio::test]
     async fn client_sockets_read_ahead_of_tls_records() {
         reads_ahead_of_the_caller("127.0.0.1").await;
-        // IPv6 loopback where the machine has it: the URL's brackets must not reach the resolver.
+        // IPv6 loopback where the machine has it (a bracketed host in the URL).
         if std::net::TcpListener::bind("[::1]:0").is_ok() {
             reads_ahead_of_the_caller("::1").await;
         }
