@@ -223,15 +223,10 @@ fn write_outputs(outs: Vec<(String, tch::Tensor)>, out: &Path) -> anyhow::Result
         .into_iter()
         .map(|(k, t)| Ok((k, t.f_to_device(tch::Device::Cpu)?)))
         .collect::<anyhow::Result<_>>()?;
-    let dir = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        out.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default(),
-        std::process::id()
-    ));
-    tch::Tensor::write_safetensors(&outs, &tmp)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out).with_context(|| format!("renaming onto {}", out.display()))?;
+    covla_fs::write_via(out, |tmp| {
+        tch::Tensor::write_safetensors(&outs, tmp).map_err(std::io::Error::other)
+    })
+    .with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {} tensors to {}", outs.len(), out.display());
     Ok(())
 }

@@ -103,25 +103,11 @@ pub fn to_bytes(set: &ParamSet, metadata: &Metadata) -> Vec<u8> {
     out
 }
 
-/// Writes `path` atomically: a temporary file beside it, synced, then renamed over it.
+/// Writes `path` atomically through [`covla_fs::write_with`] (temporary file, fsync, rename,
+/// fsync of the folder).
 pub fn save(set: &ParamSet, metadata: &Metadata, path: &Path) -> Result<(), ParamError> {
-    let name = path.display().to_string();
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let file_name = path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{file_name}.tmp-{}", std::process::id()));
-    let result = (|| -> Result<(), ParamError> {
-        let f = std::fs::File::create(&tmp)?;
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
-        write(set, metadata, &mut w)?;
-        let f = w.into_inner().map_err(|e| e.into_error())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    result.map_err(|e| e.in_source(&name))
+    covla_fs::write_with(path, covla_fs::Options::default(), |w| write(set, metadata, w))
+        .map_err(|e: ParamError| e.in_source(&path.display().to_string()))
 }
 
 /// Limits applied while reading untrusted bytes.

@@ -4,14 +4,10 @@ use std::path::Path;
 
 use crate::{PolicyError, Result};
 
-/// Writes `bytes` to a temporary file beside `path`, then renames it into place, so readers
-/// never see a half-written file.
+/// Writes `bytes` to `path` through [`covla_fs::write`]: readers never see a half-written
+/// file, and the rename survives a power loss.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = path.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp-{}", std::process::id()));
-    std::fs::write(&tmp, bytes).map_err(|e| PolicyError::io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| PolicyError::io(path, e))
+    covla_fs::write(path, bytes).map_err(|e| PolicyError::io(path, e))
 }
 
 /// Builds the folder `dir` through `fill`, which writes into a fresh temporary sibling, then
@@ -30,13 +26,5 @@ pub fn write_dir_atomic(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> R
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    if dir.exists() {
-        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        std::fs::rename(dir, &old).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-        std::fs::remove_dir_all(&old).map_err(|e| PolicyError::io(&old, e))?;
-    } else {
-        std::fs::rename(&tmp, dir).map_err(|e| PolicyError::io(dir, e))?;
-    }
-    Ok(())
+    covla_fs::replace_dir(&tmp, dir).map_err(|e| PolicyError::io(dir, e))
 }

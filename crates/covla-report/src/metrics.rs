@@ -184,17 +184,7 @@ impl MetricsLog {
                 kept.push('\n');
             }
         }
-        let tmp = temp_sibling(path);
-        let written = (|| {
-            let mut f = File::create(&tmp)?;
-            f.write_all(kept.as_bytes())?;
-            f.sync_all()?;
-            std::fs::rename(&tmp, path)
-        })();
-        if let Err(source) = written {
-            let _ = std::fs::remove_file(&tmp);
-            return Err(io(path, source));
-        }
+        covla_fs::write(path, kept.as_bytes()).map_err(|source| io(path, source))?;
         let file = OpenOptions::new().append(true).open(path).map_err(|source| io(path, source))?;
         Ok(Self { path: path.to_path_buf(), out: BufWriter::new(file) })
     }
@@ -239,11 +229,6 @@ fn create_parent(path: &Path) -> Result<(), MetricsError> {
         }
         _ => Ok(()),
     }
-}
-
-fn temp_sibling(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp-{}", std::process::id()))
 }
 
 #[cfg(test)]

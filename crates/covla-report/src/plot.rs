@@ -284,6 +284,7 @@ pub(crate) fn finish(
         let _ = std::fs::remove_file(tmp);
         return Err(ReportError::Draw { path: shown, message });
     }
+    // Plots are rewritten every round; they need no fsync, only never to be seen half drawn.
     std::fs::rename(tmp, path).map_err(|source| {
         let _ = std::fs::remove_file(tmp);
         ReportError::Io { path: shown, source }

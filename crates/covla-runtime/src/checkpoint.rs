@@ -11,7 +11,6 @@
 //! but no valid pointer, so `--resume` never silently starts over.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use covla_fed::StrategyState;
@@ -41,6 +40,9 @@ pub struct Checkpoint {
     /// round), so that a resumed server still tells each client which of its states to start
     /// from; empty in a simulation.
     pub client_rounds: BTreeMap<usize, u64>,
+    /// A deployment's noised sums released under distributed DP so far (the accountant's
+    /// count, retried attempts included); 0 in a simulation.
+    pub dp_releases: u64,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -54,6 +56,8 @@ struct Meta {
     wall_s: f64,
     #[serde(default)]
     client_rounds: BTreeMap<usize, u64>,
+    #[serde(default)]
+    dp_releases: u64,
 }
 
 const META: &str = "checkpoint.json";
@@ -191,7 +195,7 @@ fn sync_file(path: &Path) -> Result<()> {
 
 /// fsync of a folder, so the renames in it are durable.
 fn sync_dir(dir: &Path) -> Result<()> {
-    std::fs::File::open(dir).and_then(|f| f.sync_all()).map_err(|e| RuntimeError::io(dir, e))
+    covla_fs::sync_dir(dir).map_err(|e| RuntimeError::io(dir, e))
 }
 
 /// A generation's folder name: the round, then a suffix unique to this save (a run may save
@@ -245,6 +249,7 @@ fn save_generation(dir: &Path, ck: &Checkpoint) -> Result<()> {
         bytes_up: ck.bytes_up,
         wall_s: ck.wall_s,
         client_rounds: ck.client_rounds.clone(),
+        dp_releases: ck.dp_releases,
     };
     let text =
         serde_json::to_string_pretty(&meta).map_err(|e| RuntimeError::Checkpoint(e.to_string()))?;
@@ -267,16 +272,12 @@ fn save_generation(dir: &Path, ck: &Checkpoint) -> Result<()> {
 
 /// Replaces `CURRENT` with `name`, atomically and durably.
 fn point_at(dir: &Path, name: &str) -> Result<()> {
-    let tmp = dir.join(format!(".{CURRENT}.partial-{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| RuntimeError::io(&tmp, e))?;
-        f.write_all(name.as_bytes()).map_err(|e| RuntimeError::io(&tmp, e))?;
-        f.sync_all().map_err(|e| RuntimeError::io(&tmp, e))?;
-    }
-    failpoint("pointer staged")?;
     let ptr = dir.join(CURRENT);
-    std::fs::rename(&tmp, &ptr).map_err(|e| RuntimeError::io(&ptr, e))?;
-    sync_dir(dir)
+    covla_fs::write_with(&ptr, covla_fs::Options::default(), |w| {
+        w.write_all(name.as_bytes())?;
+        failpoint("pointer staged").map_err(std::io::Error::other)
+    })
+    .map_err(|e| RuntimeError::io(&ptr, e))
 }
 
 /// Deletes every generation and leftover but `keep` (best effort: a failure here leaves
@@ -334,6 +335,7 @@ pub fn load(dir: &Path, label: &str, clients: usize) -> Result<Checkpoint> {
         bytes_up: meta.bytes_up,
         wall_s: meta.wall_s,
         client_rounds: meta.client_rounds,
+        dp_releases: meta.dp_releases,
     })
 }
 
@@ -364,6 +366,7 @@ mod tests {
             bytes_up: 2,
             wall_s: 3.0,
             client_rounds: BTreeMap::from([(1, 4)]),
+            dp_releases: 3,
         }
     }
 

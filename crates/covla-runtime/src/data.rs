@@ -78,7 +78,7 @@ pub fn ensure_demos(stamp: &DemoStamp, dir: &Path) -> Result<bool> {
     ))?;
     let text = serde_json::to_string(stamp).map_err(|e| RuntimeError::Config(e.to_string()))?;
     std::fs::write(tmp.join(STAMP), text).map_err(|e| RuntimeError::io(&tmp, e))?;
-    std::fs::rename(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))?;
+    covla_fs::replace_dir(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))?;
     Ok(true)
 }
 
