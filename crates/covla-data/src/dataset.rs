@@ -349,6 +349,9 @@ fn data_files(meta: &DatasetMeta) -> Result<Vec<PathBuf>> {
     if files.is_empty() {
         return Err(DataError::MissingFile { path: dir, what: "data parquet files".into() });
     }
+    for f in &files {
+        crate::meta::resolve_inside(&meta.root, f, "a data parquet file")?;
+    }
     // Every episode's file must be among them: a missing file is an error, not silently fewer rows.
     for ep in &meta.episodes {
         let p = meta.data_file_path(ep)?;

@@ -204,6 +204,7 @@ impl Info {
     /// Parses `meta/info.json` under `root`.
     pub fn read(root: &Path) -> Result<Self> {
         let path = root.join("meta").join("info.json");
+        resolve_inside(root, &path, "meta/info.json")?;
         let raw = read_json(&path)?;
         Self::from_json(&path, raw)
     }
@@ -342,7 +343,37 @@ pub fn confined(root: &Path, rel: &str, what: &str) -> Result<PathBuf> {
             "{what} `{rel}` leaves the dataset folder (absolute, or with `..`)"
         )));
     }
-    Ok(root.join(p))
+    let path = root.join(p);
+    resolve_inside(root, &path, what)?;
+    Ok(path)
+}
+
+/// Refuses `path` (under `root`) when a symbolic link on its way leads out of the dataset:
+/// the lexical check above cannot see one, and a crafted dataset could point
+/// `data/chunk-000/file-000.parquet` at any file the process may read. A link that stays in
+/// the folder is followed, and so is one into the blob store of the Hugging Face cache the
+/// dataset is a snapshot of (`…/datasets--org--name/snapshots/REV` links every file into
+/// `…/datasets--org--name/blobs`). A path that does not exist yet is left to the caller's
+/// open to report.
+pub fn resolve_inside(root: &Path, path: &Path, what: &str) -> Result<()> {
+    if std::fs::symlink_metadata(path).is_err() {
+        return Ok(());
+    }
+    let outside = |why: String| {
+        DataError::InvalidArgument(format!(
+            "{what} `{}` {why}; covla reads only files inside the dataset folder",
+            path.display()
+        ))
+    };
+    let real = path.canonicalize().map_err(|e| outside(format!("cannot be resolved ({e})")))?;
+    let base = root.canonicalize().map_err(|e| DataError::io(root, e))?;
+    let blobs = (base.parent().and_then(Path::file_name) == Some("snapshots".as_ref()))
+        .then(|| base.parent().and_then(Path::parent).map(|repo| repo.join("blobs")))
+        .flatten();
+    if real.starts_with(&base) || blobs.is_some_and(|b| real.starts_with(b)) {
+        return Ok(());
+    }
+    Err(outside(format!("is a link to {}, outside the dataset folder", real.display())))
 }
 
 /// A value substituted into a path template.
@@ -496,6 +527,7 @@ impl DatasetMeta {
         let version = DatasetVersion::detect(root)?;
         let info = Info::read(root)?;
         let stats_path = root.join("meta").join("stats.json");
+        resolve_inside(root, &stats_path, "meta/stats.json")?;
         let stats = if stats_path.is_file() {
             Some(stats_from_json(&stats_path, &read_json(&stats_path)?)?)
         } else {
@@ -615,6 +647,7 @@ impl DatasetMeta {
 
 fn read_tasks_v30(root: &Path) -> Result<BTreeMap<i64, String>> {
     let path = root.join("meta").join("tasks.parquet");
+    resolve_inside(root, &path, "meta/tasks.parquet")?;
     let t = Table::read(&path)?;
     let idx = t.i64s("task_index")?;
     // pandas writes the `task` index as a regular column; older writers may call it `__index_level_0__`.
@@ -637,7 +670,10 @@ fn list_files(dir: &Path, ext: &str) -> Result<Vec<PathBuf>> {
         for entry in rd {
             let entry = entry.map_err(|e| DataError::io(&d, e))?;
             let p = entry.path();
-            if p.is_dir() {
+            // A linked folder is not entered: a link loop would never end, and a link out
+            // of the dataset would bring in files its owner never meant to share. Linked
+            // files are listed; their readers check where they lead (`resolve_inside`).
+            if entry.file_type().map_err(|e| DataError::io(&p, e))?.is_dir() {
                 stack.push(p);
             } else if p.extension().and_then(|e| e.to_str()) == Some(ext) {
                 out.push(p);
@@ -661,6 +697,7 @@ fn read_episodes_v30(root: &Path, info: &Info) -> Result<Vec<Episode>> {
     }
     let mut episodes = Vec::new();
     for path in files {
+        resolve_inside(root, &path, "an episodes parquet file")?;
         let t = Table::read(&path)?;
         let ep_idx = t.i64s("episode_index")?;
         let length = t.i64s("length")?;

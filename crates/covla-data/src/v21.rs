@@ -43,6 +43,9 @@ pub fn read_tasks_and_episodes(
 ) -> Result<(BTreeMap<i64, String>, Vec<Episode>)> {
     let meta = root.join("meta");
     let tpath = meta.join("tasks.jsonl");
+    for name in ["tasks.jsonl", "episodes_stats.jsonl", "episodes.jsonl"] {
+        crate::meta::resolve_inside(root, &meta.join(name), &format!("meta/{name}"))?;
+    }
     let mut tasks = BTreeMap::new();
     for (i, v) in read_jsonl(&tpath)?.iter().enumerate() {
         let idx = field_i64(&tpath, v, "task_index", i)?;

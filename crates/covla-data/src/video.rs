@@ -95,6 +95,51 @@ mod bound_tests {
             assert!(e.contains("sample 1") && e.contains("2^53"), "{e}");
         }
     }
+
+    /// Finds box `kind`'s payload offset in `bytes` (a plain scan: the fixture is small).
+    fn find_box(bytes: &[u8], kind: &[u8; 4]) -> usize {
+        bytes.windows(4).position(|w| w == kind).unwrap() + 4
+    }
+
+    /// The reproduced crash: `covla dataset frames` on a file whose `stsz` says every sample
+    /// has one size and that there are 2^32 − 1 of them aborted with "memory allocation of
+    /// 3758096384 bytes failed" inside the demuxer. Now each sample table is checked against
+    /// its box before the demuxer reads it; so are runs of `stts` adding up past the bound.
+    #[test]
+    fn sample_tables_larger_than_their_boxes_are_refused_before_the_demuxer_allocates() {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join(
+            "tests/data/lerobot_v30_video/videos/observation.images.front/chunk-000/file-000.mp4",
+        );
+        let good = std::fs::read(&fixture).unwrap();
+        let dir = std::env::temp_dir().join(format!("covla-stsz-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        assert!(VideoIndex::open(&fixture, 0).is_ok());
+        let patched = |f: &dyn Fn(&mut Vec<u8>)| {
+            let mut b = good.clone();
+            f(&mut b);
+            let p = dir.join("crafted.mp4");
+            std::fs::write(&p, &b).unwrap();
+            VideoIndex::open(&p, 1).unwrap_err().to_string()
+        };
+        let e = patched(&|b| {
+            let at = find_box(b, b"stsz");
+            b[at + 4..at + 8].copy_from_slice(&100u32.to_be_bytes());
+            b[at + 8..at + 12].copy_from_slice(&u32::MAX.to_be_bytes());
+        });
+        assert!(e.contains("`stsz`") && e.contains("4294967295 samples"), "{e}");
+        let e = patched(&|b| {
+            let at = find_box(b, b"stts");
+            // The first run's sample count.
+            b[at + 8..at + 12].copy_from_slice(&u32::MAX.to_be_bytes());
+        });
+        assert!(e.contains("`stts`") && e.contains("more than"), "{e}");
+        let e = patched(&|b| {
+            let at = find_box(b, b"stco");
+            b[at + 4..at + 8].copy_from_slice(&u32::MAX.to_be_bytes());
+        });
+        assert!(e.contains("`stco`") && e.contains("entries"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
 
 /// Boxes whose payload is a sequence of boxes, with the bytes before the first child.
@@ -112,6 +157,84 @@ fn container(kind: &[u8; 4]) -> Option<u64> {
 
 /// Deepest box nesting accepted (real files nest 7 deep).
 const MAX_BOX_DEPTH: usize = 16;
+
+/// Most samples one track may declare (2^24: over 150 hours at 30 fps). The demuxer builds a
+/// record per declared sample before covla sees the track, so a count is bounded here first.
+pub const MAX_TRACK_SAMPLES: u64 = 1 << 24;
+
+/// Checks a sample table's counts against its box before the demuxer allocates by them:
+/// `stsz`/`stz2` (a sample count that, with a constant sample size, no table backs: 2^32 − 1
+/// of them made re_mp4 ask for 256 GiB), `stts`/`ctts` (runs whose sample counts add up),
+/// `stsc` (samples per chunk), and the entry counts of `stco`, `co64` and `stss`, each of
+/// which must fit in the box. Tables are read in 64 KiB pieces, whatever they declare.
+fn check_table(file: &mut File, path: &Path, kind: &[u8; 4], start: u64, len: u64) -> Result<()> {
+    use std::io::{Read, Seek, SeekFrom};
+    // (bytes before the entries, bytes per entry, which u32 of an entry counts samples).
+    let (head, entry, counted): (u64, u64, Option<usize>) = match kind {
+        b"stsz" | b"stz2" => (12, 0, None),
+        b"stts" | b"ctts" => (8, 8, Some(0)),
+        b"stsc" => (8, 12, Some(1)),
+        b"stco" | b"stss" => (8, 4, None),
+        b"co64" => (8, 8, None),
+        _ => return Ok(()),
+    };
+    let name = String::from_utf8_lossy(kind).to_string();
+    let bad = |m: String| DataError::video(path, format!("malformed MP4: box `{name}` {m}"));
+    if len < head {
+        return Err(bad(format!("has {len} bytes, its fields need {head}")));
+    }
+    let mut fields = [0u8; 12];
+    file.seek(SeekFrom::Start(start)).map_err(|e| DataError::io(path, e))?;
+    file.read_exact(&mut fields[..head as usize]).map_err(|e| DataError::io(path, e))?;
+    let word = |i: usize| {
+        u64::from(u32::from_be_bytes([fields[i], fields[i + 1], fields[i + 2], fields[i + 3]]))
+    };
+    if matches!(kind, b"stsz" | b"stz2") {
+        let count = word(8);
+        if count > MAX_TRACK_SAMPLES {
+            return Err(bad(format!("declares {count} samples, more than {MAX_TRACK_SAMPLES}")));
+        }
+        // stsz: a size per sample unless all share one; stz2: field_size bits per sample.
+        let table = if kind == b"stsz" {
+            if word(4) == 0 { count * 4 } else { 0 }
+        } else {
+            (count * (word(4) & 0xff)).div_ceil(8)
+        };
+        if head + table > len {
+            return Err(bad(format!("declares {count} samples; its {len} bytes hold fewer")));
+        }
+        return Ok(());
+    }
+    let entries = word(4);
+    if head + entries * entry > len {
+        return Err(bad(format!("declares {entries} entries; its {len} bytes hold fewer")));
+    }
+    let Some(at) = counted else { return Ok(()) };
+    let mut samples = 0u64;
+    let mut piece = vec![0u8; (entry as usize) * 8192];
+    let mut left = entries;
+    while left > 0 {
+        let n = left.min(8192);
+        let bytes = &mut piece[..(n * entry) as usize];
+        file.read_exact(bytes).map_err(|e| DataError::io(path, e))?;
+        for e in bytes.chunks_exact(entry as usize) {
+            let c = u64::from(u32::from_be_bytes([
+                e[at * 4],
+                e[at * 4 + 1],
+                e[at * 4 + 2],
+                e[at * 4 + 3],
+            ]));
+            // stsc's samples per chunk repeat over chunks, so each is bounded; stts and
+            // ctts runs add up to the track's samples.
+            samples = if kind == b"stsc" { samples.max(c) } else { samples + c };
+        }
+        if samples > MAX_TRACK_SAMPLES {
+            return Err(bad(format!("counts more than {MAX_TRACK_SAMPLES} samples")));
+        }
+        left -= n;
+    }
+    Ok(())
+}
 
 /// Walks the ISO-BMFF box tree of a file before the demuxer does: every box header must be
 /// complete, at least its own length and inside its parent (size 0, "to the end of the file",
@@ -158,6 +281,7 @@ fn check_box_tree(file: &mut File, path: &Path, len: u64) -> Result<()> {
                     end - at
                 )));
             }
+            check_table(file, path, &kind, at + header, size - header)?;
             if let Some(skip) = container(&kind) {
                 if depth + 1 > MAX_BOX_DEPTH {
                     return Err(bad(format!("boxes nest deeper than {MAX_BOX_DEPTH}")));
@@ -361,6 +485,10 @@ impl Av1Stream {
         // comes from the sampler's worker threads instead.
         settings.set_n_threads(1);
         settings.set_max_frame_delay(1);
+        // The track's checked size bounds every frame (a crafted sequence header could ask
+        // for 65536 x 65536 pictures); a larger frame is a decode error.
+        let pixels = (index.width * index.height).max(1);
+        settings.set_frame_size_limit(u32::try_from(pixels).unwrap_or(u32::MAX));
         let decoder = re_rav1d::Decoder::with_settings(&settings)
             .map_err(|e| DataError::video(&index.path, format!("cannot start AV1 decoder: {e}")))?;
         Ok(Self { index, file, decoder, next: None })
