@@ -162,10 +162,33 @@ impl Accountant {
     }
 }
 
-/// The rule of [`DpServer`]: its settings and accountant.
+/// Where the Gaussian noise of a DP rule comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum NoiseSource {
+    /// A stream seeded by the config's `seed`, the round and the client ([`noise_rng`]), so a
+    /// simulation repeats and resumes bit for bit. Whoever knows the config can regenerate
+    /// the noise and subtract it, so this is for `covla simulate` only.
+    #[default]
+    Seeded,
+    /// Fresh draws from the operating system's CSPRNG ([`os_rng`]): what a deployment uses,
+    /// since every site reads the same config and must not be able to rebuild the noise.
+    Os,
+}
+
+/// A CSPRNG (ChaCha12) keyed with 256 bits from the operating system, for noise and keys that
+/// no one else may reproduce.
+pub fn os_rng() -> Result<StdRng, FedError> {
+    let mut seed = [0u8; 32];
+    getrandom::fill(&mut seed)
+        .map_err(|e| FedError::Config(format!("the OS random source failed: {e}")))?;
+    Ok(StdRng::from_seed(seed))
+}
+
+/// The rule of [`DpServer`]: its settings, accountant and noise source.
 pub struct DpRule {
     config: DpConfig,
     accountant: Accountant,
+    noise: NoiseSource,
 }
 
 /// A server strategy whose uploads are clipped and noised for client-level DP.
@@ -185,7 +208,13 @@ impl RuledServer<DpRule> {
             )));
         }
         let accountant = Accountant::new(sampling_rate, config.noise_multiplier);
-        Ok(Self { inner, rule: DpRule { config, accountant } })
+        Ok(Self { inner, rule: DpRule { config, accountant, noise: NoiseSource::Seeded } })
+    }
+
+    /// The same server drawing its noise from `noise` (seeded by default).
+    pub fn with_noise(mut self, noise: NoiseSource) -> Self {
+        self.rule.noise = noise;
+        self
     }
 
     /// ε spent after `rounds` aggregated rounds.
@@ -266,7 +295,10 @@ impl UploadRule for DpRule {
         let std = self.config.noise_multiplier * c / (n.max(1) as f64).sqrt();
         let (mut clipped, mut norms) = (0usize, 0.0);
         for (i, up) in uploads.iter_mut() {
-            let mut rng = noise_rng(self.config.seed, round, *i);
+            let mut rng = match self.noise {
+                NoiseSource::Seeded => noise_rng(self.config.seed, round, *i),
+                NoiseSource::Os => os_rng()?,
+            };
             let (out, norm, was_clipped) =
                 privatize(&up.params.to_flat_f64(), &z, c, std, &mut rng);
             norms += norm;

@@ -132,20 +132,26 @@ impl UploadRule for RobustRule {
         inner: &dyn ServerStrategy,
         uploads: &mut [(usize, Upload)],
     ) -> Result<std::collections::BTreeMap<String, f64>, FedError> {
-        self.transform(inner, uploads)?;
-        Ok(std::collections::BTreeMap::from([(format!("robust_{}", self.name()), 1.0)]))
+        let fell_back = self.transform(inner, uploads)?;
+        let mut m = std::collections::BTreeMap::from([(format!("robust_{}", self.name()), 1.0)]);
+        // Logged with the round, so a run whose Krum could not choose says so.
+        m.insert("robust_fallback_median".into(), f64::from(u8::from(fell_back)));
+        Ok(m)
     }
 }
 
 impl RobustRule {
+    /// Replaces every upload with the rule's estimate; true when Krum had too few uploads
+    /// to choose among (fewer than f + 3) and the coordinate-wise median stood in for it.
+    /// A round with few uploads (clients lost to the deadline) must not end a deployment.
     fn transform(
         &self,
         inner: &dyn ServerStrategy,
         uploads: &mut [(usize, Upload)],
-    ) -> Result<(), FedError> {
+    ) -> Result<bool, FedError> {
         let n = uploads.len();
         if n == 0 {
-            return Ok(());
+            return Ok(false);
         }
         let specs: Vec<ParamSpec> =
             uploads.iter().map(|(i, _)| inner.upload_spec(*i)).collect::<Result<_, _>>()?;
@@ -163,8 +169,11 @@ impl RobustRule {
         }
         let xs: Vec<Vec<f64>> = uploads.iter().map(|(_, u)| u.params.to_flat_f64()).collect();
         let dim = xs[0].len();
-        let estimate: Vec<f64> = match *self {
-            RobustRule::None => return Ok(()),
+        let krum_cannot_choose =
+            matches!(*self, RobustRule::Krum { byzantine } if n < byzantine + 3);
+        let rule = if krum_cannot_choose { RobustRule::Median } else { *self };
+        let estimate: Vec<f64> = match rule {
+            RobustRule::None => return Ok(false),
             RobustRule::Clip { radius } => {
                 let z = inner.global().into_order(&specs[0], " (global model)")?;
                 let z = z.to_flat_f64();
@@ -178,7 +187,7 @@ impl RobustRule {
                         up.metrics.insert("robust_clip_scale".into(), s);
                     }
                 }
-                return Ok(());
+                return Ok(false);
             }
             RobustRule::Median | RobustRule::TrimmedMean { .. } => {
                 let mut col = vec![0.0; n];
@@ -187,7 +196,7 @@ impl RobustRule {
                         for (c, x) in col.iter_mut().zip(&xs) {
                             *c = x[j];
                         }
-                        match *self {
+                        match rule {
                             RobustRule::TrimmedMean { beta } => trimmed_mean_of(&mut col, beta),
                             _ => median_of(&mut col),
                         }
@@ -195,12 +204,6 @@ impl RobustRule {
                     .collect()
             }
             RobustRule::Krum { byzantine } => {
-                if n < byzantine + 3 {
-                    return Err(FedError::Protocol(format!(
-                        "krum with f = {byzantine} needs at least {} uploads, got {n}",
-                        byzantine + 3
-                    )));
-                }
                 let k = n - byzantine - 2;
                 let mut best = (f64::INFINITY, 0);
                 for i in 0..n {
@@ -218,6 +221,6 @@ impl RobustRule {
         for (_, up) in uploads.iter_mut() {
             up.params = up.params.with_flat_f64(&estimate)?;
         }
-        Ok(())
+        Ok(krum_cannot_choose)
     }
 }

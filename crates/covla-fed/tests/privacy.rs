@@ -150,3 +150,67 @@ fn a_round_past_the_budget_is_refused_and_changes_nothing() {
     let bad = vec![(0, upload(0, vec![f32::NAN; 4], 100)), (1, upload(0, vec![0.0; 4], 100))];
     assert!(s.aggregate(bad).is_err());
 }
+
+/// The accountant against an independent implementation: Google's `dp-accounting` (its
+/// `RdpAccountant` over `PoissonSampledDpEvent(q, GaussianDpEvent(σ))`, the same integer orders
+/// 2..=256), for 96 settings of q, σ, rounds and δ, computed by
+/// `scripts/dp_reference/accountant_reference.py` (run by hand, never in CI) and stored in the
+/// fixture. Both use Mironov et al.'s integer-order sum and Balle et al.'s conversion, so they
+/// agree to rounding (6.4e-13 at worst when the fixture was made); a wrong binomial, a wrong
+/// sign in the conversion or a missing order shows as a difference of 1e-3 or more.
+#[test]
+fn the_accountant_matches_google_dp_accounting() {
+    let text = include_str!("fixtures/dp_accounting_reference.json");
+    let doc: serde_json::Value = serde_json::from_str(text).unwrap();
+    assert_eq!(doc["orders"], "2..=256", "the reference must use covla's orders");
+    let cases = doc["cases"].as_array().unwrap();
+    assert!(cases.len() >= 90, "{} cases", cases.len());
+    let mut worst = (0.0f64, String::new());
+    let mut sampled = 0;
+    for c in cases {
+        let f = |k: &str| c[k].as_f64().unwrap();
+        let (q, sigma, delta, want) = (f("q"), f("sigma"), f("delta"), f("epsilon"));
+        let rounds = c["rounds"].as_u64().unwrap();
+        sampled += usize::from(q < 1.0);
+        let got = covla_fed::privacy::Accountant::new(q, sigma).epsilon(rounds, delta);
+        let rel = (got - want).abs() / want.abs().max(1e-300);
+        if rel > worst.0 {
+            worst = (rel, format!("q {q} σ {sigma} rounds {rounds} δ {delta}: {got} vs {want}"));
+        }
+    }
+    assert!(sampled >= 70, "the q < 1 branch must be most of the reference ({sampled})");
+    assert!(worst.0 < 1e-9, "worst relative difference {:.3e} at {}", worst.0, worst.1);
+}
+
+/// A deployment draws central DP's noise from the OS, so a site that knows the config (every
+/// site does) cannot regenerate the noise and subtract it from the broadcast: the same run
+/// twice gives two different models, and neither is the seeded run's. The seeded source, for
+/// `covla simulate`, repeats bit for bit.
+#[test]
+fn os_noise_cannot_be_reproduced_from_the_config_and_seeded_noise_repeats() {
+    use covla_fed::privacy::NoiseSource;
+    let run = |noise: NoiseSource| {
+        let cfg = StrategyConfig::CoVla(CoVlaConfig { rho: 1.0, ..Default::default() });
+        let p = QuadraticProblem::random(N, D, 7, true);
+        let infos: Vec<ClientInfo> =
+            p.samples.iter().map(|&s| ClientInfo { num_samples: s }).collect();
+        let inner = cfg.server(&p.init(DType::F64), &infos).unwrap();
+        let server = Box::new(DpServer::new(inner, dp(1.0, 0.5), 1.0).unwrap().with_noise(noise));
+        let clients = (0..N).map(|i| cfg.client(i).unwrap()).collect();
+        let mut fed =
+            Federation { server, clients, trainers: p.trainers(LocalSolver::Exact, DType::F64) };
+        for _ in 0..3 {
+            fed.full_round(1).unwrap();
+        }
+        global_vector(&fed).unwrap()
+    };
+    let (seeded_a, seeded_b) = (run(NoiseSource::Seeded), run(NoiseSource::Seeded));
+    assert_eq!(seeded_a, seeded_b, "the simulation's noise must repeat");
+    let (os_a, os_b) = (run(NoiseSource::Os), run(NoiseSource::Os));
+    assert_ne!(os_a, os_b, "two deployed runs drew the same noise");
+    assert_ne!(os_a, seeded_a, "the deployed noise is the config's seeded stream");
+    // Still noise of the stated size: as far from the noiseless run as the seeded one.
+    let (clean, _) = co_vla(dp(1.0, 0.0), 3);
+    let (d_os, d_seeded) = (dist(&os_a, &clean), dist(&seeded_a, &clean));
+    assert!(d_os > 0.2 * d_seeded && d_os < 5.0 * d_seeded, "{d_os} vs {d_seeded}");
+}

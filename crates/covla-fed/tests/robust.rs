@@ -156,19 +156,34 @@ fn without_an_attacker_clipping_keeps_the_admm_fixed_point() {
 fn rules_validate_and_refuse_what_they_cannot_do() {
     assert!(RobustRule::Clip { radius: 0.0 }.validate().is_err());
     assert!(RobustRule::TrimmedMean { beta: 0.5 }.validate().is_err());
+}
+
+/// Krum with fewer than f + 3 uploads cannot choose (a deployment's round where clients missed
+/// the deadline): the round falls back to the coordinate-wise median and says so, instead of
+/// ending the run; the median of two is their mean. Before, such a round was an error, which
+/// ended `covla server`.
+#[test]
+fn rounds_with_too_few_uploads_fall_back_instead_of_failing() {
     let cfg = StrategyConfig::FedAvg { persist_optimizer: false };
     let p = QuadraticProblem::random(3, 4, 1, true);
     let infos: Vec<ClientInfo> = (0..3).map(|_| ClientInfo { num_samples: 100 }).collect();
-    let server = RobustServer::wrap(
-        cfg.server(&p.init(DType::F64), &infos).unwrap(),
-        RobustRule::Krum { byzantine: 1 },
-    )
-    .unwrap();
-    let clients = (0..3).map(|i| cfg.client(i).unwrap()).collect();
-    let mut fed =
-        Federation { server, clients, trainers: p.trainers(LocalSolver::Exact, DType::F64) };
-    let before = fed.server.state().unwrap();
-    let e = fed.full_round(1).unwrap_err().to_string();
-    assert!(e.contains("krum"), "{e}");
-    assert_eq!(fed.server.state().unwrap(), before, "a refused round changes nothing");
+    let run = |rule: RobustRule, who: &[usize]| {
+        let server =
+            RobustServer::wrap(cfg.server(&p.init(DType::F64), &infos).unwrap(), rule).unwrap();
+        let clients = (0..3).map(|i| cfg.client(i).unwrap()).collect();
+        let mut fed =
+            Federation { server, clients, trainers: p.trainers(LocalSolver::Exact, DType::F64) };
+        let report = fed.round(who, 1).unwrap();
+        (fed.server.global().to_flat_f64(), report.metrics)
+    };
+    let (krum, m) = run(RobustRule::Krum { byzantine: 1 }, &[0, 1, 2]);
+    assert_eq!(m["robust_fallback_median"], 1.0, "{m:?}");
+    let (median, m) = run(RobustRule::Median, &[0, 1, 2]);
+    assert_eq!(m["robust_fallback_median"], 0.0, "{m:?}");
+    assert_eq!(krum, median);
+    let (two, _) = run(RobustRule::Median, &[0, 2]);
+    let (mean, _) = run(RobustRule::None, &[0, 2]);
+    assert!(dist(&two, &mean) < 1e-12, "the median of two is their mean");
+    let (one, _) = run(RobustRule::Krum { byzantine: 2 }, &[1]);
+    assert!(one.iter().all(|x| x.is_finite()));
 }

@@ -372,6 +372,12 @@ pub struct RunConfig {
     pub secagg: Option<covla_secagg::rule::SecAggConfig>,
 }
 
+/// The sampling rate every DP run is accounted at: 1, since participants are a fixed-size
+/// draw from the experiment's public seed (`covla_fed::sim::sample_participants`), which
+/// gives no privacy amplification. Claiming the Poisson rate `participation` would need the
+/// server to sample each client independently with randomness no site knows; not built.
+pub const ACCOUNTED_SAMPLING_RATE: f64 = 1.0;
+
 fn is_none_rule(r: &covla_fed::robust::RobustRule) -> bool {
     *r == covla_fed::robust::RobustRule::None
 }
@@ -405,17 +411,30 @@ impl RunConfig {
         })
     }
 
+    /// The accountant of this run's privacy, if it has any (see [`ACCOUNTED_SAMPLING_RATE`]).
+    pub fn accountant(
+        &self,
+    ) -> Option<(covla_fed::privacy::DpConfig, covla_fed::privacy::Accountant)> {
+        self.privacy.map(|dp| {
+            (dp, covla_fed::privacy::Accountant::new(ACCOUNTED_SAMPLING_RATE, dp.noise_multiplier))
+        })
+    }
+
     /// The server half of the run's strategy, behind its robust rule and its privacy:
     /// central DP, or with secure aggregation the protocol with each client's noise share
-    /// inside it (distributed DP)
-    /// (`participation`: the fraction of clients per round, the accountant's sampling rate;
-    /// `seed`: the noise's).
+    /// inside it (distributed DP). `seed` seeds the simulation's noise and masks; `noise` says
+    /// whether central DP's noise comes from that seed (`covla simulate`) or from the OS
+    /// (a deployment, where every site knows the seed).
+    ///
+    /// The accountant's sampling rate is 1 whatever `federation.participation` says: the
+    /// runtime draws a fixed number of participants from the public seed, which every site
+    /// can recompute, so no amplification by (secret, Poisson) sampling may be claimed.
     pub fn server(
         &self,
         init: &covla_fed::ParamSet,
         clients: &[covla_fed::ClientInfo],
-        participation: f64,
         seed: u64,
+        noise: covla_fed::privacy::NoiseSource,
     ) -> std::result::Result<Box<dyn covla_fed::ServerStrategy>, covla_fed::FedError> {
         let s = covla_fed::robust::RobustServer::wrap(
             self.strategy.server(init, clients)?,
@@ -428,25 +447,24 @@ impl RunConfig {
             (Some(sa), dp) => Box::new(covla_secagg::rule::wrap_private(
                 s,
                 covla_secagg::rule::SecAggConfig { seed: sa.seed ^ seed, ..sa },
-                dp.map(|d| (d, participation)),
+                dp.map(|d| (d, ACCOUNTED_SAMPLING_RATE)),
             )?),
-            (None, Some(dp)) => Box::new(covla_fed::privacy::DpServer::new(s, dp, participation)?),
+            (None, Some(dp)) => Box::new(
+                covla_fed::privacy::DpServer::new(s, dp, ACCOUNTED_SAMPLING_RATE)?
+                    .with_noise(noise),
+            ),
             (None, None) => s,
         })
     }
 
     /// Rounds this run may take of `rounds`: all of them, or under `privacy.max_epsilon` the
     /// most whose ε stays within budget.
-    pub fn rounds_within_budget(&self, rounds: usize, participation: f64) -> usize {
+    pub fn rounds_within_budget(&self, rounds: usize) -> usize {
         let Some((dp, max)) = self.privacy.and_then(|dp| Some((dp, dp.max_epsilon?))) else {
             return rounds;
         };
-        let q = participation.clamp(f64::MIN_POSITIVE, 1.0);
-        covla_fed::privacy::Accountant::new(q, dp.noise_multiplier).max_rounds(
-            max,
-            dp.delta,
-            rounds as u64,
-        ) as usize
+        covla_fed::privacy::Accountant::new(ACCOUNTED_SAMPLING_RATE, dp.noise_multiplier)
+            .max_rounds(max, dp.delta, rounds as u64) as usize
     }
 
     /// The adapters this run trains: `model.lora`, with SoRA gates only where the strategy
@@ -833,11 +851,8 @@ mod tests {
             "tabletop_dp.toml",
         )
         .unwrap();
-        let rounds: Vec<usize> = c
-            .runs
-            .iter()
-            .map(|r| r.rounds_within_budget(c.federation.rounds, c.federation.participation))
-            .collect();
+        let rounds: Vec<usize> =
+            c.runs.iter().map(|r| r.rounds_within_budget(c.federation.rounds)).collect();
         assert_eq!(rounds, [24, 24, 24, 23]);
         assert!(c.runs.iter().all(|r| r.privacy.is_some()));
     }

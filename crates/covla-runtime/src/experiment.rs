@@ -384,10 +384,7 @@ fn save_adapter_atomic(policy: &mut VlaPolicy, dir: &Path, base_name: &str) -> R
         std::fs::remove_dir_all(&tmp).map_err(|e| RuntimeError::io(&tmp, e))?;
     }
     policy.save_peft_adapter(&tmp, base_name)?;
-    if dir.exists() {
-        std::fs::remove_dir_all(dir).map_err(|e| RuntimeError::io(dir, e))?;
-    }
-    std::fs::rename(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))
+    covla_fs::replace_dir(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))
 }
 
 /// Deterministic evaluation inputs of one client: a fixed batch, and the seed of the noise
@@ -546,11 +543,7 @@ pub fn run_shape(
         // The same number of rounds, so curves line up; each "round" is a slice of steps.
         (rounds, total.div_ceil(rounds).max(1), 1)
     } else {
-        (
-            run.rounds_within_budget(rounds, cfg.federation.participation),
-            cfg.federation.local_steps,
-            n,
-        )
+        (run.rounds_within_budget(rounds), cfg.federation.local_steps, n)
     }
 }
 
@@ -769,7 +762,8 @@ fn run_one(
             num_samples: covla_policies::train::BatchSource::num_samples(s),
         })
         .collect();
-    let server = run.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?;
+    let server =
+        run.server(&server_init, &infos, cfg.seed, covla_fed::privacy::NoiseSource::Seeded)?;
     let mut nodes: Vec<ClientNode> = nodes
         .into_iter()
         .enumerate()
@@ -882,6 +876,7 @@ fn run_one(
                     bytes_up: bytes.1,
                     wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
                     client_rounds: BTreeMap::new(),
+                    dp_releases: 0,
                 },
             )?;
         }

@@ -24,7 +24,7 @@
 //! deployed model is bit-identical to the simulated one. The clients' scalar metrics
 //! (losses, timings, the count of clipped values) still travel in the clear.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::time::{Duration, Instant, SystemTime};
 
 use bytes::Bytes;
@@ -90,11 +90,14 @@ impl GrpcTransport<'_> {
         let asked: Vec<usize> = tasks.iter().map(|(i, _)| *i).collect();
         let tasks: BTreeMap<usize, TaskMsg> = tasks.into_iter().collect();
         let mut reasons = Vec::new();
+        // Clients that sent invalid keys, shares or unmasking answers: left out of the round's
+        // later attempts, so one hostile client cannot spend them all.
+        let mut excluded = BTreeSet::new();
         for attempt in 0..MAX_ATTEMPTS {
             if attempt > 0 {
                 self.wait_for_return(&asked);
             }
-            match self.attempt(round, attempt, &tasks, &z, config) {
+            match self.attempt(round, attempt, &tasks, &z, config, &mut excluded) {
                 Ok(out) => {
                     self.phase_metrics.insert("secagg_attempts".into(), (attempt + 1) as f64);
                     return Ok(out);
@@ -163,13 +166,14 @@ impl GrpcTransport<'_> {
         tasks: &BTreeMap<usize, TaskMsg>,
         z: &covla_params::ParamSet,
         config: &SecAggConfig,
+        excluded: &mut BTreeSet<usize>,
     ) -> std::result::Result<Outcome, Attempt> {
         let retry = |m: String| Err(Attempt::Retry(m));
         if let Some((dp, acc)) = &self.dp {
-            acc.check_budget(dp, round).map_err(|e| Attempt::Fatal(e.into()))?;
+            acc.check_budget(dp, self.dp_releases).map_err(|e| Attempt::Fatal(e.into()))?;
         }
         let short = SystemTime::now() + PHASE_DEADLINE.min(self.deadline);
-        let live = self.connected(tasks.keys().copied());
+        let live = self.connected(tasks.keys().copied().filter(|i| !excluded.contains(i)));
         if live.len() < 2 {
             return retry(format!("{} client(s) connected, two needed", live.len()));
         }
@@ -188,7 +192,10 @@ impl GrpcTransport<'_> {
                     members.push(i);
                     keys.push(k);
                 }
-                Err(e) => tracing::warn!(round, client = i, %e, "secure aggregation: bad keys"),
+                Err(e) => {
+                    tracing::warn!(round, client = i, %e, "secure aggregation: bad keys; excluded");
+                    excluded.insert(i);
+                }
             }
         }
         if members.len() < 2 {
@@ -222,7 +229,8 @@ impl GrpcTransport<'_> {
             if let Some(r) = got.get(&i)
                 && let Err(e) = sess.accept_shares(pos, &r.payload)
             {
-                tracing::warn!(round, client = i, %e, "secure aggregation: bad shares");
+                tracing::warn!(round, client = i, %e, "secure aggregation: bad shares; excluded");
+                excluded.insert(i);
             }
         }
         if !sess.everyone_shared() {
@@ -246,6 +254,11 @@ impl GrpcTransport<'_> {
             train_tasks.push((i, task));
         }
         let train_round = hub_round(round, attempt, 3);
+        // Charged now: from here on the clients send their noised inputs whatever becomes of
+        // the attempt.
+        if self.dp.is_some() {
+            self.dp_releases += 1;
+        }
         let mut got = self.phase(train_round, deadline, train_tasks)?;
         let len = z.numel();
         let mut masked = BTreeMap::new();
@@ -294,7 +307,13 @@ impl GrpcTransport<'_> {
                     answers.insert(p, u);
                 }
                 Err(e) => {
-                    tracing::warn!(round, client = members[p], %e, "secure aggregation: bad unmasking")
+                    tracing::warn!(
+                        round,
+                        client = members[p],
+                        %e,
+                        "secure aggregation: bad unmasking; excluded"
+                    );
+                    excluded.insert(members[p]);
                 }
             }
         }
@@ -309,7 +328,6 @@ impl GrpcTransport<'_> {
         let mean = mean_around(&z.to_flat_f64(), &sum, sess.total_weight(&survivors));
         let params = z.with_flat_f64(&mean).map_err(RuntimeError::from)?;
         let server_s = t.elapsed().as_secs_f64();
-        let out_metrics: Vec<BTreeMap<String, f64>> = metrics.values().cloned().collect();
         let mut out: Outcome = Vec::new();
         for (pos, &i) in members.iter().enumerate() {
             let Some(m) = metrics.remove(&i).filter(|_| masked.contains_key(&pos)) else {
@@ -327,11 +345,8 @@ impl GrpcTransport<'_> {
             out.push((i, Err("not in the secure aggregation (no keys)".into())));
         }
         if let Some((dp, acc)) = &self.dp {
-            let k = survivors.len() as f64;
-            let sum = |key: &str| metrics_sum(&out_metrics, key);
-            self.phase_metrics.insert("dp_epsilon".into(), acc.epsilon(round + 1, dp.delta));
-            self.phase_metrics.insert("dp_clipped_fraction".into(), sum("dp_clipped") / k);
-            self.phase_metrics.insert("dp_mean_update_norm".into(), sum("dp_update_norm") / k);
+            self.phase_metrics.insert("dp_epsilon".into(), acc.epsilon(self.dp_releases, dp.delta));
+            self.phase_metrics.insert("dp_releases".into(), self.dp_releases as f64);
         }
         let pm = &mut self.phase_metrics;
         pm.insert("secagg_clients".into(), members.len() as f64);
@@ -346,10 +361,6 @@ impl GrpcTransport<'_> {
         out.sort_by_key(|(i, _)| *i);
         Ok(out)
     }
-}
-
-fn metrics_sum(all: &[BTreeMap<String, f64>], key: &str) -> f64 {
-    all.iter().filter_map(|m| m.get(key)).sum()
 }
 
 /// The reference every client's summand is taken from ([`SecureSum::reference`] of its
@@ -422,6 +433,20 @@ impl ClientPhases {
         })
     }
 
+    /// What of a masked round's metrics may travel in clear: everything without DP; under
+    /// distributed DP only the client's timings, since its training loss, update norm and
+    /// clipping are functions of its data that the noise does not cover.
+    pub fn clear_metrics(&self, metrics: &BTreeMap<String, f64>) -> BTreeMap<String, f64> {
+        match self.dp {
+            None => metrics.clone(),
+            Some(_) => metrics
+                .iter()
+                .filter(|(k, _)| k.starts_with("time_"))
+                .map(|(k, v)| (k.clone(), *v))
+                .collect(),
+        }
+    }
+
     /// Takes the shares relayed on a training task, before training, so that a task of a
     /// session this client does not hold is refused without training.
     pub fn receive(&mut self, msg: &[u8]) -> Result<()> {
@@ -430,7 +455,7 @@ impl ClientPhases {
 
     /// The masked input of `up`'s differences from the broadcast's global model (clipped and
     /// with this client's noise share under distributed DP, drawn from the OS), with the count
-    /// of values the encoding clipped and, under DP, the update's norm.
+    /// of values the encoding clipped (none under DP: see [`Self::clear_metrics`]).
     pub fn mask(
         &mut self,
         up: &Upload,
@@ -452,11 +477,14 @@ impl ClientPhases {
         let weight = s.weight(up.num_samples).map_err(secagg_err(ctx))?;
         let p = prepare(&x.to_flat_f64(), &z.to_flat_f64(), range, weight, share.zip(rng.as_mut()));
         let y = s.mask(&p.values).map_err(secagg_err(ctx))?;
-        let mut m = BTreeMap::from([("secagg_clipped_values".to_owned(), p.clipped_values as f64)]);
-        if dp.is_some() {
-            m.insert("dp_update_norm".to_owned(), p.norm);
-            m.insert("dp_clipped".to_owned(), f64::from(u8::from(p.norm_clipped)));
-        }
+        // Under distributed DP the server must learn nothing of one client's update beyond
+        // the noised sum: not its norm, nor whether it was clipped, nor how many values the
+        // encoding clipped (all data-dependent, and sent in clear).
+        let m = if dp.is_some() {
+            BTreeMap::new()
+        } else {
+            BTreeMap::from([("secagg_clipped_values".to_owned(), p.clipped_values as f64)])
+        };
         Ok((y, m))
     }
 }

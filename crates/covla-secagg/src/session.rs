@@ -161,10 +161,7 @@ pub fn os_entropy() -> Result<[u8; 96]> {
 /// A noise stream seeded from the operating system's CSPRNG (a deployed client's DP noise,
 /// which no one else can regenerate).
 pub fn os_rng() -> Result<rand::rngs::StdRng> {
-    let mut seed = [0u8; 32];
-    getrandom::fill(&mut seed)
-        .map_err(|err| SecAggError::Invalid(format!("the OS random source failed: {err}")))?;
-    Ok(<rand::rngs::StdRng as rand::SeedableRng>::from_seed(seed))
+    covla_fed::privacy::os_rng().map_err(|err| SecAggError::Invalid(err.to_string()))
 }
 
 /// The keys phase's message to every client: the session id.
