@@ -33,6 +33,12 @@ pub struct CredentialArgs {
     /// The server's registry file (TOML).
     #[arg(long)]
     registry: PathBuf,
+    /// The most training samples (frames) this client may declare when it joins: its
+    /// largest weight in a sample-weighted mean (FedAvg's, Co-VLA's with `sample_weighted`).
+    /// A sample-weighted deployment refuses clients without one. `rotate` keeps the old cap
+    /// unless this is given.
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..=covla_net::auth::MAX_SAMPLES))]
+    max_samples: Option<u64>,
 }
 
 /// `covla credentials ...`.
@@ -45,6 +51,20 @@ pub enum Credentials {
     /// credential file and replaces the hash; a running server takes it within seconds, and
     /// the old token stops working then.
     Rotate(CredentialArgs),
+    /// Sets the most training samples a registered client may declare (its token unchanged).
+    /// A running server applies it at the client's next Join; a weight already declared in a
+    /// run stays fixed for that run.
+    Cap {
+        /// The client's id.
+        #[arg(long)]
+        client_id: String,
+        /// The cap (see `issue --max-samples`).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..=covla_net::auth::MAX_SAMPLES))]
+        max_samples: u64,
+        /// The server's registry file (TOML).
+        #[arg(long)]
+        registry: PathBuf,
+    },
     /// Removes a client from the registry: a running server refuses its token within seconds.
     /// Its federation slot is not reused.
     Revoke {
@@ -62,6 +82,20 @@ pub fn run(c: &Credentials) -> anyhow::Result<()> {
     match c {
         Credentials::Issue(a) => issue(a, false),
         Credentials::Rotate(a) => issue(a, true),
+        Credentials::Cap { client_id, max_samples, registry } => {
+            RegistryFile::update_locked(registry, |r| -> anyhow::Result<()> {
+                let Some(e) = r.clients.iter_mut().find(|e| e.id == *client_id) else {
+                    bail!("client {client_id:?} is not in {}", registry.display());
+                };
+                e.max_samples = Some(*max_samples);
+                Ok(())
+            })?;
+            println!(
+                "{client_id:?} may declare at most {max_samples} samples: registry {}",
+                registry.display()
+            );
+            Ok(())
+        }
         Credentials::Revoke { client_id, registry } => {
             let left = RegistryFile::update_locked(registry, |r| -> anyhow::Result<usize> {
                 if !r.revoke(client_id) {
@@ -110,8 +144,13 @@ fn issue(a: &CredentialArgs, rotate: bool) -> anyhow::Result<()> {
         credential.client_key.clone_from(&a.client_key);
         if rotate {
             registry.rotate(client_id, entry.token_sha256);
+            if let Some(cap) = a.max_samples
+                && let Some(e) = registry.clients.iter_mut().find(|e| e.id == client_id)
+            {
+                e.max_samples = Some(cap);
+            }
         } else {
-            registry.add(entry);
+            registry.add(covla_net::RegistryEntry { max_samples: a.max_samples, ..entry });
         }
         // The whole registry must still be one the server accepts.
         TokenRegistry::new(registry).with_context(|| format!("{}", registry_path.display()))?;

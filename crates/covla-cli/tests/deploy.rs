@@ -51,6 +51,42 @@ fn deployed_run_equals_the_simulation() {
     assert_same_tensors(&rejoined.join("policy/model.safetensors"), &want);
 }
 
+/// Central DP deployed: the server's noise comes from the OS, so a site that knows exp.toml
+/// (every site does) cannot regenerate it. Two deployments of the same config give two
+/// different global models, and neither is the simulation's seeded one; before, the deployed
+/// server drew from `privacy.seed ^ seed` and all three were the same.
+#[test]
+fn deployed_central_dp_noise_cannot_be_regenerated_from_the_config() {
+    let dir = tempdir("deploy-dp");
+    let sim_out = dir.join("sim");
+    let exp = dir.join("exp.toml");
+    write_experiment(&exp, &sim_out, "round_deadline_s = 300");
+    let text = std::fs::read_to_string(&exp).unwrap();
+    let text = text.replace(
+        "alpha = 1.8 }\n",
+        "alpha = 1.8 }\nprivacy = { clip_norm = 1.0, noise_multiplier = 0.5, seed = 7 }\n",
+    );
+    assert!(text.contains("privacy"), "{text}");
+    std::fs::write(&exp, text).unwrap();
+    let out = covla(&["simulate", "--config", exp.to_str().unwrap()]);
+    assert!(out.status.success(), "simulate: {}", String::from_utf8_lossy(&out.stderr));
+    let data = sim_out.join("data").join("spatial");
+    let seeded = tensors(&sim_out.join("runs/co_vla+dp/policy/model.safetensors"));
+    let (ca, cert, key) = pki(&dir);
+    let reg = issue_credentials(&dir, &ca, 3);
+    let stats = data.join("meta/stats.json");
+    let ctx =
+        Setup { dir: dir.to_path_buf(), exp, reg, cert, key, data, stats, run: "co_vla+dp".into() };
+    let a = tensors(&deploy(&ctx, "dp-a", false).join("policy/model.safetensors"));
+    let b = tensors(&deploy(&ctx, "dp-b", false).join("policy/model.safetensors"));
+    let values = |t: &[(String, String, Vec<usize>, Vec<u8>)]| -> Vec<Vec<u8>> {
+        t.iter().map(|(_, _, _, v)| v.clone()).collect()
+    };
+    assert_eq!(a.len(), seeded.len());
+    assert_ne!(values(&a), values(&b), "two deployments drew the same noise");
+    assert_ne!(values(&a), values(&seeded), "the deployed noise is the config's seeded stream");
+}
+
 #[test]
 fn deployed_xvla_sora_run_equals_the_simulation() {
     let dir = tempdir("deploy-xvla");

@@ -316,7 +316,22 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         &tensors(&sim_out.join("runs").join(DP).join("policy/model.safetensors")),
     );
     let log = rounds(&run.join("metrics.jsonl"));
-    assert!(log.iter().all(|r| r["dp_clipped_fraction"] == 1.0), "{log:?}");
+    // What the server must not learn of one client travels no more: its update norm, its
+    // clipping and its training loss (the simulation logs the first two from inside the
+    // protocol, where no server stands between).
+    for r in &log {
+        let m = r.as_object().unwrap();
+        for k in m.keys() {
+            assert!(
+                !k.starts_with("dp_clipped") && !k.starts_with("dp_mean") && !k.ends_with("train_loss"),
+                "{k} reached the server under distributed DP: {r}"
+            );
+        }
+    }
+    let releases: Vec<f64> = log.iter().map(|r| r["dp_releases"].as_f64().unwrap()).collect();
+    assert_eq!(releases, [1.0, 2.0], "one noised release per attempt");
+    let sim_log = rounds(&sim_out.join("runs").join(DP).join("metrics.jsonl"));
+    assert!(sim_log.iter().all(|r| r["dp_clipped_fraction"] == 1.0), "{sim_log:?}");
     let run = deploy_run(&ctx, "dp", DP_NOISE, 3, &[]);
     let log = rounds(&run.join("metrics.jsonl"));
     let eps: Vec<f64> = log.iter().map(|r| r["dp_epsilon"].as_f64().unwrap()).collect();

@@ -62,7 +62,8 @@ impl ClientCredential {
         read_toml(path)
     }
 
-    /// Writes the credential as TOML (to a fsynced temporary sibling, then renamed).
+    /// Writes the credential as TOML, mode 0600 whatever the umask (to a fsynced temporary
+    /// sibling, then renamed).
     pub fn save(&self, path: &Path) -> Result<(), NetError> {
         write_toml(path, self)
     }
@@ -79,7 +80,17 @@ pub struct RegistryEntry {
     /// existed lack it; such an entry's slot is its position until [`RegistryFile::pin_slots`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub slot: Option<u32>,
+    /// The most training samples this client may declare when it joins (its largest weight in
+    /// a sample-weighted mean), fixed by the operator at issue; `None`: no cap, which a
+    /// sample-weighted deployment refuses.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_samples: Option<u64>,
 }
+
+/// The largest sample count anyone may declare or be capped at, 2^40 (a thousand times
+/// the frames of the largest open robot datasets): [`MAX_SLOTS`] clients at this many sum
+/// to 2^56, so no weight total can overflow a u64.
+pub const MAX_SAMPLES: u64 = 1 << 40;
 
 /// How often a serving process re-reads its registry file.
 pub const REGISTRY_RELOAD: Duration = Duration::from_secs(2);
@@ -206,7 +217,15 @@ impl RegistryFile {
 }
 
 /// Client ids with the SHA-256 of their tokens.
-type Table = Vec<(String, [u8; 32])>;
+/// One checked registry entry: id, token hash, sample cap.
+#[derive(Debug)]
+struct Known {
+    id: String,
+    hash: [u8; 32],
+    max_samples: Option<u64>,
+}
+
+type Table = Vec<Known>;
 
 /// Validated registry used by the auth layer: token hashes to client ids. Clones share one
 /// table, which [`Self::watch`] replaces when the file changes.
@@ -266,7 +285,7 @@ impl TokenRegistry {
     }
 
     fn check(file: &RegistryFile) -> Result<Table, NetError> {
-        let mut entries: Vec<(String, [u8; 32])> = Vec::with_capacity(file.clients.len());
+        let mut entries: Table = Vec::with_capacity(file.clients.len());
         let mut slots = std::collections::BTreeSet::new();
         for (i, entry) in file.clients.iter().enumerate() {
             let bad = |reason: &str| NetError::Registry {
@@ -279,10 +298,10 @@ impl TokenRegistry {
             let hash: [u8; 32] = hex_decode(&entry.token_sha256)
                 .and_then(|v| v.try_into().ok())
                 .ok_or_else(|| bad("token_sha256 is not 64 hex digits"))?;
-            if entries.iter().any(|(id, _)| *id == entry.id) {
+            if entries.iter().any(|k| k.id == entry.id) {
                 return Err(bad("client id listed twice"));
             }
-            if entries.iter().any(|(_, h)| *h == hash) {
+            if entries.iter().any(|k| k.hash == hash) {
                 return Err(bad("token hash shared with another client"));
             }
             let slot = entry.slot.unwrap_or(i as u32);
@@ -292,7 +311,12 @@ impl TokenRegistry {
             if !slots.insert(slot) {
                 return Err(bad(&format!("slot {slot} shared with another client")));
             }
-            entries.push((entry.id.clone(), hash));
+            if let Some(cap) = entry.max_samples
+                && !(1..=MAX_SAMPLES).contains(&cap)
+            {
+                return Err(bad(&format!("max_samples {cap} is not in 1..={MAX_SAMPLES}")));
+            }
+            entries.push(Known { id: entry.id.clone(), hash, max_samples: entry.max_samples });
         }
         Ok(entries)
     }
@@ -307,12 +331,22 @@ impl TokenRegistry {
         // Every entry is compared, without early exit, so timing says nothing about which
         // entry (or how much of a hash) matched.
         let mut found = None;
-        for (id, stored) in self.table().iter() {
-            if bool::from(stored.ct_eq(&hash)) {
-                found = Some(id.clone());
+        for k in self.table().iter() {
+            if bool::from(k.hash.ct_eq(&hash)) {
+                found = Some(k.id.clone());
             }
         }
         found
+    }
+
+    /// The sample cap the operator set for `id` (`None`: none, or not registered).
+    pub fn max_samples(&self, id: &str) -> Option<u64> {
+        self.table().iter().find(|k| k.id == id).and_then(|k| k.max_samples)
+    }
+
+    /// The registered clients without a sample cap.
+    pub fn uncapped(&self) -> Vec<String> {
+        self.table().iter().filter(|k| k.max_samples.is_none()).map(|k| k.id.clone()).collect()
     }
 
     /// Number of registered clients.
@@ -416,8 +450,12 @@ pub fn issue_credential(
     getrandom::fill(&mut secret)
         .map_err(|e| NetError::Credential(format!("OS random generator failed: {e}")))?;
     let token = hex_encode(&secret);
-    let entry =
-        RegistryEntry { id: client_id.to_owned(), token_sha256: token_sha256(&token), slot: None };
+    let entry = RegistryEntry {
+        id: client_id.to_owned(),
+        token_sha256: token_sha256(&token),
+        slot: None,
+        max_samples: None,
+    };
     let credential = ClientCredential {
         client_id: client_id.to_owned(),
         token,
@@ -457,25 +495,14 @@ fn read_toml<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, NetError>
         .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })
 }
 
-/// Writes `value` as TOML so that a crash leaves the old file or the new one: a temporary name
-/// unique to this process and call, fsynced before the rename, the directory fsynced after it.
+/// Writes `value` as TOML through [`covla_fs`] (a crash leaves the old file or the new one),
+/// readable by the owner alone: a registry's token hashes and a credential's token are
+/// nobody else's business.
 fn write_toml<T: Serialize>(path: &Path, value: &T) -> Result<(), NetError> {
-    use std::io::Write;
-    use std::sync::atomic::{AtomicU64, Ordering};
-    static NEXT: AtomicU64 = AtomicU64::new(0);
     let text = toml::to_string(value)
         .map_err(|e| NetError::Toml { path: path.to_path_buf(), message: e.to_string() })?;
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(format!(".tmp-{}-{}", std::process::id(), NEXT.fetch_add(1, Ordering::Relaxed)));
-    let tmp = PathBuf::from(tmp);
-    let io = |source| NetError::Io { path: path.to_path_buf(), source };
-    let mut file = std::fs::File::create(&tmp).map_err(io)?;
-    file.write_all(text.as_bytes()).map_err(io)?;
-    file.sync_all().map_err(io)?;
-    drop(file);
-    std::fs::rename(&tmp, path).map_err(io)?;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::File::open(dir).and_then(|d| d.sync_all()).map_err(io)
+    covla_fs::write_private(path, text.as_bytes())
+        .map_err(|source| NetError::Io { path: path.to_path_buf(), source })
 }
 
 #[cfg(test)]
@@ -500,6 +527,7 @@ mod tests {
                             id: format!("site-{i}"),
                             token_sha256: token_sha256(&format!("t{i}")),
                             slot: None,
+                            max_samples: None,
                         });
                         Ok::<_, NetError>(())
                     })
@@ -559,8 +587,12 @@ mod tests {
 
     #[test]
     fn registry_rejects_duplicates_and_bad_hashes() {
-        let e =
-            |id: &str, h: &str| RegistryEntry { id: id.into(), token_sha256: h.into(), slot: None };
+        let e = |id: &str, h: &str| RegistryEntry {
+            id: id.into(),
+            token_sha256: h.into(),
+            slot: None,
+            max_samples: None,
+        };
         let file = |clients| RegistryFile { clients, next_slot: None };
         let h = token_sha256("t");
         let dup_id = file(vec![e("a", &h), e("a", &token_sha256("u"))]);
@@ -604,8 +636,12 @@ mod tests {
 
     #[test]
     fn slots_survive_revocation_and_are_never_reused() {
-        let e =
-            |id: &str| RegistryEntry { id: id.into(), token_sha256: token_sha256(id), slot: None };
+        let e = |id: &str| RegistryEntry {
+            id: id.into(),
+            token_sha256: token_sha256(id),
+            slot: None,
+            max_samples: None,
+        };
         // A file from before slots: positions become slots.
         let mut r = RegistryFile { clients: vec![e("a"), e("b"), e("c")], next_slot: None };
         assert!(r.revoke("b"));
@@ -628,8 +664,12 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("covla-registry-watch-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("registry.toml");
-        let e =
-            |id: &str| RegistryEntry { id: id.into(), token_sha256: token_sha256(id), slot: None };
+        let e = |id: &str| RegistryEntry {
+            id: id.into(),
+            token_sha256: token_sha256(id),
+            slot: None,
+            max_samples: None,
+        };
         RegistryFile { clients: vec![e("a")], next_slot: None }.save(&path).unwrap();
         let reg = TokenRegistry::watch(&path, Duration::from_millis(20)).unwrap();
         assert_eq!(reg.identify("a").as_deref(), Some("a"));

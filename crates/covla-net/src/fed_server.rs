@@ -17,6 +17,9 @@ use crate::{MESSAGE_LIMIT, NetError};
 
 struct Service {
     hub: Hub,
+    /// The registry the auth layer checks tokens against (shared, re-read), for each client's
+    /// sample cap.
+    registry: TokenRegistry,
     /// Open NextTask calls per client.
     streams: Arc<std::sync::Mutex<BTreeMap<String, usize>>>,
 }
@@ -75,7 +78,8 @@ type TaskStream = Pin<Box<dyn Stream<Item = Result<pb::TaskChunk, Status>> + Sen
 impl Federation for Service {
     async fn join(&self, req: Request<pb::JoinRequest>) -> Result<Response<pb::JoinReply>, Status> {
         let id = caller(&req)?;
-        let reply = self.hub.join(&id, req.get_ref()).map_err(|r| match r {
+        let cap = self.registry.max_samples(&id);
+        let reply = self.hub.join(&id, req.get_ref(), cap).map_err(|r| match r {
             JoinRefusal::Invalid(r) => refused("Join", &id, r),
             JoinRefusal::TooOften(r) => {
                 tracing::warn!(client = id, reason = %r, "refused Join");
@@ -236,9 +240,13 @@ pub async fn serve_federation(
     hub: Hub,
 ) -> Result<RunningServer, NetError> {
     let mut builder = server_builder(options)?;
-    let service = FederationServer::new(Service { hub, streams: Default::default() })
-        .max_decoding_message_size(MESSAGE_LIMIT)
-        .max_encoding_message_size(MESSAGE_LIMIT);
+    let service = FederationServer::new(Service {
+        hub,
+        registry: registry.clone(),
+        streams: Default::default(),
+    })
+    .max_decoding_message_size(MESSAGE_LIMIT)
+    .max_encoding_message_size(MESSAGE_LIMIT);
     let auth = AuthLayer::new(Arc::new(registry), "federation");
     let service = tonic::service::interceptor::InterceptedService::new(service, auth);
     let (incoming, addr) = bind(options.bind, &options.limits).await?;

@@ -180,6 +180,8 @@ struct State {
 #[derive(Debug)]
 struct ClientEntry {
     num_samples: u64,
+    /// The count of this run's first Join, which every later Join must repeat.
+    declared: Option<u64>,
     layout_digest: String,
     software: String,
     last_seen: Instant,
@@ -449,11 +451,23 @@ impl Hub {
         }
     }
 
+    /// Admits `id`'s Join; `max_samples` is the operator's cap on its declared sample count.
     pub(crate) fn join(
         &self,
         id: &str,
         req: &pb::JoinRequest,
+        max_samples: Option<u64>,
     ) -> Result<pb::JoinReply, JoinRefusal> {
+        // The weight is the operator's to bound and, once declared, fixed for the run: a
+        // re-join cannot re-weight the client mid-run.
+        let cap = max_samples.unwrap_or(crate::auth::MAX_SAMPLES).min(crate::auth::MAX_SAMPLES);
+        if req.num_samples > cap {
+            return Err(JoinRefusal::Invalid(format!(
+                "declares {} samples, more than the {cap} the operator allows this client{}",
+                req.num_samples,
+                if max_samples.is_some() { "" } else { " (no max_samples in the registry)" }
+            )));
+        }
         if req.protocol_version != PROTOCOL_VERSION {
             return Err(JoinRefusal::Invalid(format!(
                 "protocol version {} is not supported (server speaks {PROTOCOL_VERSION})",
@@ -471,10 +485,20 @@ impl Hub {
         let now = Instant::now();
         let limit = self.inner.config.max_joins_per_minute.max(1);
         let mut state = self.lock();
+        if let Some(first) = state.clients.get(id).and_then(|c| c.declared)
+            && first != req.num_samples
+        {
+            return Err(JoinRefusal::Invalid(format!(
+                "declares {} samples, but joined this run with {first}: a client's weight is \
+                 fixed for the run",
+                req.num_samples
+            )));
+        }
         // A re-join keeps the client's entry and with it its wake channel, so a long poll it
         // still has open (a reconnect overlapping the old call) keeps working.
         let c = state.clients.entry(id.to_owned()).or_insert_with(|| ClientEntry {
             num_samples: 0,
+            declared: None,
             layout_digest: String::new(),
             software: String::new(),
             last_seen: now,
@@ -492,6 +516,7 @@ impl Hub {
             )));
         }
         *n += 1;
+        c.declared = Some(req.num_samples);
         c.num_samples = req.num_samples;
         c.layout_digest.clone_from(&req.layout_digest);
         c.software.clone_from(&req.client_software);

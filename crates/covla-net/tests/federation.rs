@@ -536,3 +536,51 @@ async fn a_client_rejoining_in_a_loop_is_refused_and_disturbs_no_one() {
     assert_eq!(poll.await.unwrap(), Assignment::Stop);
     assert_eq!(fed.hub.clients().len(), 2);
 }
+
+/// A client with a valid token cannot take over a sample-weighted mean: its Join may declare
+/// at most the cap the operator put in its registry entry (or 2^40 without one, so no total
+/// of weights can overflow), and the count of its first Join is fixed for the run.
+#[tokio::test]
+async fn declared_sample_counts_are_capped_by_the_registry_and_fixed_for_the_run() {
+    let pki = pki();
+    let mut file = covla_net::RegistryFile::default();
+    let mut creds = Vec::new();
+    for (i, cap) in [Some(500u64), None].into_iter().enumerate() {
+        let (c, e) =
+            covla_net::issue_credential(&format!("site-{i}"), "unset", Some(pki.ca_path.clone()))
+                .unwrap();
+        creds.push(c);
+        file.clients.push(covla_net::RegistryEntry { max_samples: cap, ..e });
+    }
+    let registry = covla_net::TokenRegistry::new(&file).unwrap();
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
+    let hub = Hub::new(HubConfig::default());
+    let server = serve_federation(&options, registry, hub.clone()).await.unwrap();
+    for c in &mut creds {
+        c.server_url = format!("https://localhost:{}", server.local_addr().port());
+    }
+    let refused = |e: NetError, want: &str| match &e {
+        NetError::Rpc { status, .. } => {
+            assert_eq!(status.code(), Code::FailedPrecondition, "{e}");
+            assert!(status.message().contains(want), "{e}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    };
+    let mut capped = FedClient::connect(&creds[0], ClientOptions::default()).await.unwrap();
+    refused(capped.join(1_000_000_000_000_000, "").await.unwrap_err(), "more than the 500");
+    assert!(hub.clients().is_empty(), "a refused Join must not register the client");
+    capped.join(400, "").await.unwrap();
+    refused(capped.join(450, "").await.unwrap_err(), "fixed for the run");
+    refused(capped.join(500, "").await.unwrap_err(), "fixed for the run");
+    capped.join(400, "").await.unwrap();
+    let mut uncapped = FedClient::connect(&creds[1], ClientOptions::default()).await.unwrap();
+    refused(uncapped.join(u64::MAX, "").await.unwrap_err(), "no max_samples");
+    uncapped.join(1 << 40, "").await.unwrap();
+    let weights: BTreeMap<String, u64> =
+        hub.clients().into_iter().map(|c| (c.id, c.num_samples)).collect();
+    assert_eq!(weights, BTreeMap::from([("site-0".into(), 400), ("site-1".into(), 1 << 40)]));
+    // The registry refuses a cap above the bound when it is loaded.
+    file.clients[1].max_samples = Some((1 << 40) + 1);
+    let e = covla_net::TokenRegistry::new(&file).unwrap_err().to_string();
+    assert!(e.contains("max_samples"), "{e}");
+}

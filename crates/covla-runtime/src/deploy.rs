@@ -134,6 +134,11 @@ pub struct GrpcTransport<'a> {
     /// Distributed DP under secure aggregation: the run's settings and accountant (the
     /// clients clip and add the noise; the server accounts for it).
     pub dp: Option<(covla_fed::privacy::DpConfig, covla_fed::privacy::Accountant)>,
+    /// Noised sums the clients have released under distributed DP: one per attempt that got
+    /// as far as asking for masked inputs, since a failed attempt's masked, noised inputs were
+    /// sent all the same (and a server claiming failures could otherwise average the noise
+    /// away). The accountant charges these, not the rounds.
+    pub dp_releases: u64,
     /// Whether secure aggregation weighs the mean by the clients' sample counts (the
     /// strategy's own weighting; never under DP).
     pub weighted: bool,
@@ -159,9 +164,15 @@ impl GrpcTransport<'_> {
             train_rounds: BTreeMap::new(),
             phase_metrics: BTreeMap::new(),
             dp: None,
+            dp_releases: 0,
             weighted: false,
             secure_sum: covla_fed::SecureSum::Difference,
         }
+    }
+
+    /// Whether the privacy budget allows another release (always, without DP or budget).
+    pub fn budget_allows_a_release(&self) -> bool {
+        self.dp.as_ref().is_none_or(|(dp, acc)| acc.check_budget(dp, self.dp_releases).is_ok())
     }
 
     /// Records the clients whose uploads `report` aggregated.
@@ -391,6 +402,29 @@ pub fn serve_experiment(
     let run_dir = out.join("runs").join(&label);
     std::fs::create_dir_all(&run_dir).map_err(|e| RuntimeError::io(&run_dir, e))?;
 
+    // A sample-weighted mean is only as honest as the counts the clients declare, so each
+    // needs a cap the operator set (checked at every Join); refused before anyone waits.
+    let probe = run.strategy.server(&server_init, &vec![ClientInfo { num_samples: 1 }; n])?;
+    if probe.weights_by_samples() && run.privacy.is_none() {
+        let uncapped: Vec<&str> = registry_file
+            .clients
+            .iter()
+            .filter(|e| e.max_samples.is_none())
+            .map(|e| e.id.as_str())
+            .collect();
+        if !uncapped.is_empty() {
+            return Err(RuntimeError::Config(format!(
+                "run {label} weighs clients by their sample counts, but {} of {} has no \
+                 max_samples: without a cap one client could declare any count and own the \
+                 mean. Set each client's cap with `covla credentials cap --client-id ID \
+                 --max-samples N`",
+                uncapped.join(", "),
+                opts.registry.display()
+            ))
+            .into());
+        }
+    }
+    drop(probe);
     let max_payload = exchange_limit(&server_init, run)?;
     let hub = HubConfig {
         run_id: format!("{}/{label}", cfg.name),
@@ -433,7 +467,7 @@ pub fn serve_experiment(
             .collect::<Vec<_>>()
             .join(", ")
     )));
-    let rounds = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation);
+    let rounds = run.rounds_within_budget(cfg.federation.rounds);
     let local_steps = cfg.federation.local_steps;
     // Under secure aggregation the transport hands the strategy what the server learns (the
     // mean of the masked uploads), so the strategy runs without the simulation's rule; with
@@ -445,7 +479,7 @@ pub fn serve_experiment(
         ..run.clone()
     };
     let mut strategy =
-        plain.server(&server_init, &infos, cfg.federation.participation, cfg.seed)?;
+        plain.server(&server_init, &infos, cfg.seed, covla_fed::privacy::NoiseSource::Os)?;
     let secure_sum = strategy.secure_sum();
     if run.secagg.is_some() {
         strategy = Box::new(covla_fed::SummedServer::new(strategy)?);
@@ -463,6 +497,7 @@ pub fn serve_experiment(
     let mut bytes = (0u64, 0u64);
     let mut wall_offset = 0.0;
     let mut client_rounds = BTreeMap::new();
+    let mut dp_releases = 0;
     // Checkpointed every round (see below).
     if opts.resume && checkpoint::resumable(&ckpt_dir, &metrics_path, 1)? {
         let ck = checkpoint::load(&ckpt_dir, &label, 0)?;
@@ -471,6 +506,7 @@ pub fn serve_experiment(
         bytes = (ck.bytes_down, ck.bytes_up);
         wall_offset = ck.wall_s;
         client_rounds = ck.client_rounds;
+        dp_releases = ck.dp_releases;
         progress(DeployProgress::Phase(format!("{label}: resumed after round {start_round}")));
     }
     let report = |e: covla_report::MetricsError| RuntimeError::Report(e.to_string());
@@ -487,18 +523,25 @@ pub fn serve_experiment(
         min_clients,
     );
     transport.client_rounds = client_rounds;
+    transport.dp_releases = dp_releases;
     transport.secagg = run.secagg.map(|sa| covla_secagg::rule::SecAggConfig { seed: 0, ..sa });
     if run.secagg.is_some() {
         transport.weighted = run.privacy.is_none() && coord.server.weights_by_samples();
         transport.secure_sum = secure_sum;
-        transport.dp = run.privacy.map(|dp| {
-            let q = cfg.federation.participation.clamp(f64::MIN_POSITIVE, 1.0);
-            (dp, covla_fed::privacy::Accountant::new(q, dp.noise_multiplier))
-        });
+        transport.dp = run.accountant();
     }
     let t_run = Instant::now();
     let mut round = start_round;
     while round < rounds {
+        // Retried secure-aggregation attempts spend budget too, so the rounds counted up
+        // front may be more than it allows.
+        if !transport.budget_allows_a_release() {
+            progress(DeployProgress::Phase(format!(
+                "{label}: privacy budget spent after {} noised release(s); stopping at round                  {round}",
+                transport.dp_releases
+            )));
+            break;
+        }
         let t0 = Instant::now();
         // The simulation's draw, so both ask the same clients each round.
         let participants = covla_fed::sim::sample_participants(
@@ -539,6 +582,7 @@ pub fn serve_experiment(
                     bytes_up: bytes.1,
                     wall_s: wall_offset + t_run.elapsed().as_secs_f64(),
                     client_rounds: transport.client_rounds.clone(),
+                    dp_releases: transport.dp_releases,
                 },
             )?;
         }
@@ -699,7 +743,8 @@ fn save_client_state(
     st.scalars.insert(K_INDEX.into(), index as f64);
     st.scalars.insert(K_ROUND.into(), hub_round as f64);
     let (set, meta) = st.flatten()?;
-    // covla-params saves through a temporary sibling and a rename: never half-written.
+    // covla-params saves through covla-fs: never half-written, and the rename is durable
+    // before the upload that depends on it leaves.
     st::save(&set, &meta, &dir.join(file))?;
     Ok(())
 }
@@ -869,8 +914,7 @@ pub fn run_client(
     };
     let device = resolve_devices(&cfg.runtime.devices)?.first().copied().unwrap_or_default();
     let seed = cfg.seed;
-    let total_local = run.rounds_within_budget(cfg.federation.rounds, cfg.federation.participation)
-        * cfg.federation.local_steps;
+    let total_local = run.rounds_within_budget(cfg.federation.rounds) * cfg.federation.local_steps;
     let mut worker = DeviceWorker {
         device,
         trainer: VlaTrainer::new(
@@ -1084,7 +1128,9 @@ pub fn run_client(
         let result = if task.secagg.is_empty() {
             n.handle(&msg, &mut worker)?
         } else {
-            n.handle_with(&msg, &mut worker, |up, bc| phases.mask(up, bc))?
+            let mut r = n.handle_with(&msg, &mut worker, |up, bc| phases.mask(up, bc))?;
+            r.metrics = phases.clear_metrics(&r.metrics);
+            r
         };
         crash(ClientCrash::Trained, progress);
         history.push(round, n.state()?);

@@ -302,6 +302,8 @@ pub fn issue_credentials(dir: &Path, ca: &Path, n: usize) -> PathBuf {
             s(&dir.join(format!("site-{i}.issued.toml"))),
             "--registry",
             s(&reg),
+            "--max-samples",
+            "100000",
         ]);
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     }
