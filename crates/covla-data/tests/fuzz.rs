@@ -175,3 +175,22 @@ fn the_mp4_that_hung_the_demuxer_is_refused() {
     assert!(e.contains("malformed MP4") && e.contains("file-000.mp4"), "{e}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The crafted file of the trust-boundary review: `stsz` patched to one constant sample size
+/// and 2^32 − 1 samples. Opening a dataset with it and reading a frame aborted the process
+/// ("memory allocation of 3758096384 bytes failed") inside the demuxer; it is now an error
+/// naming the box and the file.
+#[test]
+fn the_mp4_whose_stsz_asked_for_256_gib_is_refused() {
+    let dir = mutated(VIDEO, &one_video(VIDEO), &[]);
+    let path = dir.join(one_video(VIDEO));
+    let mut bytes = std::fs::read(&path).unwrap();
+    let at = bytes.windows(4).position(|w| w == b"stsz").unwrap() + 4;
+    bytes[at + 4..at + 8].copy_from_slice(&100u32.to_be_bytes());
+    bytes[at + 8..at + 12].copy_from_slice(&u32::MAX.to_be_bytes());
+    std::fs::write(&path, bytes).unwrap();
+    let ds = LeRobotDataset::open(&dir).unwrap();
+    let e = ds.get(0).map(|_| ()).unwrap_err().to_string();
+    assert!(e.contains("`stsz`") && e.contains("file-000.mp4"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -374,12 +374,20 @@ pub struct ClientId(pub String);
 pub struct AuthLayer {
     registry: std::sync::Arc<TokenRegistry>,
     service: &'static str,
+    gate: Option<crate::transport::ConnectionGate>,
 }
 
 impl AuthLayer {
     /// An interceptor for `service` (used in logs) over `registry`.
     pub fn new(registry: std::sync::Arc<TokenRegistry>, service: &'static str) -> Self {
-        Self { registry, service }
+        Self { registry, service, gate: None }
+    }
+
+    /// Marks each authenticated request's connection in `gate`, so that it is not closed as
+    /// one that never authenticated.
+    pub fn with_gate(mut self, gate: crate::transport::ConnectionGate) -> Self {
+        self.gate = Some(gate);
+        self
     }
 }
 
@@ -395,6 +403,9 @@ impl tonic::service::Interceptor for AuthLayer {
             tracing::warn!(service = self.service, ?peer, "refused: unknown credentials");
             return Err(Status::unauthenticated("invalid credentials"));
         };
+        if let (Some(gate), Some(peer)) = (&self.gate, peer) {
+            gate.mark(peer);
+        }
         let id = ClientId(id);
         request.extensions_mut().insert(id);
         Ok(request)

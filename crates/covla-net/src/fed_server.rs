@@ -247,9 +247,10 @@ pub async fn serve_federation(
     })
     .max_decoding_message_size(MESSAGE_LIMIT)
     .max_encoding_message_size(MESSAGE_LIMIT);
-    let auth = AuthLayer::new(Arc::new(registry), "federation");
+    let gate = crate::transport::ConnectionGate::default();
+    let auth = AuthLayer::new(Arc::new(registry), "federation").with_gate(gate.clone());
     let service = tonic::service::interceptor::InterceptedService::new(service, auth);
-    let (incoming, addr) = bind(options.bind, &options.limits).await?;
+    let (incoming, addr) = bind(options.bind, &options.limits, &gate).await?;
     let router = builder.add_service(service);
     tracing::info!(%addr, "federation server listening");
     Ok(RunningServer::spawn(addr, move |rx| async move {

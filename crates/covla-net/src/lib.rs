@@ -136,6 +136,7 @@ pub mod buffer;
 pub mod codegen;
 mod compress;
 mod error;
+pub mod fdlimit;
 mod fed_client;
 mod fed_server;
 mod hub;
@@ -170,7 +171,8 @@ pub use policy::{
     PolicyClient, PolicyDescription, ProviderError, serve_policy, validate,
 };
 pub use transport::{
-    ConnectionLimits, RunningServer, ServerOptions, ServerSecurity, is_loopback_host,
+    ConnectionGate, ConnectionLimits, RunningServer, ServerOptions, ServerSecurity,
+    is_loopback_host,
 };
 
 /// Version of the federation protocol; Join refuses clients speaking another.

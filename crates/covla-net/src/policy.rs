@@ -273,9 +273,10 @@ pub async fn serve_policy<P: ActionProvider>(
     let service = PolicyServer::new(Service { provider, info })
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
-    let auth = AuthLayer::new(Arc::new(registry), "policy");
+    let gate = crate::transport::ConnectionGate::default();
+    let auth = AuthLayer::new(Arc::new(registry), "policy").with_gate(gate.clone());
     let service = InterceptedService::new(service, auth);
-    let (incoming, addr) = bind(options.bind, &options.limits).await?;
+    let (incoming, addr) = bind(options.bind, &options.limits, &gate).await?;
     let router = builder.add_service(service);
     tracing::info!(%addr, "policy server listening");
     Ok(RunningServer::spawn(addr, move |rx| async move {

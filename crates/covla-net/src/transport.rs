@@ -1,9 +1,11 @@
 //! TLS and plain-text rules shared by both services, and the running-server handle.
 
+use std::future::Future;
 use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
 use std::pin::Pin;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -123,6 +125,10 @@ pub struct ConnectionLimits {
     /// what a peer may send before the server reads (memory: `max_connections` x 2 x this),
     /// and a parameter stream moves at most one window per round trip between the peers.
     pub http2_stream_window_bytes: u32,
+    /// A connection that has carried no authenticated request this long after it was
+    /// accepted is closed (TLS done or not): otherwise a peer with no token holds a connection
+    /// permit for as long as it likes by finishing the handshake and sending nothing.
+    pub auth_timeout: Duration,
 }
 
 impl Default for ConnectionLimits {
@@ -135,6 +141,7 @@ impl Default for ConnectionLimits {
             http2_keepalive_interval: Duration::from_secs(30),
             http2_keepalive_timeout: Duration::from_secs(20),
             http2_stream_window_bytes: HTTP2_STREAM_WINDOW_BYTES,
+            auth_timeout: Duration::from_secs(15),
         }
     }
 }
@@ -184,10 +191,13 @@ pub(crate) fn server_builder(
     }
 }
 
-/// Binds the listening socket; done before serving so that port 0 resolves immediately.
+/// Binds the listening socket; done before serving so that port 0 resolves immediately. The
+/// connection cap is `limits.max_connections` lowered to what the descriptor limit leaves
+/// (`crate::fdlimit`), so connections never take the descriptors the server's files need.
 pub(crate) async fn bind(
     addr: SocketAddr,
     limits: &ConnectionLimits,
+    gate: &ConnectionGate,
 ) -> Result<(CappedIncoming, SocketAddr), NetError> {
     let listener = tokio::net::TcpListener::bind(addr)
         .await
@@ -196,7 +206,64 @@ pub(crate) async fn bind(
     let inner = TcpIncoming::from(listener)
         .with_nodelay(Some(true))
         .with_keepalive(Some(limits.tcp_keepalive));
-    Ok((CappedIncoming::new(inner, limits.max_connections.max(1)), local))
+    let nofile = crate::fdlimit::raise_nofile();
+    let cap = crate::fdlimit::connection_budget(limits.max_connections, nofile);
+    if cap < limits.max_connections {
+        tracing::warn!(
+            wanted = limits.max_connections,
+            cap,
+            nofile = nofile.unwrap_or(0),
+            "connection cap lowered to leave file descriptors for the server's own files"
+        );
+    }
+    Ok((CappedIncoming::new(inner, cap, gate.clone(), limits.auth_timeout), local))
+}
+
+/// Connections that have not yet carried an authenticated request, by peer address: the
+/// listener registers each accepted socket, the auth layer marks the socket of every request
+/// it lets through, and a socket still unmarked after `auth_timeout` closes itself.
+#[derive(Clone, Debug, Default)]
+pub struct ConnectionGate {
+    waiting: Arc<std::sync::Mutex<std::collections::HashMap<SocketAddr, Arc<AtomicBool>>>>,
+}
+
+impl ConnectionGate {
+    fn lock(
+        &self,
+    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<SocketAddr, Arc<AtomicBool>>> {
+        self.waiting.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Marks the connection from `peer` as authenticated (a request of it passed the token
+    /// check).
+    pub fn mark(&self, peer: SocketAddr) {
+        if let Some(flag) = self.lock().remove(&peer) {
+            flag.store(true, Ordering::Release);
+        }
+    }
+
+    /// Connections accepted and not yet authenticated.
+    pub fn waiting(&self) -> usize {
+        self.lock().len()
+    }
+}
+
+/// A connection's wait for its first authenticated request.
+struct AuthWait {
+    gate: ConnectionGate,
+    peer: SocketAddr,
+    authed: Arc<AtomicBool>,
+    until: Instant,
+    timer: Pin<Box<tokio::time::Sleep>>,
+}
+
+impl Drop for AuthWait {
+    fn drop(&mut self) {
+        let mut waiting = self.gate.lock();
+        if waiting.get(&self.peer).is_some_and(|f| Arc::ptr_eq(f, &self.authed)) {
+            waiting.remove(&self.peer);
+        }
+    }
 }
 
 /// Accepted sockets, at most `max_connections` open at once: each holds a permit until it
@@ -204,16 +271,25 @@ pub(crate) async fn bind(
 pub(crate) struct CappedIncoming {
     inner: TcpIncoming,
     permits: Arc<Semaphore>,
+    gate: ConnectionGate,
+    auth_timeout: Duration,
     refused: u64,
     last_log: Option<Instant>,
     logged: u64,
 }
 
 impl CappedIncoming {
-    fn new(inner: TcpIncoming, max_connections: usize) -> Self {
+    fn new(
+        inner: TcpIncoming,
+        max_connections: usize,
+        gate: ConnectionGate,
+        auth_timeout: Duration,
+    ) -> Self {
         Self {
             inner,
             permits: Arc::new(Semaphore::new(max_connections)),
+            gate,
+            auth_timeout,
             refused: 0,
             last_log: None,
             logged: 0,
@@ -246,8 +322,19 @@ impl Stream for CappedIncoming {
                 Poll::Ready(Some(Ok(stream))) => {
                     match self.permits.clone().try_acquire_owned() {
                         Ok(permit) => {
+                            let wait = stream.peer_addr().ok().map(|peer| {
+                                let authed = Arc::new(AtomicBool::new(false));
+                                self.gate.lock().insert(peer, authed.clone());
+                                let until = Instant::now() + self.auth_timeout;
+                                let timer = Box::pin(tokio::time::sleep_until(until.into()));
+                                AuthWait { gate: self.gate.clone(), peer, authed, until, timer }
+                            });
                             let stream = BufReader::with_capacity(SOCKET_READ_BYTES, stream);
-                            return Poll::Ready(Some(Ok(CappedStream { stream, _permit: permit })));
+                            return Poll::Ready(Some(Ok(CappedStream {
+                                stream,
+                                wait,
+                                _permit: permit,
+                            })));
                         }
                         Err(_) => {
                             // Dropping the socket closes it before any byte is read.
@@ -268,6 +355,8 @@ impl Stream for CappedIncoming {
 /// An accepted socket holding one of the server's connection permits.
 pub(crate) struct CappedStream {
     stream: BufReader<TcpStream>,
+    /// Until the connection's first authenticated request; `None` after it.
+    wait: Option<AuthWait>,
     _permit: OwnedSemaphorePermit,
 }
 
@@ -285,6 +374,19 @@ impl AsyncRead for CappedStream {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<std::io::Result<()>> {
+        if let Some(w) = &mut self.wait {
+            if w.authed.load(Ordering::Acquire) {
+                self.wait = None;
+            } else if Instant::now() >= w.until || w.timer.as_mut().poll(cx).is_ready() {
+                // hyper always has a read pending on a connection, so the timer's wake-up
+                // lands here even when the peer sends nothing; the error closes the socket.
+                tracing::debug!(peer = %w.peer, "closing a connection with no authenticated request");
+                return Poll::Ready(Err(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    "no authenticated request on this connection in time",
+                )));
+            }
+        }
         Pin::new(&mut self.stream).poll_read(cx, buf)
     }
 }

@@ -314,3 +314,56 @@ async fn mutual_tls_requires_a_certificate_from_the_operators_ca() {
     assert_eq!(try_info(good).await.unwrap().name, "echo");
     server.shutdown().await.unwrap();
 }
+
+/// Connections from a peer with no token that finish TLS and the HTTP/2 handshake and then
+/// send no request: before, each held a connection permit for as long as it stayed open (the
+/// handshake deadline covers TLS only), so as many as the cap kept every real client out.
+/// Now a connection that has carried no authenticated request `auth_timeout` after accept is
+/// closed, and a real client is served once they are gone, while the flood is still open.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn idle_connections_after_tls_cannot_starve_a_client() {
+    use std::time::{Duration, Instant};
+    use tonic::transport::{Certificate, ClientTlsConfig, Endpoint};
+
+    let pki = pki();
+    let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
+    let mut options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
+    options.limits.max_connections = 8;
+    options.limits.auth_timeout = Duration::from_secs(3);
+    let provider = Arc::new(Echo { seeds: Mutex::new(HashMap::new()) });
+    let server = serve_policy(&options, registry, provider, 1 << 20).await.unwrap();
+    let url = format!("https://127.0.0.1:{}", server.local_addr().port());
+    creds[0].server_url.clone_from(&url);
+    let ca = std::fs::read(&pki.ca_path).unwrap();
+    let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&ca));
+
+    // Fill every permit with connections that are fully set up (TLS, HTTP/2 preface and
+    // settings) and never send a request; they answer the server's pings, so keepalive alone
+    // never closes them.
+    let t0 = Instant::now();
+    let mut idle = Vec::new();
+    for _ in 0..8 {
+        let ep = Endpoint::from_shared(url.clone()).unwrap().tls_config(tls.clone()).unwrap();
+        idle.push(ep.connect().await.unwrap());
+    }
+    // While they hold the permits, a real client is refused at accept.
+    let early =
+        tokio::time::timeout(Duration::from_millis(500), PolicyClient::connect(&creds[0], 1 << 20))
+            .await;
+    assert!(t0.elapsed() < Duration::from_secs(3), "the flood took {:?}", t0.elapsed());
+    assert!(!matches!(early, Ok(Ok(_))), "a client got through while the permits were held");
+    // After the auth timeout they are closed, and the real client gets through; the idle
+    // channels are still held by this test, so nothing but the server freed the permits.
+    tokio::time::sleep(Duration::from_millis(3300).saturating_sub(t0.elapsed())).await;
+    let mut client =
+        tokio::time::timeout(Duration::from_secs(10), PolicyClient::connect(&creds[0], 1 << 20))
+            .await
+            .expect("the idle connections still hold every permit")
+            .unwrap();
+    assert_eq!(client.info().await.unwrap().name, "echo");
+    // An authenticated connection is not closed by the same rule.
+    tokio::time::sleep(Duration::from_millis(3500)).await;
+    assert_eq!(client.info().await.unwrap().name, "echo");
+    drop(idle);
+    server.shutdown().await.unwrap();
+}
