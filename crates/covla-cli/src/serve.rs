@@ -20,6 +20,11 @@ use covla_policies::runner::{PolicyRunner, RawImage, RawQuery};
 /// so a client that never reuses session names cannot grow the server without bound.
 pub const MAX_SESSIONS: usize = 1024;
 
+/// Sessions one caller (token) may hold: a caller past it reuses its own least recently used
+/// session, and when the server is full a new session takes one from the caller holding the
+/// most, so no caller's Resets can evict another's episodes while it holds no more than this.
+pub const MAX_SESSIONS_PER_CALLER: usize = 64;
+
 /// Longest session name, so that [`MAX_SESSIONS`] names stay small.
 pub const MAX_SESSION_NAME_BYTES: usize = 256;
 
@@ -123,15 +128,75 @@ struct Served {
 
 struct State {
     policy: PolicyRunner,
-    /// Session name -> (slot, last use); slots are dense, `0..sessions.len()`.
-    sessions: HashMap<String, (usize, u64)>,
+    sessions: Sessions,
+}
+
+/// Session key -> noise slot, with per-caller quotas and least-recently-used reuse.
+#[derive(Default)]
+struct Sessions {
+    /// Session key -> (slot, last use); slots are dense, `0..map.len()`.
+    map: HashMap<String, (usize, u64)>,
     clock: u64,
+}
+
+impl Sessions {
+    /// Sessions of `owner`.
+    fn owned_by(&self, owner: &str) -> usize {
+        self.map.keys().filter(|k| covla_net::session_owner(k) == owner).count()
+    }
+
+    /// The slot of session `key` (a provider key, see `covla_net::session_owner`), made or
+    /// reused: a new session takes a fresh slot while the server and its caller have room;
+    /// else its caller's own least recently used one when the caller is at its quota; else
+    /// (the server full) the least recently used of whichever caller holds the most.
+    fn reset(&mut self, key: &str) -> Option<usize> {
+        self.clock += 1;
+        let now = self.clock;
+        if let Some(entry) = self.map.get_mut(key) {
+            entry.1 = now;
+            return Some(entry.0);
+        }
+        let owner = covla_net::session_owner(key);
+        let mine = self.owned_by(owner);
+        if self.map.len() < MAX_SESSIONS && mine < MAX_SESSIONS_PER_CALLER {
+            let slot = self.map.len();
+            self.map.insert(key.to_owned(), (slot, now));
+            return Some(slot);
+        }
+        let victim = if mine >= MAX_SESSIONS_PER_CALLER {
+            owner.to_owned()
+        } else {
+            let mut counts: HashMap<&str, usize> = HashMap::new();
+            for k in self.map.keys() {
+                *counts.entry(covla_net::session_owner(k)).or_default() += 1;
+            }
+            // Ties go to the name, so the choice does not depend on the map's order.
+            counts.into_iter().max_by_key(|(o, n)| (*n, *o)).map(|(o, _)| o.to_owned())?
+        };
+        let (old, slot) = self
+            .map
+            .iter()
+            .filter(|(k, _)| covla_net::session_owner(k) == victim)
+            .min_by_key(|(_, (_, used))| *used)
+            .map(|(k, (slot, _))| (k.clone(), *slot))?;
+        self.map.remove(&old);
+        self.map.insert(key.to_owned(), (slot, now));
+        Some(slot)
+    }
+
+    /// The slot of a known session, marked as used now.
+    fn touch(&mut self, key: &str) -> Option<usize> {
+        self.clock += 1;
+        let entry = self.map.get_mut(key)?;
+        entry.1 = self.clock;
+        Some(entry.0)
+    }
 }
 
 impl Served {
     fn new(policy: PolicyRunner, name: &str) -> anyhow::Result<Self> {
         let info = describe(&policy, name)?;
-        Ok(Self { info, state: Mutex::new(State { policy, sessions: HashMap::new(), clock: 0 }) })
+        Ok(Self { info, state: Mutex::new(State { policy, sessions: Sessions::default() }) })
     }
 
     fn lock(&self) -> Result<std::sync::MutexGuard<'_, State>, ProviderError> {
@@ -192,29 +257,10 @@ impl ActionProvider for Served {
             )));
         }
         let mut state = self.lock()?;
-        let state = &mut *state;
-        state.clock += 1;
-        let now = state.clock;
-        let slot = if let Some(entry) = state.sessions.get_mut(session) {
-            entry.1 = now;
-            entry.0
-        } else if state.sessions.len() < MAX_SESSIONS {
-            let slot = state.sessions.len();
-            state.sessions.insert(session.to_owned(), (slot, now));
-            slot
-        } else {
-            let oldest = state
-                .sessions
-                .iter()
-                .min_by_key(|(_, (_, used))| *used)
-                .map(|(name, (slot, _))| (name.clone(), *slot));
-            let Some((old, slot)) = oldest else {
-                return Err(ProviderError::Failed("no session to reuse".into()));
-            };
-            state.sessions.remove(&old);
-            state.sessions.insert(session.to_owned(), (slot, now));
-            slot
-        };
+        let slot = state
+            .sessions
+            .reset(session)
+            .ok_or_else(|| ProviderError::Failed("no session to reuse".into()))?;
         state.policy.reset_slot(slot, seed);
         Ok(())
     }
@@ -222,16 +268,13 @@ impl ActionProvider for Served {
     fn infer(&self, observation: Observation) -> Result<Actions, ProviderError> {
         let mut state = self.lock()?;
         let state = &mut *state;
-        state.clock += 1;
-        let Some(entry) = state.sessions.get_mut(&observation.session) else {
+        let Some(slot) = state.sessions.touch(&observation.session) else {
             return Err(ProviderError::Invalid(format!(
-                "session {:?} is unknown: call Reset first (sessions beyond {MAX_SESSIONS} \
-                 are forgotten, least recently used first)",
+                "session {:?} is unknown: call Reset first (a caller keeps at most \
+                 {MAX_SESSIONS_PER_CALLER} sessions, least recently used forgotten first)",
                 observation.session
             )));
         };
-        entry.1 = state.clock;
-        let slot = entry.0;
         let images: Vec<RawImage<'_>> = observation
             .images
             .iter()
@@ -247,5 +290,43 @@ impl ActionProvider for Served {
         let steps = u32::try_from(chunk.len())
             .map_err(|_| ProviderError::Failed(format!("{} actions", chunk.len())))?;
         Ok(Actions { actions: chunk.concat(), steps, action_dim: self.info.action_dim })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn key(who: &str, name: &str) -> String {
+        format!("{}:{who}/{name}", who.len())
+    }
+
+    /// One caller's Resets, however many, evict only its own sessions; when the server is
+    /// full, a newcomer takes from the caller holding the most. Before, every caller shared
+    /// one LRU, so a loop of Resets under fresh names evicted everyone else's episodes.
+    #[test]
+    fn a_callers_resets_never_evict_another_callers_sessions() {
+        assert_eq!(covla_net::session_owner(&key("a:b/c", "x/y")), "a:b/c");
+        let mut t = Sessions::default();
+        let victim = t.reset(&key("robot", "ep")).unwrap();
+        for i in 0..10 * MAX_SESSIONS {
+            t.reset(&key("flood", &format!("s{i}"))).unwrap();
+        }
+        assert_eq!(t.touch(&key("robot", "ep")), Some(victim), "the flood evicted the robot");
+        assert_eq!(t.owned_by("flood"), MAX_SESSIONS_PER_CALLER);
+        assert!(t.touch(&key("flood", "s0")).is_none(), "the flood's oldest must go first");
+        // Fill the server with callers at their quota; a newcomer then takes from the
+        // largest holder, never from a caller with fewer sessions.
+        let mut t = Sessions::default();
+        for c in 0..MAX_SESSIONS / MAX_SESSIONS_PER_CALLER {
+            for i in 0..MAX_SESSIONS_PER_CALLER {
+                t.reset(&key(&format!("c{c:02}"), &format!("{i}"))).unwrap();
+            }
+        }
+        assert_eq!(t.map.len(), MAX_SESSIONS);
+        let slot = t.reset(&key("new", "0")).unwrap();
+        assert!(slot < MAX_SESSIONS);
+        assert_eq!(t.map.len(), MAX_SESSIONS);
+        assert_eq!(t.owned_by("new"), 1);
     }
 }

@@ -95,7 +95,10 @@ impl Federation for Service {
         req: Request<pb::HeartbeatRequest>,
     ) -> Result<Response<pb::HeartbeatReply>, Status> {
         let id = caller(&req)?;
-        let server_round = self.hub.heartbeat(&id).map_err(|r| refused("Heartbeat", &id, r))?;
+        let server_round = self.hub.heartbeat(&id).map_err(|r| match r {
+            JoinRefusal::Invalid(r) => refused("Heartbeat", &id, r),
+            JoinRefusal::TooOften(r) => Status::resource_exhausted(r),
+        })?;
         Ok(Response::new(pb::HeartbeatReply { server_round }))
     }
 
@@ -168,7 +171,22 @@ async fn receive_upload(
     id: &str,
     stream: &mut Streaming<pb::UploadChunk>,
 ) -> Result<(u64, Result<(), String>), Status> {
-    let header = match stream.message().await? {
+    // The header too must come within the idle timeout: an Upload call that never sends
+    // one would otherwise hold its stream (and the client's connection) forever.
+    let idle = hub.config().upload_idle_timeout;
+    let first = match tokio::time::timeout(idle, stream.message()).await {
+        Ok(first) => first?,
+        Err(_) => {
+            return Ok((
+                0,
+                Err(format!(
+                    "no upload header within {} s; the upload was dropped",
+                    idle.as_secs_f64()
+                )),
+            ));
+        }
+    };
+    let header = match first {
         Some(pb::UploadChunk { body: Some(pb::upload_chunk::Body::Header(h)) }) => h,
         _ => return Ok((0, Err("the first message must be the upload header".to_owned()))),
     };
@@ -178,7 +196,6 @@ async fn receive_upload(
         Err(reason) => return Ok((round, Err(reason))),
     };
     let declared = header.payload_bytes;
-    let idle = hub.config().upload_idle_timeout;
     // Reserved at the declared size (at most max_payload_bytes, checked by begin_upload), so
     // the payload is copied once, not regrown; untouched capacity is only address space, so
     // a client that declares much and sends little costs no memory.

@@ -40,6 +40,9 @@ pub struct HubConfig {
     /// more are refused with RESOURCE_EXHAUSTED, so a client re-joining in a loop costs the
     /// server one refused call each time and disturbs no one else.
     pub max_joins_per_minute: u32,
+    /// Heartbeats one client may send per minute (a covla client sends one every
+    /// `heartbeat_interval`, 12 a minute by default); more are refused with RESOURCE_EXHAUSTED.
+    pub max_heartbeats_per_minute: u32,
 }
 
 impl Default for HubConfig {
@@ -56,6 +59,7 @@ impl Default for HubConfig {
             upload_idle_timeout: Duration::from_secs(60),
             max_task_streams_per_client: 2,
             max_joins_per_minute: 30,
+            max_heartbeats_per_minute: 120,
         }
     }
 }
@@ -190,6 +194,8 @@ struct ClientEntry {
     wake: watch::Sender<u64>,
     /// Start of the current one-minute join window and the joins in it.
     join_window: (Instant, u32),
+    /// Start and count of the current minute's heartbeats.
+    beat_window: (Instant, u32),
 }
 
 #[derive(Debug)]
@@ -505,6 +511,7 @@ impl Hub {
             last_seen_wall: SystemTime::now(),
             wake: watch::channel(0).0,
             join_window: (now, 0),
+            beat_window: (now, 0),
         });
         let (start, n) = &mut c.join_window;
         if now.duration_since(*start) >= Duration::from_secs(60) {
@@ -532,12 +539,27 @@ impl Hub {
         })
     }
 
-    pub(crate) fn heartbeat(&self, id: &str) -> Result<u64, Refusal> {
+    pub(crate) fn heartbeat(&self, id: &str) -> Result<u64, JoinRefusal> {
+        let limit = self.inner.config.max_heartbeats_per_minute.max(1);
         let mut state = self.lock();
-        if !Self::touch(&mut state, id) {
-            return Err("join first".to_owned());
+        let round = state.round;
+        let Some(c) = state.clients.get_mut(id) else {
+            return Err(JoinRefusal::Invalid("join first".to_owned()));
+        };
+        let now = Instant::now();
+        let (start, n) = &mut c.beat_window;
+        if now.duration_since(*start) >= Duration::from_secs(60) {
+            (*start, *n) = (now, 0);
         }
-        Ok(state.round)
+        if *n >= limit {
+            return Err(JoinRefusal::TooOften(format!(
+                "at most {limit} heartbeats per minute per client"
+            )));
+        }
+        *n += 1;
+        c.last_seen = now;
+        c.last_seen_wall = SystemTime::now();
+        Ok(round)
     }
 
     /// Waits (up to the long-poll time) for a task of a round after `after_round`, or STOP.

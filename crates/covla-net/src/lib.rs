@@ -167,8 +167,9 @@ pub use fed_client::{
 pub use fed_server::serve_federation;
 pub use hub::{ClientStatus, Hub, HubConfig, MAX_SECAGG_BYTES, Received, Task, TaskKind};
 pub use policy::{
-    ActionProvider, Actions, CameraImage, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec, Observation,
-    PolicyClient, PolicyDescription, ProviderError, serve_policy, validate,
+    ActionProvider, Actions, CameraImage, DEFAULT_POLICY_MESSAGE_BYTES, ImageSpec,
+    MAX_INSTRUCTION_BYTES, MAX_QUEUED_INFERS, Observation, PolicyClient, PolicyDescription,
+    ProviderError, serve_policy, session_owner, validate,
 };
 pub use transport::{
     ConnectionGate, ConnectionLimits, RunningServer, ServerOptions, ServerSecurity,

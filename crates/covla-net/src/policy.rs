@@ -107,7 +107,20 @@ pub trait ActionProvider: Send + Sync + 'static {
 struct Service<P> {
     provider: Arc<P>,
     info: PolicyDescription,
+    /// Infer calls admitted at once (running or waiting for the provider); more are shed.
+    admitted: Arc<tokio::sync::Semaphore>,
 }
+
+/// Infer calls the policy service admits at once, running or queued behind the one that
+/// holds the policy; a call beyond them is answered RESOURCE_EXHAUSTED at once, so a flood
+/// neither parks unbounded blocking tasks (each holding its decoded images) nor delays the
+/// callers already queued by more than this many inferences.
+pub const MAX_QUEUED_INFERS: usize = 16;
+
+/// Longest instruction accepted, in bytes (UTF-8). Task instructions are a sentence; the
+/// policies keep at most their tokenizer's `tokenizer_max_length` tokens (48 for SmolVLA) of
+/// it, so more would only cost tokenizing time.
+pub const MAX_INSTRUCTION_BYTES: usize = 2048;
 
 fn provider_status(e: ProviderError) -> Status {
     match e {
@@ -132,6 +145,12 @@ fn session_key(who: &str, session: &str) -> String {
     format!("{}:{who}/{session}", who.len())
 }
 
+/// The caller a provider's session key belongs to (see `session_key`), so a provider can
+/// hold each caller to its own quota of sessions.
+pub fn session_owner(key: &str) -> &str {
+    key.split_once(':').and_then(|(n, rest)| rest.get(..n.parse::<usize>().ok()?)).unwrap_or("")
+}
+
 /// Checks a request against the description and orders its images as the description does.
 pub fn validate(info: &PolicyDescription, req: pb::InferRequest) -> Result<Observation, String> {
     if req.session.is_empty() {
@@ -142,6 +161,12 @@ pub fn validate(info: &PolicyDescription, req: pb::InferRequest) -> Result<Obser
             "state has {} values, the policy expects {}",
             req.state.len(),
             info.state_dim
+        ));
+    }
+    if req.instruction.len() > MAX_INSTRUCTION_BYTES {
+        return Err(format!(
+            "instruction has {} bytes, at most {MAX_INSTRUCTION_BYTES} are accepted",
+            req.instruction.len()
         ));
     }
     if let Some(i) = req.state.iter().position(|v| !v.is_finite()) {
@@ -233,13 +258,22 @@ impl<P: ActionProvider> Policy for Service<P> {
         let mut observation =
             validate(&self.info, req.into_inner()).map_err(|m| invalid(&who, m))?;
         observation.session = session_key(&who, &observation.session);
+        let Ok(permit) = Arc::clone(&self.admitted).try_acquire_owned() else {
+            tracing::warn!(client = who, "policy busy: Infer shed");
+            return Err(Status::resource_exhausted(format!(
+                "the policy server is busy ({MAX_QUEUED_INFERS} inferences queued); retry"
+            )));
+        };
         let provider = Arc::clone(&self.provider);
         let start = Instant::now();
         // Inference is long and synchronous (libtorch): keep it off the async workers.
-        let actions = tokio::task::spawn_blocking(move || provider.infer(observation))
-            .await
-            .map_err(|e| Status::internal(format!("inference task failed: {e}")))?
-            .map_err(provider_status)?;
+        let actions = tokio::task::spawn_blocking(move || {
+            let _permit = permit;
+            provider.infer(observation)
+        })
+        .await
+        .map_err(|e| Status::internal(format!("inference task failed: {e}")))?
+        .map_err(provider_status)?;
         let latency_ms = start.elapsed().as_secs_f64() * 1e3;
         let expected = actions.steps as usize * actions.action_dim as usize;
         if actions.action_dim != self.info.action_dim || actions.actions.len() != expected {
@@ -270,7 +304,8 @@ pub async fn serve_policy<P: ActionProvider>(
 ) -> Result<RunningServer, NetError> {
     let mut builder = server_builder(options)?;
     let info = provider.info();
-    let service = PolicyServer::new(Service { provider, info })
+    let admitted = Arc::new(tokio::sync::Semaphore::new(MAX_QUEUED_INFERS));
+    let service = PolicyServer::new(Service { provider, info, admitted })
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
     let gate = crate::transport::ConnectionGate::default();

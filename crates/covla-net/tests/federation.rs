@@ -584,3 +584,51 @@ async fn declared_sample_counts_are_capped_by_the_registry_and_fixed_for_the_run
     let e = covla_net::TokenRegistry::new(&file).unwrap_err().to_string();
     assert!(e.contains("max_samples"), "{e}");
 }
+
+/// An Upload call that never sends its header held its stream open forever (only later
+/// messages had the idle timeout); it is now refused after `upload_idle_timeout`. Heartbeats
+/// past `max_heartbeats_per_minute` are refused with RESOURCE_EXHAUSTED, and the client is
+/// still served.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_headerless_upload_times_out_and_heartbeats_are_rate_limited() {
+    let config = HubConfig {
+        upload_idle_timeout: Duration::from_millis(300),
+        max_heartbeats_per_minute: 5,
+        ..HubConfig::default()
+    };
+    let fed = start(config, 1).await;
+    let mut a = joined(&fed, 0, ClientOptions::default()).await;
+    let (tx, rx) = tokio::sync::mpsc::channel::<pb::UploadChunk>(1);
+    let mut rpc = raw(&fed.creds[0]).await;
+    let t0 = std::time::Instant::now();
+    let call = rpc.upload(tokio_stream::wrappers::ReceiverStream::new(rx));
+    let reply = tokio::time::timeout(Duration::from_secs(10), call)
+        .await
+        .expect("an Upload with no header is held open")
+        .unwrap()
+        .into_inner();
+    drop(tx);
+    assert!(!reply.accepted);
+    assert!(reply.reason.contains("no upload header"), "{}", reply.reason);
+    assert!(t0.elapsed() < Duration::from_secs(5), "dropped after {:?}", t0.elapsed());
+
+    // The joined client's own background heartbeat may have used some of the five.
+    let mut answered = 0;
+    let mut refusal = None;
+    for _ in 0..10 {
+        match rpc.heartbeat(pb::HeartbeatRequest::default()).await {
+            Ok(_) => answered += 1,
+            Err(e) => {
+                refusal = Some(e);
+                break;
+            }
+        }
+    }
+    assert!((1..=5).contains(&answered), "{answered} heartbeats answered");
+    let e = refusal.expect("heartbeats are not limited");
+    assert_eq!(e.code(), Code::ResourceExhausted, "{e}");
+    assert!(e.message().contains("5 heartbeats per minute"), "{e}");
+    fed.hub.dispatch(1, vec![("site-0".to_owned(), task(vec![1; 10], far()))]).unwrap();
+    a.upload(1, &b"fine"[..], &metrics(1.0)).await.unwrap();
+    assert_eq!(fed.hub.collect(1, far(), 1).await.unwrap()[0].1.payload, b"fine");
+}

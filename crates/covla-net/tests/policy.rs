@@ -367,3 +367,66 @@ async fn idle_connections_after_tls_cannot_starve_a_client() {
     drop(idle);
     server.shutdown().await.unwrap();
 }
+
+/// The Echo policy taking 300 ms per call, as a real forward pass might under load.
+struct Slow(Echo);
+
+impl ActionProvider for Slow {
+    fn info(&self) -> PolicyDescription {
+        self.0.info()
+    }
+    fn reset(&self, session: &str, seed: u64) -> Result<(), ProviderError> {
+        self.0.reset(session, seed)
+    }
+    fn infer(&self, obs: Observation) -> Result<Actions, ProviderError> {
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        self.0.infer(obs)
+    }
+}
+
+/// A flood of Infer calls is shed past `MAX_QUEUED_INFERS` with RESOURCE_EXHAUSTED at once
+/// (before, every call parked a blocking task holding its message behind the one policy), and
+/// an instruction longer than `MAX_INSTRUCTION_BYTES` is refused before it is tokenized.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn infer_floods_are_shed_and_long_instructions_refused() {
+    let pki = pki();
+    let (mut creds, registry) = credentials(1, Some(&pki.ca_path));
+    let options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
+    let provider = Arc::new(Slow(Echo { seeds: Mutex::new(HashMap::new()) }));
+    let server = serve_policy(&options, registry, provider, 1 << 20).await.unwrap();
+    creds[0].server_url = format!("https://127.0.0.1:{}", server.local_addr().port());
+    let mut client = PolicyClient::connect(&creds[0], 1 << 20).await.unwrap();
+    client.reset("ep", 1).await.unwrap();
+
+    let mut long = request();
+    long.instruction = "x".repeat(covla_net::MAX_INSTRUCTION_BYTES + 1);
+    let e = client.infer(long).await.unwrap_err().to_string();
+    assert!(e.contains("instruction") && e.contains("bytes"), "{e}");
+
+    let n = covla_net::MAX_QUEUED_INFERS + 8;
+    let calls: Vec<_> = (0..n)
+        .map(|_| {
+            let mut c = client.clone();
+            tokio::spawn(async move { c.infer(request()).await })
+        })
+        .collect();
+    let (mut served, mut shed) = (0, 0);
+    for call in calls {
+        match call.await.unwrap() {
+            Ok(_) => served += 1,
+            Err(covla_net::NetError::Rpc { status, .. })
+                if status.code() == Code::ResourceExhausted =>
+            {
+                shed += 1
+            }
+            Err(e) => panic!("{e}"),
+        }
+    }
+    // All n arrive within one inference's 300 ms on an idle machine, so 8 are shed there; a
+    // loaded machine may spread them out, so only some shedding is required.
+    assert!(shed >= 1, "none of {n} shed, {served} served");
+    assert_eq!(served + shed, n);
+    // Once the queue drains, calls are served again.
+    client.infer(request()).await.unwrap();
+    server.shutdown().await.unwrap();
+}
