@@ -323,7 +323,9 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         let m = r.as_object().unwrap();
         for k in m.keys() {
             assert!(
-                !k.starts_with("dp_clipped") && !k.starts_with("dp_mean") && !k.ends_with("train_loss"),
+                !k.starts_with("dp_clipped")
+                    && !k.starts_with("dp_mean")
+                    && !k.ends_with("train_loss"),
                 "{k} reached the server under distributed DP: {r}"
             );
         }

@@ -312,6 +312,8 @@ pub struct CoVlaServer {
     z0: ParamSet,
     /// Each client's last `x̂_i + u_i` (stale rule only).
     contrib: Vec<Option<ParamSet>>,
+    /// Clients forgotten for the rest of the run (revoked): outside the mean and the state.
+    retired: std::collections::BTreeSet<usize>,
     /// The previous z, reused as the next round's output buffer (not state).
     spare: Option<ParamSet>,
     /// Frees the contributions a round replaces while the clients train.
@@ -343,6 +345,7 @@ impl CoVlaServer {
             z0: init.clone(),
             z: init,
             contrib: vec![None; n],
+            retired: Default::default(),
             spare: None,
             reclaim: Default::default(),
             round: 0,
@@ -414,11 +417,18 @@ impl ServerStrategy for CoVlaServer {
         // pass succeeds: a rejected round leaves the server as it was.
         check_upload_headers(self, &uploads)?;
         let spec = self.z.spec();
-        let n = self.clients.len();
+        if let Some((i, _)) = uploads.iter().find(|(i, _)| self.retired.contains(i)) {
+            return Err(FedError::Protocol(format!("client {i} was retired from this run")));
+        }
+        // The mean runs over the clients still in the run.
+        let n = self.clients.len() - self.retired.len();
+        if n == 0 {
+            return Err(FedError::Protocol("every client of this run was retired".into()));
+        }
         let tau = self.threshold();
         let mut report = AggregateReport { round: self.round, ..Default::default() };
         report.metrics = client_metrics(&uploads);
-        let mut incoming: Vec<Option<ParamSet>> = vec![None; n];
+        let mut incoming: Vec<Option<ParamSet>> = vec![None; self.clients.len()];
         for (i, up) in uploads {
             report.participants.push(i);
             incoming[i] = Some(up.params.into_order(&spec, "")?);
@@ -430,7 +440,9 @@ impl ServerStrategy for CoVlaServer {
                 let current: Vec<&ParamSet> = incoming
                     .iter()
                     .zip(&self.contrib)
-                    .filter_map(|(new, old)| new.as_ref().or(old.as_ref()))
+                    .enumerate()
+                    .filter(|(i, _)| !self.retired.contains(i))
+                    .filter_map(|(_, (new, old))| new.as_ref().or(old.as_ref()))
                     .collect();
                 let missing = n - current.len();
                 // reads: z, the current contributions, then x^0 standing in for never-seen clients.
@@ -510,11 +522,26 @@ impl ServerStrategy for CoVlaServer {
             }
         }
         st.scalars.insert("round".into(), self.round as f64);
+        for i in &self.retired {
+            st.scalars.insert(format!("retired{i:05}"), 1.0);
+        }
         Ok(st)
+    }
+
+    fn retire(&mut self, client: usize) -> Result<bool, FedError> {
+        crate::strategy::known_client(client, self.clients.len())?;
+        if !self.retired.insert(client) {
+            return Ok(false);
+        }
+        self.reclaim.free(self.contrib[client].take().into_iter().collect());
+        Ok(true)
     }
 
     fn restore(&mut self, st: &StrategyState) -> Result<(), FedError> {
         let spec = self.z.spec();
+        let retired: std::collections::BTreeSet<usize> = (0..self.clients.len())
+            .filter(|i| st.scalars.contains_key(&format!("retired{i:05}")))
+            .collect();
         let z = st.set("z")?.clone().into_order(&spec, " in restored z")?;
         let z0 = st.set("z0")?.clone().into_order(&spec, " in restored z0")?;
         let mut contrib = vec![None; self.clients.len()];
@@ -534,6 +561,7 @@ impl ServerStrategy for CoVlaServer {
         self.z = z;
         self.z0 = z0;
         self.contrib = contrib;
+        self.retired = retired;
         self.spare = None;
         Ok(())
     }

@@ -54,6 +54,14 @@ pub trait ServerStrategy: Send {
     fn state(&self) -> Result<StrategyState, FedError>;
     /// Restores [`ServerStrategy::state`] output.
     fn restore(&mut self, state: &StrategyState) -> Result<(), FedError>;
+    /// Forgets `client` for the rest of the run (its credential was revoked): whatever the
+    /// strategy keeps of it leaves the aggregate and the state. True when something was
+    /// dropped; the default keeps nothing per client beyond a round, so there is nothing to
+    /// purge.
+    fn retire(&mut self, client: usize) -> Result<bool, FedError> {
+        known_client(client, self.num_clients())?;
+        Ok(false)
+    }
 }
 
 /// The client half of a strategy: holds per-client state (duals, relaxed iterates, ranks).
@@ -180,6 +188,9 @@ impl ServerStrategy for SummedServer {
     }
     fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
         self.0.restore(state)
+    }
+    fn retire(&mut self, client: usize) -> Result<bool, FedError> {
+        self.0.retire(client)
     }
 }
 
@@ -396,5 +407,9 @@ impl<R: UploadRule> ServerStrategy for RuledServer<R> {
 
     fn restore(&mut self, state: &StrategyState) -> Result<(), FedError> {
         self.inner.restore(state)
+    }
+
+    fn retire(&mut self, client: usize) -> Result<bool, FedError> {
+        self.inner.retire(client)
     }
 }

@@ -333,3 +333,33 @@ fn a_co_vla_client_whose_training_fails_keeps_its_duals_and_relaxed_iterate() {
     assert_eq!(ua.params, ub.params);
     assert_eq!(a.state().unwrap(), b.state().unwrap());
 }
+
+/// A revoked client's last contribution left Co-VLA's stale mean for the rest of the run (and
+/// stayed in every checkpoint). Retired, it leaves both: the next round's z is the mean of the
+/// remaining clients' contributions alone, its upload is refused, and a restored server
+/// remembers the retirement. FedAvg keeps nothing per client, so it has nothing to purge.
+#[test]
+fn a_retired_client_leaves_the_co_vla_mean_and_the_state() {
+    let p = QuadraticProblem::random(3, 4, 1, true);
+    let mut f = fed(&co_vla(), &p);
+    f.full_round(1).unwrap();
+    assert!(f.server.state().unwrap().sets.contains_key("contrib00002"));
+    assert!(f.server.retire(2).unwrap());
+    assert!(!f.server.retire(2).unwrap(), "retired twice");
+    let st = f.server.state().unwrap();
+    assert!(!st.sets.contains_key("contrib00002"), "the contribution stayed in the state");
+    let (a, b) = (vec![0.25, 0.5, -1.0, 2.0], vec![0.75, -0.5, 1.0, 0.0]);
+    let e = f.server.aggregate(vec![(2, up(x(a.clone()), 1))]).unwrap_err().to_string();
+    assert!(e.contains("retired"), "{e}");
+    f.server.aggregate(vec![(0, up(x(a.clone()), 1)), (1, up(x(b.clone()), 1))]).unwrap();
+    let z = f.server.global().to_flat_f64();
+    let mean: Vec<f64> = a.iter().zip(&b).map(|(u, v)| 0.5 * (u + v)).collect();
+    assert!(z.iter().zip(&mean).all(|(u, v)| (u - v).abs() < 1e-12), "{z:?} vs {mean:?}");
+    // A restored server has the retirement too.
+    let mut g = fed(&co_vla(), &p);
+    g.server.restore(&f.server.state().unwrap()).unwrap();
+    assert!(!g.server.retire(2).unwrap(), "the retirement was not restored");
+    let mut h = fed(&StrategyConfig::FedAvg { persist_optimizer: false }, &p);
+    assert!(!h.server.retire(1).unwrap());
+    assert!(h.server.retire(9).is_err());
+}

@@ -339,6 +339,11 @@ impl TokenRegistry {
         found
     }
 
+    /// Whether `id` is registered now (a revoked client is not).
+    pub fn knows(&self, id: &str) -> bool {
+        self.table().iter().any(|k| k.id == id)
+    }
+
     /// The sample cap the operator set for `id` (`None`: none, or not registered).
     pub fn max_samples(&self, id: &str) -> Option<u64> {
         self.table().iter().find(|k| k.id == id).and_then(|k| k.max_samples)

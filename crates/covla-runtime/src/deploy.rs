@@ -434,9 +434,11 @@ pub fn serve_experiment(
         max_payload_bytes: max_payload,
         ..HubConfig::default()
     };
+    // Kept to notice revocations: a revoked client's contribution leaves the strategy.
+    let registry = TokenRegistry::watch(&opts.registry, covla_net::auth::REGISTRY_RELOAD)?;
     let server = BlockingFederationServer::start(
         &ServerOptions::new(opts.bind, opts.security.clone()),
-        TokenRegistry::watch(&opts.registry, covla_net::auth::REGISTRY_RELOAD)?,
+        registry.clone(),
         hub,
     )?;
     let addr = server.local_addr().unwrap_or(opts.bind);
@@ -541,6 +543,16 @@ pub fn serve_experiment(
                 transport.dp_releases
             )));
             break;
+        }
+        // A client revoked during the run leaves the aggregate (Co-VLA's stale mean) and the
+        // checkpoints from this round on.
+        for (i, id) in ids.iter().enumerate() {
+            if !id.is_empty() && !registry.knows(id) && coord.server.retire(i)? {
+                progress(DeployProgress::Phase(format!(
+                    "{label}: {id} was revoked; its contribution leaves the model from round {}",
+                    round + 1
+                )));
+            }
         }
         let t0 = Instant::now();
         // The simulation's draw, so both ask the same clients each round.
