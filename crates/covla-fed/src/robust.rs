@@ -4,7 +4,8 @@
 //!
 //! Rules (Flower's names where it ships one):
 //! - `clip` (norm clipping around z, as DP-FedAvg and "FedAvg with clipping"): an upload x_i
-//!   becomes z + (x_i − z)·min(1, C/‖x_i − z‖); a client can move the mean by at most C/N.
+//!   becomes z + (x_i − z)·min(1, C/‖x_i − z‖); in one round a client moves the mean by at
+//!   most C/N from where an upload at z would have left it (that is all clipping bounds).
 //! - `trimmed_mean` (FedTrimmedAvg): per coordinate, the mean after dropping the ⌊β·n⌋ largest
 //!   and smallest values.
 //! - `median` (FedMedian): per coordinate, the median (mean of the two middle values for even n).
@@ -17,9 +18,17 @@
 //!
 //! What each does to Co-VLA (uploads s_i = x̂_i + u_i, scaled duals; at a plain-mean fixed
 //! point x̂_i = z, u_i = −w_i∇f_i(z)/ρ and Σ_i u_i = 0, the minimiser of Σ_i w_i f_i):
-//! - `clip` keeps that fixed point whenever every honest ‖u_i‖ = ‖w_i∇f_i(z*)‖/ρ ≤ C; a
-//!   Byzantine client then shifts z by at most C/N per round, and its effect on the fixed point
-//!   is bounded by C/N in the same way.
+//! - `clip` keeps that fixed point whenever every honest ‖u_i‖ = ‖w_i∇f_i(z*)‖/ρ ≤ C. A
+//!   Byzantine client shifts z by at most C/N per round, but the bound on where the run ends
+//!   is not C/N: at a fixed point with its clipped upload s_b, honest x̂_i = z and
+//!   z = (Σ_honest (z + u_i) + s_b)/N give Σ_honest u_i = z − s_b, a vector of norm at most C
+//!   (s_b was clipped around z), whatever N. So ‖Σ_honest w_i∇f_i(z)‖ ≤ ρC: for honest losses whose sum
+//!   is μ-strongly convex, z ends within ρC/μ of the honest optimum, independent of N (more
+//!   clients do not dilute a persistent attacker's pull on the fixed point, only on one
+//!   round). Over-relaxation (α ≠ 1) does not change this: x̂_i = αx_i + (1 − α)z equals z at
+//!   any fixed point, so the fixed points and the bound are α's for every α; α changes how
+//!   the iterates get there (and the per-round shift, through x̂). Derived for convex
+//!   clients, not measured beyond `tests/robust.rs`'s one attacker of ten.
 //! - `median` / `trimmed_mean` replace Σ u_i = 0 by "the coordinate-wise median (trimmed mean)
 //!   of u_i is 0": the fixed point is the z where the median (trimmed mean) of the client
 //!   gradients w_i∇f_i(z) vanishes per coordinate, a robust stationary point that differs from

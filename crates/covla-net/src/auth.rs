@@ -409,7 +409,10 @@ impl tonic::service::Interceptor for AuthLayer {
             return Err(Status::unauthenticated("invalid credentials"));
         };
         if let (Some(gate), Some(peer)) = (&self.gate, peer) {
-            gate.mark(peer);
+            gate.admit(peer, &id).map_err(|reason| {
+                tracing::warn!(service = self.service, client = id, ?peer, %reason, "refused");
+                Status::resource_exhausted(reason)
+            })?;
         }
         let id = ClientId(id);
         request.extensions_mut().insert(id);

@@ -264,7 +264,7 @@ pub async fn serve_federation(
     })
     .max_decoding_message_size(MESSAGE_LIMIT)
     .max_encoding_message_size(MESSAGE_LIMIT);
-    let gate = crate::transport::ConnectionGate::default();
+    let gate = crate::transport::ConnectionGate::new(options.limits.max_connections_per_client);
     let auth = AuthLayer::new(Arc::new(registry), "federation").with_gate(gate.clone());
     let service = tonic::service::interceptor::InterceptedService::new(service, auth);
     let (incoming, addr) = bind(options.bind, &options.limits, &gate).await?;

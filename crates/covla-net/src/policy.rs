@@ -308,7 +308,7 @@ pub async fn serve_policy<P: ActionProvider>(
     let service = PolicyServer::new(Service { provider, info, admitted })
         .max_decoding_message_size(max_message_bytes)
         .max_encoding_message_size(max_message_bytes);
-    let gate = crate::transport::ConnectionGate::default();
+    let gate = crate::transport::ConnectionGate::new(options.limits.max_connections_per_client);
     let auth = AuthLayer::new(Arc::new(registry), "policy").with_gate(gate.clone());
     let service = InterceptedService::new(service, auth);
     let (incoming, addr) = bind(options.bind, &options.limits, &gate).await?;

@@ -129,6 +129,10 @@ pub struct ConnectionLimits {
     /// accepted is closed (TLS done or not): otherwise a peer with no token holds a connection
     /// permit for as long as it likes by finishing the handshake and sending nothing.
     pub auth_timeout: Duration,
+    /// Connections one client (token) may hold open at once; a request on a further
+    /// connection is refused with RESOURCE_EXHAUSTED, and that connection then closes at the
+    /// auth timeout. A client with a valid token could otherwise hold every permit.
+    pub max_connections_per_client: usize,
 }
 
 impl Default for ConnectionLimits {
@@ -142,6 +146,7 @@ impl Default for ConnectionLimits {
             http2_keepalive_timeout: Duration::from_secs(20),
             http2_stream_window_bytes: HTTP2_STREAM_WINDOW_BYTES,
             auth_timeout: Duration::from_secs(15),
+            max_connections_per_client: 32,
         }
     }
 }
@@ -219,50 +224,114 @@ pub(crate) async fn bind(
     Ok((CappedIncoming::new(inner, cap, gate.clone(), limits.auth_timeout), local))
 }
 
-/// Connections that have not yet carried an authenticated request, by peer address: the
-/// listener registers each accepted socket, the auth layer marks the socket of every request
-/// it lets through, and a socket still unmarked after `auth_timeout` closes itself.
-#[derive(Clone, Debug, Default)]
+/// Every open connection by peer address, with the client it authenticated as: the listener
+/// registers each accepted socket, the auth layer admits the socket of every request it lets
+/// through (at most `max_per_client` connections per client id), and a socket not admitted
+/// `auth_timeout` after accept closes itself.
+#[derive(Clone, Debug)]
 pub struct ConnectionGate {
-    waiting: Arc<std::sync::Mutex<std::collections::HashMap<SocketAddr, Arc<AtomicBool>>>>,
+    inner: Arc<GateInner>,
+}
+
+#[derive(Debug)]
+struct GateInner {
+    max_per_client: usize,
+    state: std::sync::Mutex<GateState>,
+}
+
+#[derive(Debug, Default)]
+struct GateState {
+    conns: std::collections::HashMap<SocketAddr, Arc<Conn>>,
+    per_client: std::collections::HashMap<String, usize>,
+}
+
+/// One connection's standing at the gate.
+#[derive(Debug, Default)]
+struct Conn {
+    authed: AtomicBool,
+    /// The client it was admitted for (counted against that client until it closes).
+    owner: std::sync::Mutex<Option<String>>,
 }
 
 impl ConnectionGate {
-    fn lock(
-        &self,
-    ) -> std::sync::MutexGuard<'_, std::collections::HashMap<SocketAddr, Arc<AtomicBool>>> {
-        self.waiting.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
-    }
-
-    /// Marks the connection from `peer` as authenticated (a request of it passed the token
-    /// check).
-    pub fn mark(&self, peer: SocketAddr) {
-        if let Some(flag) = self.lock().remove(&peer) {
-            flag.store(true, Ordering::Release);
+    /// A gate admitting at most `max_per_client` connections per client id.
+    pub fn new(max_per_client: usize) -> Self {
+        Self {
+            inner: Arc::new(GateInner {
+                max_per_client: max_per_client.max(1),
+                state: Default::default(),
+            }),
         }
     }
 
-    /// Connections accepted and not yet authenticated.
+    fn lock(&self) -> std::sync::MutexGuard<'_, GateState> {
+        self.inner.state.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
+
+    /// Admits the connection from `peer` for client `id` (a request of it passed the token
+    /// check); refused when `id` already holds `max_per_client` other connections. A peer the
+    /// gate does not know (not accepted through it) is admitted.
+    pub fn admit(&self, peer: SocketAddr, id: &str) -> Result<(), String> {
+        let mut st = self.lock();
+        let Some(conn) = st.conns.get(&peer).cloned() else { return Ok(()) };
+        let mut owner = conn.owner.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if owner.is_some() {
+            return Ok(());
+        }
+        let held = st.per_client.entry(id.to_owned()).or_default();
+        if *held >= self.inner.max_per_client {
+            return Err(format!(
+                "at most {} connections per client are open at once",
+                self.inner.max_per_client
+            ));
+        }
+        *held += 1;
+        *owner = Some(id.to_owned());
+        conn.authed.store(true, Ordering::Release);
+        Ok(())
+    }
+
+    /// Connections accepted and not yet admitted.
     pub fn waiting(&self) -> usize {
-        self.lock().len()
+        self.lock().conns.values().filter(|c| !c.authed.load(Ordering::Acquire)).count()
+    }
+
+    fn register(&self, peer: SocketAddr) -> Arc<Conn> {
+        let conn = Arc::new(Conn::default());
+        self.lock().conns.insert(peer, conn.clone());
+        conn
+    }
+
+    fn release(&self, peer: SocketAddr, conn: &Arc<Conn>) {
+        let mut st = self.lock();
+        if st.conns.get(&peer).is_some_and(|c| Arc::ptr_eq(c, conn)) {
+            st.conns.remove(&peer);
+        }
+        let owner = conn.owner.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take();
+        if let Some(id) = owner
+            && let Some(n) = st.per_client.get_mut(&id)
+        {
+            *n = n.saturating_sub(1);
+            if *n == 0 {
+                st.per_client.remove(&id);
+            }
+        }
     }
 }
 
-/// A connection's wait for its first authenticated request.
-struct AuthWait {
+/// A connection's place at the gate, for as long as it is open.
+struct GateEntry {
     gate: ConnectionGate,
     peer: SocketAddr,
-    authed: Arc<AtomicBool>,
+    conn: Arc<Conn>,
+    /// Until the first admitted request; the timer wakes the read that closes it.
     until: Instant,
-    timer: Pin<Box<tokio::time::Sleep>>,
+    timer: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
-impl Drop for AuthWait {
+impl Drop for GateEntry {
     fn drop(&mut self) {
-        let mut waiting = self.gate.lock();
-        if waiting.get(&self.peer).is_some_and(|f| Arc::ptr_eq(f, &self.authed)) {
-            waiting.remove(&self.peer);
-        }
+        self.gate.release(self.peer, &self.conn);
     }
 }
 
@@ -323,11 +392,10 @@ impl Stream for CappedIncoming {
                     match self.permits.clone().try_acquire_owned() {
                         Ok(permit) => {
                             let wait = stream.peer_addr().ok().map(|peer| {
-                                let authed = Arc::new(AtomicBool::new(false));
-                                self.gate.lock().insert(peer, authed.clone());
+                                let conn = self.gate.register(peer);
                                 let until = Instant::now() + self.auth_timeout;
-                                let timer = Box::pin(tokio::time::sleep_until(until.into()));
-                                AuthWait { gate: self.gate.clone(), peer, authed, until, timer }
+                                let timer = Some(Box::pin(tokio::time::sleep_until(until.into())));
+                                GateEntry { gate: self.gate.clone(), peer, conn, until, timer }
                             });
                             let stream = BufReader::with_capacity(SOCKET_READ_BYTES, stream);
                             return Poll::Ready(Some(Ok(CappedStream {
@@ -355,8 +423,8 @@ impl Stream for CappedIncoming {
 /// An accepted socket holding one of the server's connection permits.
 pub(crate) struct CappedStream {
     stream: BufReader<TcpStream>,
-    /// Until the connection's first authenticated request; `None` after it.
-    wait: Option<AuthWait>,
+    /// The connection's place at the gate (`None`: its peer address was unknown).
+    wait: Option<GateEntry>,
     _permit: OwnedSemaphorePermit,
 }
 
@@ -374,10 +442,12 @@ impl AsyncRead for CappedStream {
         cx: &mut Context<'_>,
         buf: &mut ReadBuf<'_>,
     ) -> Poll<std::io::Result<()>> {
-        if let Some(w) = &mut self.wait {
-            if w.authed.load(Ordering::Acquire) {
-                self.wait = None;
-            } else if Instant::now() >= w.until || w.timer.as_mut().poll(cx).is_ready() {
+        if let Some(w) = &mut self.wait
+            && let Some(timer) = &mut w.timer
+        {
+            if w.conn.authed.load(Ordering::Acquire) {
+                w.timer = None;
+            } else if Instant::now() >= w.until || timer.as_mut().poll(cx).is_ready() {
                 // hyper always has a read pending on a connection, so the timer's wake-up
                 // lands here even when the peer sends nothing; the error closes the socket.
                 tracing::debug!(peer = %w.peer, "closing a connection with no authenticated request");

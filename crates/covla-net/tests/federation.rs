@@ -632,3 +632,41 @@ async fn a_headerless_upload_times_out_and_heartbeats_are_rate_limited() {
     a.upload(1, &b"fine"[..], &metrics(1.0)).await.unwrap();
     assert_eq!(fed.hub.collect(1, far(), 1).await.unwrap()[0].1.payload, b"fine");
 }
+
+/// A client with a valid token cannot hold every connection permit: past
+/// `max_connections_per_client` its further connections are refused (RESOURCE_EXHAUSTED), and
+/// closing one frees its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_are_limited_per_client() {
+    let pki = pki();
+    let (mut creds, registry) = credentials(2, Some(&pki.ca_path));
+    let mut options = ServerOptions::new("127.0.0.1:0".parse().unwrap(), pki.security.clone());
+    options.limits.max_connections_per_client = 2;
+    let hub = Hub::new(HubConfig::default());
+    let server = serve_federation(&options, registry, hub.clone()).await.unwrap();
+    for c in &mut creds {
+        c.server_url = format!("https://localhost:{}", server.local_addr().port());
+    }
+    let mut held = Vec::new();
+    for _ in 0..2 {
+        let mut c = FedClient::connect(&creds[0], ClientOptions::default()).await.unwrap();
+        c.join(1, "").await.unwrap();
+        held.push(c);
+    }
+    let mut third = FedClient::connect(&creds[0], ClientOptions::default()).await.unwrap();
+    match third.join(1, "").await.unwrap_err() {
+        NetError::Rpc { status, .. } => {
+            assert_eq!(status.code(), Code::ResourceExhausted, "{status}");
+            assert!(status.message().contains("2 connections per client"), "{status}");
+        }
+        other => panic!("expected a refusal, got {other:?}"),
+    }
+    // Another client is not affected.
+    let mut other = FedClient::connect(&creds[1], ClientOptions::default()).await.unwrap();
+    other.join(1, "").await.unwrap();
+    // Closing a connection frees its place.
+    drop(held.pop());
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut again = FedClient::connect(&creds[0], ClientOptions::default()).await.unwrap();
+    again.join(1, "").await.unwrap();
+}

@@ -95,12 +95,14 @@ fn pump(name: String, stream: impl Read + Send + 'static, lines: Arc<Mutex<Vec<S
 impl Proc {
     /// Starts `covla ARGS`.
     pub fn spawn(name: &str, args: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_covla"))
-            .args(args)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut command = Command::new(env!("CARGO_BIN_EXE_covla"));
+        command.args(args);
+        Self::spawn_command(name, command)
+    }
+
+    /// Starts `command` (a shell around covla, say), its output kept like [`Self::spawn`]'s.
+    pub fn spawn_command(name: &str, mut command: Command) -> Self {
+        let mut child = command.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
         let lines = Arc::new(Mutex::new(Vec::new()));
         pump(name.to_owned(), child.stdout.take().unwrap(), lines.clone());
         pump(name.to_owned(), child.stderr.take().unwrap(), lines.clone());
