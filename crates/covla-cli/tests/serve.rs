@@ -62,13 +62,15 @@ fn policy_dir(dir: &Path) -> PathBuf {
 
 /// Starts `covla serve` and waits for its "listening on ADDR" line; returns the port.
 fn start_server(args: &[&str]) -> (ChildGuard, u16) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_covla"))
-        .arg("serve")
-        .args(args)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .unwrap();
+    let mut command = Command::new(env!("CARGO_BIN_EXE_covla"));
+    command.arg("serve").args(args);
+    start_command(command)
+}
+
+/// Starts `command` (a `covla serve`, possibly behind a shell) and waits for its "listening on
+/// ADDR" line; returns the port.
+fn start_command(mut command: Command) -> (ChildGuard, u16) {
+    let mut child = command.stdout(Stdio::piped()).stderr(Stdio::inherit()).spawn().unwrap();
     let stdout = child.stdout.take().unwrap();
     let guard = ChildGuard(child);
     let (tx, rx) = std::sync::mpsc::channel();
@@ -346,4 +348,100 @@ fn rotated_and_revoked_tokens_take_effect_while_serving() {
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
+}
+
+/// The connection flood of `covla-cli/tests/deploy_flood.rs` against `covla serve` under
+/// `ulimit -n 1024`: 1,100 connections that finish TLS and HTTP/2 and send nothing. The cap is
+/// lowered to leave descriptors for the registry, the idle connections are closed after the
+/// auth timeout, a real caller is then served, and a credential issued and revoked during the
+/// flood takes effect both times.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_serving() {
+    let dir = tempdir("serve-flood");
+    let policy = policy_dir(&dir);
+    let (ca, cert, key) = common::pki(&dir);
+    let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
+    let mut command = Command::new("bash");
+    command
+        .arg("-c")
+        .arg("ulimit -n 1024 && exec \"$0\" serve \"$@\"")
+        .arg(env!("CARGO_BIN_EXE_covla"))
+        .args(["--policy", s(&policy), "--port", "0", "--tls-cert", s(&cert)])
+        .args(["--tls-key", s(&key), "--registry", s(&reg)]);
+    let (_server, port) = start_command(command);
+    let url = format!("https://127.0.0.1:{port}");
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let pem = std::fs::read(&ca).unwrap();
+    let flood: Vec<_> = rt.block_on(async {
+        let tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(&pem));
+        let mut open = Vec::new();
+        for _ in 0..1100 {
+            let ep = tonic::transport::Endpoint::from_shared(url.clone())
+                .unwrap()
+                .tls_config(tls.clone())
+                .unwrap()
+                .connect_timeout(Duration::from_secs(5));
+            if let Ok(ch) = ep.connect().await {
+                open.push(ch);
+            }
+        }
+        open
+    });
+    let t0 = std::time::Instant::now();
+    assert!(flood.len() >= 500 && flood.len() < 1100, "{} flood connections", flood.len());
+    let load = |p: &Path| {
+        let mut c = ClientCredential::load(p).unwrap();
+        c.server_url = url.clone();
+        c
+    };
+    // During the flood the operator issues a second caller's credential.
+    let other = dir.join("other.toml");
+    let out = covla(&[
+        "credentials",
+        "issue",
+        "--client-id",
+        "other",
+        "--server-url",
+        &url,
+        "--ca-cert",
+        s(&ca),
+        "--out",
+        s(&other),
+        "--registry",
+        s(&reg),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let accepted = |c: &ClientCredential| {
+        rt.block_on(async {
+            let Ok(Ok(mut client)) = tokio::time::timeout(
+                Duration::from_secs(5),
+                PolicyClient::connect(c, DEFAULT_POLICY_MESSAGE_BYTES),
+            )
+            .await
+            else {
+                return None;
+            };
+            match client.info().await {
+                Ok(_) => Some(true),
+                Err(e) if e.code() == Some(Code::Unauthenticated) => Some(false),
+                Err(_) => None,
+            }
+        })
+    };
+    let eventually = |what: &str, want: bool, c: &ClientCredential| {
+        while accepted(c) != Some(want) {
+            assert!(t0.elapsed() < Duration::from_secs(90), "{what} after {:?}", t0.elapsed());
+            std::thread::sleep(Duration::from_millis(500));
+        }
+    };
+    // Served once the idle connections are closed, the flood's channels still held here.
+    eventually("the caller is still kept out", true, &load(&cred_path));
+    eventually("the credential issued during the flood is refused", true, &load(&other));
+    let out = covla(&["credentials", "revoke", "--client-id", "other", "--registry", s(&reg)]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    eventually("the revoked credential still works", false, &load(&other));
+    println!("served {:?} after the flood began", t0.elapsed());
+    drop(flood);
 }
