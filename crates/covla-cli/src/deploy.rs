@@ -91,6 +91,10 @@ pub struct ClientArgs {
     /// uploaded) of the Nth task.
     #[arg(long, hide = true, value_parser = parse_crash)]
     crash_at: Option<(ClientCrash, usize)>,
+    /// Fault injection for tests: answer every secure-aggregation shares phase with bytes
+    /// that do not parse, as a hostile client would.
+    #[arg(long, hide = true)]
+    garble_secagg_shares: bool,
 }
 
 fn parse_crash(s: &str) -> Result<(ClientCrash, usize), String> {
@@ -179,6 +183,7 @@ pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
         reconnect: Duration::from_secs_f64(a.reconnect_s),
         hang_after_task: a.hang_after_task,
         crash_at: a.crash_at,
+        garble_shares: a.garble_secagg_shares,
         stats: a.stats.clone(),
     };
     let s = run_client(&cfg, &a.run, &credential, &opts, &mut report)

@@ -234,6 +234,30 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
 
     // One client lost after the shares: its pair masks are rebuilt from the two survivors'
     // shares and round 1 aggregates their mean; it is back for round 2.
+    // A hostile client whose shares never parse: every round's first attempt fails on it, and
+    // it is left out of the second, which the two others aggregate. Before, it was asked again
+    // in every attempt, the round failed after four, and the server exited.
+    let tag = "hostile";
+    let (mut server, port) = start(&server_args(&ctx, tag, RUN, "127.0.0.1:0", false));
+    let mut clients: Vec<Proc> = (0..3)
+        .map(|i| {
+            let mut a = client_args(&ctx, tag, RUN, port, i);
+            if i == 2 {
+                a.push("--garble-secagg-shares".to_owned());
+            }
+            spawn(&format!("client {i}"), &a)
+        })
+        .collect();
+    finish(&mut clients, &mut server, Duration::from_secs(600));
+    assert!(server.printed("bad shares; excluded"), "{}", server.output());
+    let log = rounds(&dir.join(tag).join("runs").join(RUN).join("metrics.jsonl"));
+    assert_eq!(log.len(), 2, "{log:?}");
+    for r in &log {
+        assert_eq!(r["secagg_attempts"], 2.0, "{r:?}");
+        assert_eq!(r["secagg_clients"], 2.0, "{r:?}");
+        assert_eq!(r["participants"], 2.0, "{r:?}");
+    }
+
     let run = deploy(&ctx, "dropout", &[2]);
     let log = rounds(&run.join("metrics.jsonl"));
     assert_eq!(log[0]["secagg_attempts"], 1.0, "{:?}", log[0]);

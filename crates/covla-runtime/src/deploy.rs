@@ -690,6 +690,10 @@ pub struct ClientRunOptions {
     /// of its Nth training task (secure aggregation's other phases are not counted), as a
     /// kill would stop it.
     pub crash_at: Option<(ClientCrash, usize)>,
+    /// Fault injection for tests: a hostile client whose secure-aggregation shares never
+    /// parse (each answer cut by one byte), to show that the server leaves it out of the
+    /// round's later attempts instead of failing the round.
+    pub garble_shares: bool,
     /// The federation's `meta/stats.json` (the file the server saves its processors from), so
     /// every site normalises alike; `None`: this site's own dataset's stats.
     pub stats: Option<PathBuf>,
@@ -1010,7 +1014,14 @@ pub fn run_client(
         // client does not hold (it restarted mid-round): at once and empty, without training,
         // so the server counts it as dropped instead of waiting for the deadline.
         let answer = if phase {
-            Some(phases.answer(task.kind, &task.secagg))
+            let mut a = phases.answer(task.kind, &task.secagg);
+            if opts.garble_shares
+                && task.kind == TaskKind::SecAggShares
+                && let Ok(bytes) = &mut a
+            {
+                bytes.pop();
+            }
+            Some(a)
         } else if task.secagg.is_empty() {
             None
         } else {
