@@ -371,6 +371,18 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     let noisy = tensors(&run.join("policy/model.safetensors"));
     let seeded = tensors(&sim_out.join("runs").join(DP_NOISE).join("policy/model.safetensors"));
     assert!(noisy.iter().zip(&seeded).any(|(a, b)| a.3 != b.3), "deployed noise is the seeded one");
+
+    // A retried round releases two noised sums, and both are charged: two clients killed
+    // after training in round 1 leave one masked input, below the threshold; the retry is a
+    // second release. Round 1 then accounts for two releases (the simulation's epsilon after
+    // two rounds), round 2 for three.
+    let run = deploy_run(&ctx, "dp-retry", DP_NOISE, 3, &[1, 2]);
+    let log = rounds(&run.join("metrics.jsonl"));
+    let releases: Vec<f64> = log.iter().map(|r| r["dp_releases"].as_f64().unwrap()).collect();
+    assert_eq!(releases, [2.0, 3.0], "{log:?}");
+    let eps: Vec<f64> = log.iter().map(|r| r["dp_epsilon"].as_f64().unwrap()).collect();
+    assert_eq!(eps[0], sim_eps[1], "a retried round must be charged twice");
+    assert!(eps[1] > sim_eps[1], "{eps:?}");
 }
 
 /// Median of `v`.
