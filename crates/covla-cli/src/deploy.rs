@@ -91,10 +91,11 @@ pub struct ClientArgs {
     /// uploaded) of the Nth task.
     #[arg(long, hide = true, value_parser = parse_crash)]
     crash_at: Option<(ClientCrash, usize)>,
-    /// Fault injection for tests: answer every secure-aggregation shares phase with bytes
-    /// that do not parse, as a hostile client would.
+    /// Fault injection for tests: spoil every secure-aggregation answer of one phase
+    /// (`shares`: bytes that do not parse; `unmasking`: an answer that parses but rebuilds a
+    /// wrong secret), as a hostile client would.
     #[arg(long, hide = true)]
-    garble_secagg_shares: bool,
+    garble_secagg: Option<covla_runtime::deploy::Garble>,
 }
 
 fn parse_crash(s: &str) -> Result<(ClientCrash, usize), String> {
@@ -183,7 +184,7 @@ pub fn client(a: &ClientArgs) -> anyhow::Result<()> {
         reconnect: Duration::from_secs_f64(a.reconnect_s),
         hang_after_task: a.hang_after_task,
         crash_at: a.crash_at,
-        garble_shares: a.garble_secagg_shares,
+        garble: a.garble_secagg,
         stats: a.stats.clone(),
     };
     let s = run_client(&cfg, &a.run, &credential, &opts, &mut report)

@@ -243,7 +243,7 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         .map(|i| {
             let mut a = client_args(&ctx, tag, RUN, port, i);
             if i == 2 {
-                a.push("--garble-secagg-shares".to_owned());
+                a.extend(["--garble-secagg".to_owned(), "shares".to_owned()]);
             }
             spawn(&format!("client {i}"), &a)
         })
@@ -256,6 +256,30 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
         assert_eq!(r["secagg_attempts"], 2.0, "{r:?}");
         assert_eq!(r["secagg_clients"], 2.0, "{r:?}");
         assert_eq!(r["participants"], 2.0, "{r:?}");
+    }
+
+    // A hostile client whose unmasking answers parse but rebuild a wrong secret: with three
+    // answers and a threshold of two, the server finds the one without which the others
+    // rebuild every secret, excludes its sender and keeps that sum, so every round
+    // aggregates all three inputs in one attempt and the model is the simulation's.
+    let tag = "hostile-unmask";
+    let (mut server, port) = start(&server_args(&ctx, tag, RUN, "127.0.0.1:0", false));
+    let mut clients: Vec<Proc> = (0..3)
+        .map(|i| {
+            let mut a = client_args(&ctx, tag, RUN, port, i);
+            if i == 0 {
+                a.extend(["--garble-secagg".to_owned(), "unmasking".to_owned()]);
+            }
+            spawn(&format!("client {i}"), &a)
+        })
+        .collect();
+    finish(&mut clients, &mut server, Duration::from_secs(600));
+    assert!(server.printed("rebuilds no committed secret; excluded"), "{}", server.output());
+    let run = dir.join(tag).join("runs").join(RUN);
+    assert_same_tensors(&run.join("policy/model.safetensors"), &want);
+    for r in &rounds(&run.join("metrics.jsonl")) {
+        assert_eq!(r["secagg_attempts"], 1.0, "{r:?}");
+        assert_eq!(r["participants"], 3.0, "{r:?}");
     }
 
     let run = deploy(&ctx, "dropout", &[2]);

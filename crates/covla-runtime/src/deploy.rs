@@ -690,13 +690,33 @@ pub struct ClientRunOptions {
     /// of its Nth training task (secure aggregation's other phases are not counted), as a
     /// kill would stop it.
     pub crash_at: Option<(ClientCrash, usize)>,
-    /// Fault injection for tests: a hostile client whose secure-aggregation shares never
-    /// parse (each answer cut by one byte), to show that the server leaves it out of the
-    /// round's later attempts instead of failing the round.
-    pub garble_shares: bool,
+    /// Fault injection for tests: a hostile client whose secure-aggregation answers of one
+    /// phase are wrong, to show that the server leaves it out instead of failing the round.
+    pub garble: Option<Garble>,
     /// The federation's `meta/stats.json` (the file the server saves its processors from), so
     /// every site normalises alike; `None`: this site's own dataset's stats.
     pub stats: Option<PathBuf>,
+}
+
+/// Which secure-aggregation answer a hostile test client spoils ([`ClientRunOptions::garble`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Garble {
+    /// Shares cut by one byte: they do not parse.
+    Shares,
+    /// A byte of the unmasking answer's last share flipped (in a round without dropouts): it
+    /// parses, but rebuilds a wrong secret.
+    Unmasking,
+}
+
+impl std::str::FromStr for Garble {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "shares" => Ok(Self::Shares),
+            "unmasking" => Ok(Self::Unmasking),
+            _ => Err(format!("{s:?}: one of shares, unmasking")),
+        }
+    }
 }
 
 /// Exit status of a client stopped by [`ClientRunOptions::crash_at`].
@@ -1015,11 +1035,21 @@ pub fn run_client(
         // so the server counts it as dropped instead of waiting for the deadline.
         let answer = if phase {
             let mut a = phases.answer(task.kind, &task.secagg);
-            if opts.garble_shares
-                && task.kind == TaskKind::SecAggShares
-                && let Ok(bytes) = &mut a
-            {
-                bytes.pop();
+            if let Ok(bytes) = &mut a {
+                match (opts.garble, task.kind) {
+                    (Some(Garble::Shares), TaskKind::SecAggShares) => {
+                        bytes.pop();
+                    }
+                    (Some(Garble::Unmasking), TaskKind::SecAggUnmask) => {
+                        // The answer ends with its last share of a survivor's secret, then
+                        // the (two-byte) count of shares for dropped clients, 0 without any.
+                        let n = bytes.len();
+                        if let Some(b) = n.checked_sub(3).and_then(|i| bytes.get_mut(i)) {
+                            *b ^= 0x5a;
+                        }
+                    }
+                    _ => {}
+                }
             }
             Some(a)
         } else if task.secagg.is_empty() {

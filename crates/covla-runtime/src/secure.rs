@@ -321,9 +321,24 @@ impl GrpcTransport<'_> {
         let t = Instant::now();
         let sum = match sess.aggregate(&masked, &answers) {
             Ok(s) => s,
-            // Too few answers, or an answer that does not rebuild a committed secret (altered
-            // in transit, or a hostile client's): this attempt's sum is unknown; try again.
-            Err(e) => return retry(e.to_string()),
+            // An answer that does not rebuild a committed secret (altered in transit, or a
+            // hostile client's) does not say whose it is. With answers to spare, the one whose
+            // removal lets the others rebuild every secret is the culprit: it is left out of
+            // later attempts, and the sum the others rebuilt stands. Else (too few answers, or
+            // more than one bad) the attempt's sum is unknown: try again.
+            Err(e) => match culprit(&sess, &masked, &answers) {
+                Some((p, s)) => {
+                    tracing::warn!(
+                        round,
+                        client = members[p],
+                        "secure aggregation: unmasking answer rebuilds no committed secret; \
+                         excluded"
+                    );
+                    excluded.insert(members[p]);
+                    s
+                }
+                None => return retry(e.to_string()),
+            },
         };
         let mean = mean_around(&z.to_flat_f64(), &sum, sess.total_weight(&survivors));
         let params = z.with_flat_f64(&mean).map_err(RuntimeError::from)?;
@@ -361,6 +376,23 @@ impl GrpcTransport<'_> {
         out.sort_by_key(|(i, _)| *i);
         Ok(out)
     }
+}
+
+/// The one unmasking answer without which the others rebuild every secret, with the sum they
+/// give; `None` when there is no answer to spare or no single answer is to blame.
+fn culprit(
+    sess: &ServerSession,
+    masked: &BTreeMap<usize, Vec<u32>>,
+    answers: &BTreeMap<usize, covla_secagg::Unmasking>,
+) -> Option<(usize, Vec<f64>)> {
+    if answers.len() <= sess.threshold() {
+        return None;
+    }
+    answers.keys().find_map(|&p| {
+        let mut rest = answers.clone();
+        rest.remove(&p);
+        sess.aggregate(masked, &rest).ok().map(|s| (p, s))
+    })
 }
 
 /// The reference every client's summand is taken from ([`SecureSum::reference`] of its
