@@ -17,7 +17,7 @@ use common::{
     participants, pki, s, server_flags, start_server, tempdir, tensors, write_experiment,
 };
 
-/// The three tests share one recording of the demonstrations and one PKI, and run one at a
+/// The four tests share one recording of the demonstrations and one PKI, and run one at a
 /// time: each is four processes on a small machine, and the second has a short deadline.
 static SERIAL: Mutex<()> = Mutex::new(());
 
@@ -36,7 +36,7 @@ struct Fixture {
 /// test leaves it for a look).
 fn done(f: &Fixture) {
     static PASSED: AtomicUsize = AtomicUsize::new(0);
-    if PASSED.fetch_add(1, Ordering::SeqCst) + 1 == 3 {
+    if PASSED.fetch_add(1, Ordering::SeqCst) + 1 == 4 {
         let _ = std::fs::remove_dir_all(&f.dir);
     }
 }
@@ -271,6 +271,50 @@ fn clients_killed_at_every_step_of_a_round_agree_with_the_server() {
     );
     assert_eq!(participants(&run_dir.join("metrics.jsonl")), vec![(1, 3.0), (2, 3.0), (3, 3.0)]);
     assert_same_tensors(&run_dir.join("policy/model.safetensors"), &tensors(&f.sim_model));
+    let _ = std::fs::remove_dir_all(&out);
+    done(f);
+}
+
+/// A client revoked mid-run: the server retires its slot at the next round, so its last
+/// contribution leaves Co-VLA's stale mean and the checkpoints (before, it stayed in the mean
+/// for the rest of the run). Client 2 holds its round-2 task and is revoked meanwhile; round 2
+/// closes at the deadline without it, and round 3 starts with the retirement logged.
+#[test]
+fn a_client_revoked_mid_run_is_retired_from_the_mean() {
+    let _one = SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let f = fixture();
+    let tag = "revoke";
+    let out = f.dir.join(tag);
+    // A copy of the registry: the other tests keep site-2.
+    let reg = f.dir.join("revoke-registry.toml");
+    std::fs::copy(&f.reg, &reg).unwrap();
+    let exp = f.dir.join("revoke.toml");
+    write_experiment(&exp, &out, "rounds = 3\nmin_clients = 2\nround_deadline_s = 6");
+    let files = ServerFiles { exp: &exp, cert: &f.cert, key: &f.key, registry: &reg };
+    let (mut server, port) =
+        start_server(&server_flags(&files, "co_vla", "127.0.0.1:0", &out, "120"));
+    let args = |i: usize| site_args(f, &exp, tag, port, i);
+    let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
+        let mut a = args(2);
+        a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
+        spawn("client 2", &a)
+    }];
+    let limit = Duration::from_secs(120);
+    clients[2].wait_line("fault injection: holding the task of round 2", limit);
+    let o = covla(&["credentials", "revoke", "--client-id", "site-2", "--registry", s(&reg)]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    for (i, c) in clients.iter_mut().take(2).enumerate() {
+        assert!(c.wait_for(limit), "client {i} failed:\n{}", c.output());
+    }
+    assert!(server.wait_for(limit), "the server failed:\n{}", server.output());
+    assert!(
+        server.printed("site-2 was revoked; its contribution leaves the model from round 3"),
+        "the revoked client was not retired:\n{}",
+        server.output()
+    );
+    let got = participants(&out.join("runs/co_vla/metrics.jsonl"));
+    assert_eq!(got, vec![(1, 3.0), (2, 2.0), (3, 2.0)], "{got:?}");
+    clients[2].kill();
     let _ = std::fs::remove_dir_all(&out);
     done(f);
 }

@@ -11,12 +11,11 @@
 
 mod common;
 
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::{
-    Proc, ServerFiles, assert_same_tensors, covla, credential_for_port, issue_credentials, pki, s,
-    server_flags, tempdir, tensors, write_experiment,
+    Proc, ServerFiles, assert_same_tensors, covla, covla_with_nofile, credential_for_port,
+    idle_tls_flood, issue_credentials, pki, s, server_flags, tempdir, tensors, write_experiment,
 };
 
 #[test]
@@ -36,13 +35,10 @@ fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_a_deployment() {
     let run_out = dir.join("out");
     let files = ServerFiles { exp: &exp, cert: &cert, key: &key, registry: &reg };
     let flags = server_flags(&files, "co_vla", "127.0.0.1:0", &run_out, "300");
-    let mut command = Command::new("bash");
-    command
-        .arg("-c")
-        .arg("ulimit -n 1024 && exec \"$0\" server \"$@\"")
-        .arg(env!("CARGO_BIN_EXE_covla"))
-        .args(&flags)
-        .env("RUST_LOG", "warn,covla=info,covla_net=info");
+    let mut args = vec!["server"];
+    args.extend_from_slice(&flags);
+    let mut command = covla_with_nofile(1024, &args);
+    command.env("RUST_LOG", "warn,covla=info,covla_net=info");
     let mut server = Proc::spawn_command("server", command);
     let line = server.wait_line("covla server: listening on ", Duration::from_secs(300));
     let port: u16 = line.trim().rsplit(':').next().unwrap().parse().unwrap();
@@ -52,25 +48,11 @@ fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_a_deployment() {
     );
 
     // The flood: connections that finish TLS and HTTP/2 set-up, then nothing.
+    // This process holds the flood's 1,100 sockets: its own soft limit may be 1,024.
+    let nofile = covla_net::fdlimit::raise_nofile();
+    assert!(nofile.is_none_or(|n| n > 1200), "the test needs 1,200 descriptors, has {nofile:?}");
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let pem = std::fs::read(&ca).unwrap();
-    let url = format!("https://127.0.0.1:{port}");
-    let flood: Vec<_> = rt.block_on(async {
-        let tls = tonic::transport::ClientTlsConfig::new()
-            .ca_certificate(tonic::transport::Certificate::from_pem(&pem));
-        let mut open = Vec::new();
-        for _ in 0..1100 {
-            let ep = tonic::transport::Endpoint::from_shared(url.clone())
-                .unwrap()
-                .tls_config(tls.clone())
-                .unwrap()
-                .connect_timeout(Duration::from_secs(5));
-            if let Ok(ch) = ep.connect().await {
-                open.push(ch);
-            }
-        }
-        open
-    });
+    let flood = idle_tls_flood(&rt, &format!("https://127.0.0.1:{port}"), &ca, 1100);
     let t_flood = Instant::now();
     assert!(flood.len() >= 500, "only {} flood connections were accepted", flood.len());
     assert!(flood.len() < 1100, "every flood connection was accepted: no cap");

@@ -166,6 +166,23 @@ fn finish(clients: &mut [Proc], server: &mut Proc, limit: Duration) {
     assert!(server.wait_for(Duration::from_secs(120)), "the server failed:\n{}", server.output());
 }
 
+/// [`RUN`] with three clients, client `hostile` spoiling its secure-aggregation answers of
+/// one phase (`--garble-secagg PHASE`); returns the run folder and the server's output.
+fn deploy_hostile(ctx: &Setup, tag: &str, hostile: usize, phase: &str) -> (PathBuf, String) {
+    let (mut server, port) = start(&server_args(ctx, tag, RUN, "127.0.0.1:0", false));
+    let mut clients: Vec<Proc> = (0..3)
+        .map(|i| {
+            let mut a = client_args(ctx, tag, RUN, port, i);
+            if i == hostile {
+                a.extend(["--garble-secagg".to_owned(), phase.to_owned()]);
+            }
+            spawn(&format!("client {i}"), &a)
+        })
+        .collect();
+    finish(&mut clients, &mut server, Duration::from_secs(600));
+    (ctx.dir.join(tag).join("runs").join(RUN), server.output())
+}
+
 /// [`deploy`] of run `run` with `n` clients.
 fn deploy_run(ctx: &Setup, tag: &str, run: &str, n: usize, crash: &[usize]) -> PathBuf {
     let out = ctx.dir.join(tag);
@@ -237,20 +254,9 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     // A hostile client whose shares never parse: every round's first attempt fails on it, and
     // it is left out of the second, which the two others aggregate. Before, it was asked again
     // in every attempt, the round failed after four, and the server exited.
-    let tag = "hostile";
-    let (mut server, port) = start(&server_args(&ctx, tag, RUN, "127.0.0.1:0", false));
-    let mut clients: Vec<Proc> = (0..3)
-        .map(|i| {
-            let mut a = client_args(&ctx, tag, RUN, port, i);
-            if i == 2 {
-                a.extend(["--garble-secagg".to_owned(), "shares".to_owned()]);
-            }
-            spawn(&format!("client {i}"), &a)
-        })
-        .collect();
-    finish(&mut clients, &mut server, Duration::from_secs(600));
-    assert!(server.printed("bad shares; excluded"), "{}", server.output());
-    let log = rounds(&dir.join(tag).join("runs").join(RUN).join("metrics.jsonl"));
+    let (run, log) = deploy_hostile(&ctx, "hostile", 2, "shares");
+    assert!(log.contains("bad shares; excluded"), "{log}");
+    let log = rounds(&run.join("metrics.jsonl"));
     assert_eq!(log.len(), 2, "{log:?}");
     for r in &log {
         assert_eq!(r["secagg_attempts"], 2.0, "{r:?}");
@@ -262,20 +268,8 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     // answers and a threshold of two, the server finds the one without which the others
     // rebuild every secret, excludes its sender and keeps that sum, so every round
     // aggregates all three inputs in one attempt and the model is the simulation's.
-    let tag = "hostile-unmask";
-    let (mut server, port) = start(&server_args(&ctx, tag, RUN, "127.0.0.1:0", false));
-    let mut clients: Vec<Proc> = (0..3)
-        .map(|i| {
-            let mut a = client_args(&ctx, tag, RUN, port, i);
-            if i == 0 {
-                a.extend(["--garble-secagg".to_owned(), "unmasking".to_owned()]);
-            }
-            spawn(&format!("client {i}"), &a)
-        })
-        .collect();
-    finish(&mut clients, &mut server, Duration::from_secs(600));
-    assert!(server.printed("rebuilds no committed secret; excluded"), "{}", server.output());
-    let run = dir.join(tag).join("runs").join(RUN);
+    let (run, log) = deploy_hostile(&ctx, "hostile-unmask", 0, "unmasking");
+    assert!(log.contains("rebuilds no committed secret; excluded"), "{log}");
     assert_same_tensors(&run.join("policy/model.safetensors"), &want);
     for r in &rounds(&run.join("metrics.jsonl")) {
         assert_eq!(r["secagg_attempts"], 1.0, "{r:?}");

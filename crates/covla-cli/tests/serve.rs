@@ -362,33 +362,20 @@ fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_serving() {
     let policy = policy_dir(&dir);
     let (ca, cert, key) = common::pki(&dir);
     let (cred_path, reg) = common::issue_serve_credential(&dir, &ca);
-    let mut command = Command::new("bash");
-    command
-        .arg("-c")
-        .arg("ulimit -n 1024 && exec \"$0\" serve \"$@\"")
-        .arg(env!("CARGO_BIN_EXE_covla"))
-        .args(["--policy", s(&policy), "--port", "0", "--tls-cert", s(&cert)])
-        .args(["--tls-key", s(&key), "--registry", s(&reg)]);
+    let command = common::covla_with_nofile(
+        1024,
+        &["serve", "--policy", s(&policy), "--port", "0", "--tls-cert", s(&cert)]
+            .into_iter()
+            .chain(["--tls-key", s(&key), "--registry", s(&reg)])
+            .collect::<Vec<_>>(),
+    );
     let (_server, port) = start_command(command);
     let url = format!("https://127.0.0.1:{port}");
+    // This process holds the flood's 1,100 sockets: its own soft limit may be 1,024.
+    let nofile = covla_net::fdlimit::raise_nofile();
+    assert!(nofile.is_none_or(|n| n > 1200), "the test needs 1,200 descriptors, has {nofile:?}");
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let pem = std::fs::read(&ca).unwrap();
-    let flood: Vec<_> = rt.block_on(async {
-        let tls = tonic::transport::ClientTlsConfig::new()
-            .ca_certificate(tonic::transport::Certificate::from_pem(&pem));
-        let mut open = Vec::new();
-        for _ in 0..1100 {
-            let ep = tonic::transport::Endpoint::from_shared(url.clone())
-                .unwrap()
-                .tls_config(tls.clone())
-                .unwrap()
-                .connect_timeout(Duration::from_secs(5));
-            if let Ok(ch) = ep.connect().await {
-                open.push(ch);
-            }
-        }
-        open
-    });
+    let flood = common::idle_tls_flood(&rt, &url, &ca, 1100);
     let t0 = std::time::Instant::now();
     assert!(flood.len() >= 500 && flood.len() < 1100, "{} flood connections", flood.len());
     let load = |p: &Path| {

@@ -70,21 +70,15 @@ pub fn write_with<E: From<std::io::Error>>(
     fill: impl FnOnce(&mut dyn Write) -> Result<(), E>,
 ) -> Result<(), E> {
     let tmp = temp_sibling(path);
-    let result = (|| -> Result<(), E> {
+    let written = (|| -> Result<(), E> {
         let file = create(&tmp, options)?;
         let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
         fill(&mut w)?;
         let file = w.into_inner().map_err(|e| e.into_error())?;
         file.sync_all()?;
-        drop(file);
-        std::fs::rename(&tmp, path)?;
         Ok(())
     })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-        return result;
-    }
-    sync_dir(parent_of(path)).map_err(E::from)
+    commit(&tmp, path, written)
 }
 
 /// Puts `path` in place from a file that `fill` writes by name (for libraries that only
@@ -95,15 +89,21 @@ pub fn write_via<E: From<std::io::Error>>(
     fill: impl FnOnce(&Path) -> Result<(), E>,
 ) -> Result<(), E> {
     let tmp = temp_sibling(path);
-    let result = (|| -> Result<(), E> {
-        fill(&tmp)?;
-        std::fs::File::open(&tmp)?.sync_all()?;
-        std::fs::rename(&tmp, path)?;
-        Ok(())
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-        return result;
+    let written = fill(&tmp).and_then(|()| Ok(std::fs::File::open(&tmp)?.sync_all()?));
+    commit(&tmp, path, written)
+}
+
+/// Renames the written, fsynced `tmp` over `path` and fsyncs the folder; on an error (the
+/// write's or the rename's) removes `tmp` and leaves `path` as it was.
+fn commit<E: From<std::io::Error>>(
+    tmp: &Path,
+    path: &Path,
+    written: Result<(), E>,
+) -> Result<(), E> {
+    let renamed = written.and_then(|()| Ok(std::fs::rename(tmp, path)?));
+    if renamed.is_err() {
+        let _ = std::fs::remove_file(tmp);
+        return renamed;
     }
     sync_dir(parent_of(path)).map_err(E::from)
 }

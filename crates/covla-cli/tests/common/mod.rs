@@ -353,3 +353,42 @@ pub fn issue_serve_credential(dir: &Path, ca: &Path) -> (PathBuf, PathBuf) {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     (cred, reg)
 }
+
+/// `n` connections to `url` that finish TLS (trusting the CA PEM file `ca`) and the HTTP/2
+/// handshake and then send nothing, as a flooding peer with no token would; the ones the
+/// server accepted, held open until dropped.
+pub fn idle_tls_flood(
+    rt: &tokio::runtime::Runtime,
+    url: &str,
+    ca: &Path,
+    n: usize,
+) -> Vec<tonic::transport::Channel> {
+    let pem = std::fs::read(ca).unwrap();
+    rt.block_on(async {
+        let tls = tonic::transport::ClientTlsConfig::new()
+            .ca_certificate(tonic::transport::Certificate::from_pem(&pem));
+        let mut open = Vec::new();
+        for _ in 0..n {
+            let ep = tonic::transport::Endpoint::from_shared(url.to_owned())
+                .unwrap()
+                .tls_config(tls.clone())
+                .unwrap()
+                .connect_timeout(Duration::from_secs(5));
+            if let Ok(ch) = ep.connect().await {
+                open.push(ch);
+            }
+        }
+        open
+    })
+}
+
+/// `covla ARGS` behind a shell that first lowers the descriptor limit to `nofile`.
+pub fn covla_with_nofile(nofile: u32, args: &[&str]) -> Command {
+    let mut command = Command::new("bash");
+    command
+        .arg("-c")
+        .arg(format!("ulimit -n {nofile} && exec \"$0\" \"$@\""))
+        .arg(env!("CARGO_BIN_EXE_covla"))
+        .args(args);
+    command
+}
