@@ -107,6 +107,13 @@ fn spawn(name: &str, args: &[String]) -> Proc {
     Proc::spawn(name, &args.iter().map(String::as_str).collect::<Vec<_>>())
 }
 
+/// Sites 0, 1 and 2 with `args`, site 2 holding its round-2 task (`--hang-after-task 2`).
+fn three_sites_one_holding_round_2(args: &dyn Fn(usize) -> Vec<String>) -> [Proc; 3] {
+    let mut held = args(2);
+    held.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
+    [spawn("client 0", &args(0)), spawn("client 1", &args(1)), spawn("client 2", &held)]
+}
+
 fn wait_until(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
     let until = Instant::now() + limit;
     while !done() {
@@ -129,11 +136,7 @@ fn server_killed_and_resumed_equals_the_simulation() {
     let run_dir = out.join("runs/co_vla");
     let (mut server, port) = start_server(&server_args(f, &f.exp, "127.0.0.1:0", &out));
     let args = |i: usize| site_args(f, &f.exp, tag, port, i);
-    let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
-        let mut a = args(2);
-        a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
-        spawn("client 2", &a)
-    }];
+    let mut clients = three_sites_one_holding_round_2(&args);
     let limit = Duration::from_secs(120);
     clients[2].wait_line("fault injection: holding the task of round 2", limit);
     clients[0].wait_line("round 2: uploaded", limit);
@@ -183,11 +186,7 @@ fn client_killed_mid_round_rejoins_later() {
     write_experiment(&exp, &out, "rounds = 4\nmin_clients = 2\nround_deadline_s = 8");
     let (mut server, port) = start_server(&server_args(f, &exp, "127.0.0.1:0", &out));
     let args = |i: usize| site_args(f, &exp, tag, port, i);
-    let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
-        let mut a = args(2);
-        a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
-        spawn("client 2", &a)
-    }];
+    let mut clients = three_sites_one_holding_round_2(&args);
     let limit = Duration::from_secs(120);
     clients[2].wait_line("fault injection: holding the task of round 2", limit);
     clients[2].kill();
@@ -294,11 +293,7 @@ fn a_client_revoked_mid_run_is_retired_from_the_mean() {
     let (mut server, port) =
         start_server(&server_flags(&files, "co_vla", "127.0.0.1:0", &out, "120"));
     let args = |i: usize| site_args(f, &exp, tag, port, i);
-    let mut clients = [spawn("client 0", &args(0)), spawn("client 1", &args(1)), {
-        let mut a = args(2);
-        a.extend(["--hang-after-task".to_owned(), "2".to_owned()]);
-        spawn("client 2", &a)
-    }];
+    let mut clients = three_sites_one_holding_round_2(&args);
     let limit = Duration::from_secs(120);
     clients[2].wait_line("fault injection: holding the task of round 2", limit);
     let o = covla(&["credentials", "revoke", "--client-id", "site-2", "--registry", s(&reg)]);
