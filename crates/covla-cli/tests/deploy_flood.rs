@@ -48,14 +48,17 @@ fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_a_deployment() {
     );
 
     // The flood: connections that finish TLS and HTTP/2 set-up, then nothing.
-    // This process holds the flood's 1,100 sockets: its own soft limit may be 1,024.
+    // This process holds the flood's sockets: 1,100, or as many as its own limit leaves room
+    // for (still more than the server's cap of 768).
     let nofile = covla_net::fdlimit::raise_nofile();
-    assert!(nofile.is_none_or(|n| n > 1200), "the test needs 1,200 descriptors, has {nofile:?}");
+    let n =
+        nofile.map_or(1100, |l| usize::try_from(l).unwrap_or(1100).saturating_sub(150).min(1100));
+    assert!(n > 800, "the test needs about 1,000 descriptors, has {nofile:?}");
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let flood = idle_tls_flood(&rt, &format!("https://127.0.0.1:{port}"), &ca, 1100);
+    let flood = idle_tls_flood(&rt, &format!("https://127.0.0.1:{port}"), &ca, n);
     let t_flood = Instant::now();
     assert!(flood.len() >= 500, "only {} flood connections were accepted", flood.len());
-    assert!(flood.len() < 1100, "every flood connection was accepted: no cap");
+    assert!(flood.len() < n, "every flood connection was accepted: no cap");
 
     // During the flood: the operator issues and revokes a credential; the server reloads it.
     let extra = dir.join("site-x.toml");

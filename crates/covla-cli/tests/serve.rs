@@ -371,13 +371,16 @@ fn a_flood_of_idle_tls_connections_at_ulimit_1024_does_not_stop_serving() {
     );
     let (_server, port) = start_command(command);
     let url = format!("https://127.0.0.1:{port}");
-    // This process holds the flood's 1,100 sockets: its own soft limit may be 1,024.
+    // This process holds the flood's sockets: 1,100, or as many as its own limit leaves room
+    // for (still more than the server's cap of 768).
     let nofile = covla_net::fdlimit::raise_nofile();
-    assert!(nofile.is_none_or(|n| n > 1200), "the test needs 1,200 descriptors, has {nofile:?}");
+    let n =
+        nofile.map_or(1100, |l| usize::try_from(l).unwrap_or(1100).saturating_sub(150).min(1100));
+    assert!(n > 800, "the test needs about 1,000 descriptors, has {nofile:?}");
     let rt = tokio::runtime::Runtime::new().unwrap();
-    let flood = common::idle_tls_flood(&rt, &url, &ca, 1100);
+    let flood = common::idle_tls_flood(&rt, &url, &ca, n);
     let t0 = std::time::Instant::now();
-    assert!(flood.len() >= 500 && flood.len() < 1100, "{} flood connections", flood.len());
+    assert!(flood.len() >= 500 && flood.len() < n, "{} flood connections", flood.len());
     let load = |p: &Path| {
         let mut c = ClientCredential::load(p).unwrap();
         c.server_url = url.clone();
