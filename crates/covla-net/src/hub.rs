@@ -230,6 +230,25 @@ pub(crate) enum JoinRefusal {
     TooOften(Refusal),
 }
 
+/// Counts one call of `what` in a client's minute `window` (start, count), refusing it past
+/// `limit` a minute.
+fn per_minute(
+    window: &mut (Instant, u32),
+    now: Instant,
+    limit: u32,
+    what: &str,
+) -> Result<(), JoinRefusal> {
+    let (start, n) = window;
+    if now.duration_since(*start) >= Duration::from_secs(60) {
+        (*start, *n) = (now, 0);
+    }
+    if *n >= limit {
+        return Err(JoinRefusal::TooOften(format!("at most {limit} {what} per minute per client")));
+    }
+    *n += 1;
+    Ok(())
+}
+
 impl Hub {
     /// A hub with no clients and no round yet.
     pub fn new(config: HubConfig) -> Self {
@@ -513,16 +532,7 @@ impl Hub {
             join_window: (now, 0),
             beat_window: (now, 0),
         });
-        let (start, n) = &mut c.join_window;
-        if now.duration_since(*start) >= Duration::from_secs(60) {
-            (*start, *n) = (now, 0);
-        }
-        if *n >= limit {
-            return Err(JoinRefusal::TooOften(format!(
-                "at most {limit} joins per minute per client"
-            )));
-        }
-        *n += 1;
+        per_minute(&mut c.join_window, now, limit, "joins")?;
         c.declared = Some(req.num_samples);
         c.num_samples = req.num_samples;
         c.layout_digest.clone_from(&req.layout_digest);
@@ -547,16 +557,7 @@ impl Hub {
             return Err(JoinRefusal::Invalid("join first".to_owned()));
         };
         let now = Instant::now();
-        let (start, n) = &mut c.beat_window;
-        if now.duration_since(*start) >= Duration::from_secs(60) {
-            (*start, *n) = (now, 0);
-        }
-        if *n >= limit {
-            return Err(JoinRefusal::TooOften(format!(
-                "at most {limit} heartbeats per minute per client"
-            )));
-        }
-        *n += 1;
+        per_minute(&mut c.beat_window, now, limit, "heartbeats")?;
         c.last_seen = now;
         c.last_seen_wall = SystemTime::now();
         Ok(round)
