@@ -91,9 +91,9 @@ pub struct ClientArgs {
     /// uploaded) of the Nth task.
     #[arg(long, hide = true, value_parser = parse_crash)]
     crash_at: Option<(ClientCrash, usize)>,
-    /// Fault injection for tests: spoil every secure-aggregation answer of one phase
-    /// (`shares`: bytes that do not parse; `unmasking`: an answer that parses but rebuilds a
-    /// wrong secret), as a hostile client would.
+    /// Fault injection for tests: spoil every secure-aggregation answer of one phase (`keys`:
+    /// one public key advertised twice; `shares`: bytes that do not parse; `unmasking`: an
+    /// answer that parses but rebuilds a wrong secret), as a hostile client would.
     #[arg(long, hide = true)]
     garble_secagg: Option<covla_runtime::deploy::Garble>,
 }

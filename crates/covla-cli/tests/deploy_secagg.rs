@@ -268,6 +268,16 @@ fn deployed_secure_aggregation_equals_the_simulation_and_survives_dropouts() {
     // answers and a threshold of two, the server finds the one without which the others
     // rebuild every secret, excludes its sender and keeps that sum, so every round
     // aggregates all three inputs in one attempt and the model is the simulation's.
+    // A hostile client advertising a public key twice (what replaying another's key looks
+    // like to the server): every client that shares a key leaves the round, and the others
+    // aggregate in the first attempt. Before, the session was refused in every attempt.
+    let (run, log) = deploy_hostile(&ctx, "hostile-keys", 1, "keys");
+    assert!(log.contains("advertised twice; excluded"), "{log}");
+    for r in &rounds(&run.join("metrics.jsonl")) {
+        assert_eq!(r["secagg_attempts"], 1.0, "{r:?}");
+        assert_eq!(r["participants"], 2.0, "{r:?}");
+    }
+
     let (run, log) = deploy_hostile(&ctx, "hostile-unmask", 0, "unmasking");
     assert!(log.contains("rebuilds no committed secret; excluded"), "{log}");
     assert_same_tensors(&run.join("policy/model.safetensors"), &want);

@@ -701,6 +701,9 @@ pub struct ClientRunOptions {
 /// Which secure-aggregation answer a hostile test client spoils ([`ClientRunOptions::garble`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Garble {
+    /// Keys advertising one public key twice (the mask-agreement key replaced by the
+    /// share-encryption key), as a client replaying a key would.
+    Keys,
     /// Shares cut by one byte: they do not parse.
     Shares,
     /// A byte of the unmasking answer's last share flipped (in a round without dropouts): it
@@ -712,9 +715,10 @@ impl std::str::FromStr for Garble {
     type Err = String;
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
+            "keys" => Ok(Self::Keys),
             "shares" => Ok(Self::Shares),
             "unmasking" => Ok(Self::Unmasking),
-            _ => Err(format!("{s:?}: one of shares, unmasking")),
+            _ => Err(format!("{s:?}: one of keys, shares, unmasking")),
         }
     }
 }
@@ -1037,6 +1041,12 @@ pub fn run_client(
             let mut a = phases.answer(task.kind, &task.secagg);
             if let Ok(bytes) = &mut a {
                 match (opts.garble, task.kind) {
+                    (Some(Garble::Keys), TaskKind::SecAggKeys) => {
+                        // The message ends with the two public keys and the commitment.
+                        if let Some(at) = bytes.len().checked_sub(96) {
+                            bytes.copy_within(at..at + 32, at + 32);
+                        }
+                    }
                     (Some(Garble::Shares), TaskKind::SecAggShares) => {
                         bytes.pop();
                     }

@@ -198,12 +198,31 @@ impl GrpcTransport<'_> {
                 }
             }
         }
+        // A client replaying another's public key would receive shares meant for that client.
+        // Which of the two is the copy cannot be told, so both leave the round's attempts:
+        // the others aggregate, and a hostile client can cost one honest client a round, not
+        // the run.
+        let mut seen: BTreeMap<[u8; 32], usize> = BTreeMap::new();
+        let mut shared = BTreeSet::new();
+        for (&i, k) in members.iter().zip(&keys) {
+            for pk in [k.c_pk, k.s_pk] {
+                if let Some(&j) = seen.get(&pk) {
+                    shared.extend([i, j]);
+                }
+                seen.insert(pk, i);
+            }
+        }
+        if !shared.is_empty() {
+            tracing::warn!(round, clients = ?shared, "secure aggregation: a public key advertised twice; excluded");
+            excluded.extend(shared.iter().copied());
+            let kept: Vec<(usize, covla_secagg::Keys)> =
+                members.into_iter().zip(keys).filter(|(i, _)| !shared.contains(i)).collect();
+            (members, keys) = kept.into_iter().unzip();
+        }
         if members.len() < 2 {
             return retry(format!("{} client(s) sent keys, two needed", members.len()));
         }
         let ctx = format!("round {round}, session {session_id}");
-        // A client replaying another's keys is refused here; the round is tried again rather
-        // than ended, so one hostile client cannot stop the run.
         let mut sess = match ServerSession::new(session_id, config, keys) {
             Ok(s) => s,
             Err(e) => return retry(e.to_string()),
