@@ -216,7 +216,6 @@ impl RegistryFile {
     }
 }
 
-/// Client ids with the SHA-256 of their tokens.
 /// One checked registry entry: id, token hash, sample cap.
 #[derive(Debug)]
 struct Known {
@@ -225,6 +224,7 @@ struct Known {
     max_samples: Option<u64>,
 }
 
+/// The checked entries, in the file's order.
 type Table = Vec<Known>;
 
 /// Validated registry used by the auth layer: token hashes to client ids. Clones share one
@@ -347,11 +347,6 @@ impl TokenRegistry {
     /// The sample cap the operator set for `id` (`None`: none, or not registered).
     pub fn max_samples(&self, id: &str) -> Option<u64> {
         self.table().iter().find(|k| k.id == id).and_then(|k| k.max_samples)
-    }
-
-    /// The registered clients without a sample cap.
-    pub fn uncapped(&self) -> Vec<String> {
-        self.table().iter().filter(|k| k.max_samples.is_none()).map(|k| k.id.clone()).collect()
     }
 
     /// Number of registered clients.

@@ -5,7 +5,6 @@ use std::net::{IpAddr, SocketAddr};
 use std::path::Path;
 use std::pin::Pin;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::task::{Context, Poll};
 use std::time::{Duration, Instant};
 
@@ -245,12 +244,17 @@ struct GateState {
     per_client: std::collections::HashMap<String, usize>,
 }
 
-/// One connection's standing at the gate.
+/// One connection's standing at the gate: the client it was admitted for (counted against
+/// that client until it closes), `None` until a request on it authenticates.
 #[derive(Debug, Default)]
 struct Conn {
-    authed: AtomicBool,
-    /// The client it was admitted for (counted against that client until it closes).
     owner: std::sync::Mutex<Option<String>>,
+}
+
+impl Conn {
+    fn owner(&self) -> std::sync::MutexGuard<'_, Option<String>> {
+        self.owner.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+    }
 }
 
 impl ConnectionGate {
@@ -274,7 +278,7 @@ impl ConnectionGate {
     pub fn admit(&self, peer: SocketAddr, id: &str) -> Result<(), String> {
         let mut st = self.lock();
         let Some(conn) = st.conns.get(&peer).cloned() else { return Ok(()) };
-        let mut owner = conn.owner.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let mut owner = conn.owner();
         if owner.is_some() {
             return Ok(());
         }
@@ -287,13 +291,7 @@ impl ConnectionGate {
         }
         *held += 1;
         *owner = Some(id.to_owned());
-        conn.authed.store(true, Ordering::Release);
         Ok(())
-    }
-
-    /// Connections accepted and not yet admitted.
-    pub fn waiting(&self) -> usize {
-        self.lock().conns.values().filter(|c| !c.authed.load(Ordering::Acquire)).count()
     }
 
     fn register(&self, peer: SocketAddr) -> Arc<Conn> {
@@ -307,7 +305,7 @@ impl ConnectionGate {
         if st.conns.get(&peer).is_some_and(|c| Arc::ptr_eq(c, conn)) {
             st.conns.remove(&peer);
         }
-        let owner = conn.owner.lock().unwrap_or_else(std::sync::PoisonError::into_inner).take();
+        let owner = conn.owner().take();
         if let Some(id) = owner
             && let Some(n) = st.per_client.get_mut(&id)
         {
@@ -324,8 +322,8 @@ struct GateEntry {
     gate: ConnectionGate,
     peer: SocketAddr,
     conn: Arc<Conn>,
-    /// Until the first admitted request; the timer wakes the read that closes it.
-    until: Instant,
+    /// The auth timeout, until the first admitted request: it wakes the read that closes an
+    /// unadmitted connection.
     timer: Option<Pin<Box<tokio::time::Sleep>>>,
 }
 
@@ -393,9 +391,8 @@ impl Stream for CappedIncoming {
                         Ok(permit) => {
                             let wait = stream.peer_addr().ok().map(|peer| {
                                 let conn = self.gate.register(peer);
-                                let until = Instant::now() + self.auth_timeout;
-                                let timer = Some(Box::pin(tokio::time::sleep_until(until.into())));
-                                GateEntry { gate: self.gate.clone(), peer, conn, until, timer }
+                                let timer = Some(Box::pin(tokio::time::sleep(self.auth_timeout)));
+                                GateEntry { gate: self.gate.clone(), peer, conn, timer }
                             });
                             let stream = BufReader::with_capacity(SOCKET_READ_BYTES, stream);
                             return Poll::Ready(Some(Ok(CappedStream {
@@ -445,9 +442,9 @@ impl AsyncRead for CappedStream {
         if let Some(w) = &mut self.wait
             && let Some(timer) = &mut w.timer
         {
-            if w.conn.authed.load(Ordering::Acquire) {
+            if w.conn.owner().is_some() {
                 w.timer = None;
-            } else if Instant::now() >= w.until || timer.as_mut().poll(cx).is_ready() {
+            } else if timer.as_mut().poll(cx).is_ready() {
                 // hyper always has a read pending on a connection, so the timer's wake-up
                 // lands here even when the peer sends nothing; the error closes the socket.
                 tracing::debug!(peer = %w.peer, "closing a connection with no authenticated request");

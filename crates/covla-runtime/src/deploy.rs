@@ -539,7 +539,8 @@ pub fn serve_experiment(
         // front may be more than it allows.
         if !transport.budget_allows_a_release() {
             progress(DeployProgress::Phase(format!(
-                "{label}: privacy budget spent after {} noised release(s); stopping at round                  {round}",
+                "{label}: privacy budget spent after {} noised release(s); stopping at \
+                 round {round}",
                 transport.dp_releases
             )));
             break;
@@ -547,7 +548,7 @@ pub fn serve_experiment(
         // A client revoked during the run leaves the aggregate (Co-VLA's stale mean) and the
         // checkpoints from this round on.
         for (i, id) in ids.iter().enumerate() {
-            if !id.is_empty() && !registry.knows(id) && coord.server.retire(i)? {
+            if !registry.knows(id) && coord.server.retire(i)? {
                 progress(DeployProgress::Phase(format!(
                     "{label}: {id} was revoked; its contribution leaves the model from round {}",
                     round + 1
