@@ -375,16 +375,9 @@ pub fn finish_lora(
     Ok(metrics)
 }
 
-/// `save_peft_adapter` into a temporary sibling, renamed into place.
+/// `save_peft_adapter` through `covla_policies::write_dir_atomic` (built beside, swapped in).
 fn save_adapter_atomic(policy: &mut VlaPolicy, dir: &Path, base_name: &str) -> Result<()> {
-    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = dir.file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| RuntimeError::io(&tmp, e))?;
-    }
-    policy.save_peft_adapter(&tmp, base_name)?;
-    covla_fs::replace_dir(&tmp, dir).map_err(|e| RuntimeError::io(dir, e))
+    Ok(covla_policies::write_dir_atomic(dir, |tmp| policy.save_peft_adapter(tmp, base_name))?)
 }
 
 /// Deterministic evaluation inputs of one client: a fixed batch, and the seed of the noise
